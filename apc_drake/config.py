@@ -1,0 +1,335 @@
+"""Typed configuration for apc_drake: one :class:`Scenario` tree of dataclasses.
+
+Every parameter of the robot, the impedance, the NMPC, the sensors and the
+simulation lives here, with its unit.  A scenario is read from YAML with
+``pydrake.common.yaml.yaml_load_typed`` (unknown keys are an error), can be
+overridden from the command line with YAML snippets, is validated by
+:func:`validate` (every error names the offending field), and is written back
+next to every result with :func:`dump_scenario`.
+
+Defaults are those of ``shared/design/METHOD.md`` (paper Table I / II, and the
+"defaults where the paper is silent" table).
+"""
+
+from __future__ import annotations
+
+import dataclasses as dc
+import math
+from pathlib import Path
+
+import numpy as np
+from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
+from pydrake.multibody.plant import MultibodyPlantConfig
+
+GRAVITY = 9.81
+"""Gravitational acceleration used everywhere (m/s^2); matches MultibodyPlant's default."""
+
+
+class ConfigError(ValueError):
+    """A scenario field has a bad value.  The message starts with the field's dotted path."""
+
+
+@dc.dataclass
+class RobotConfig:
+    """The fully actuated hexarotor with its rigid tool (paper Table I).
+
+    ``mass`` and ``inertia`` are those of the whole robot (body + tool tip) about
+    the body origin, which is the centre of mass.  Rotor ``i`` (i = 0..5) sits at
+    azimuth ``i * 60 deg`` on an arm of ``arm_length``, tilted by
+    ``(-1)^i * tilt_deg`` about its own arm axis.
+    """
+
+    mass: float = 2.8
+    """Total mass (kg)."""
+    inertia: list[float] = dc.field(default_factory=lambda: [0.115, 0.114, 0.194])
+    """Principal moments of inertia about the body origin, body axes (kg m^2)."""
+    arm_length: float = 0.35
+    """Distance from the body origin to each rotor centre (m)."""
+    tilt_deg: float = 20.0
+    """Magnitude of the alternating rotor tilt about the arm axis (deg)."""
+    thrust_coefficient: float = 11.75e-4
+    """c_t: thrust = c_t w^2 with w in Hz (N/Hz^2)."""
+    drag_coefficient: float = 2.388e-5
+    """c_d: drag torque = c_d w^2 (N m/Hz^2)."""
+    rotor_speed_min: float = 16.0
+    """Minimum rotor speed (Hz)."""
+    rotor_speed_max: float = 110.0
+    """Maximum rotor speed (Hz)."""
+    thrust_rate_limits: list[float] = dc.field(default_factory=lambda: [-20.0, 25.0])
+    """Constant per-rotor thrust-rate bounds [min, max] (N/s); used when
+    ``rotor_acceleration_limits`` is empty."""
+    rotor_acceleration_limits: list[float] = dc.field(default_factory=list)
+    """Optional rotor acceleration bounds [min, max] (Hz/s).  When given, the
+    thrust-rate bounds depend on the thrust: d(gamma)/dt = 2 sqrt(c_t gamma) dw/dt."""
+    tool_offset: list[float] = dc.field(default_factory=lambda: [0.4, 0.0, 0.0])
+    """o_BE: end-effector (tool tip, FT sensor frame E) position in body frame B (m)."""
+    tool_tip_mass: float = 0.02
+    """Mass of the tool tip beyond the FT sensor (kg); part of ``mass``."""
+    tool_tip_radius: float = 0.015
+    """Radius of the spherical contact tip (m); its outermost point is E."""
+
+    @property
+    def thrust_min(self) -> float:
+        """Minimum thrust per rotor (N), c_t * rotor_speed_min^2."""
+        return self.thrust_coefficient * self.rotor_speed_min**2
+
+    @property
+    def thrust_max(self) -> float:
+        """Maximum thrust per rotor (N), c_t * rotor_speed_max^2."""
+        return self.thrust_coefficient * self.rotor_speed_max**2
+
+    def thrust_rate_bounds(self, thrust) -> tuple[np.ndarray, np.ndarray]:
+        """Thrust-rate bounds (N/s) at the given thrust(s) (N); array in, arrays out."""
+        thrust = np.asarray(thrust, dtype=float)
+        if self.rotor_acceleration_limits:
+            lo, hi = self.rotor_acceleration_limits
+            w = np.sqrt(np.maximum(thrust, 0.0) * self.thrust_coefficient)
+            # gamma = c_t w^2  =>  d gamma/dt = 2 c_t w dw/dt = 2 sqrt(c_t gamma) dw/dt
+            return 2.0 * w * lo, 2.0 * w * hi
+        lo, hi = self.thrust_rate_limits
+        return np.full(thrust.shape, float(lo)), np.full(thrust.shape, float(hi))
+
+
+@dc.dataclass
+class ImpedanceConfig:
+    """Desired translational mass-spring-damper (eq. 5), diagonal, in world axes.
+
+    Either give ``mass``, ``damping``, ``stiffness`` directly (3 entries each), or
+    leave them empty and give ``apparent_mass``, ``natural_frequency`` and
+    ``damping_ratio`` (eq. 11: k = mbar w_n^2, d = 2 zeta sqrt(k mbar)).
+    """
+
+    mass: list[float] = dc.field(default_factory=lambda: [2.8, 2.8, 2.8])
+    """M diagonal (kg)."""
+    damping: list[float] = dc.field(default_factory=lambda: [11.2, 11.2, 11.2])
+    """D diagonal (N s/m)."""
+    stiffness: list[float] = dc.field(default_factory=lambda: [11.2, 11.2, 11.2])
+    """K diagonal (N/m)."""
+    apparent_mass: float = 0.0
+    """mbar (kg) for eq. 11; used only when ``mass`` is empty."""
+    natural_frequency: float = 2.0
+    """w_n (rad/s) for eq. 11."""
+    damping_ratio: float = 1.0
+    """zeta (-) for eq. 11."""
+
+    def matrices(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Return the diagonals (M, D, K) as arrays of length 3."""
+        if self.mass:
+            return (np.array(self.mass, float), np.array(self.damping, float),
+                    np.array(self.stiffness, float))
+        mbar, wn, zeta = self.apparent_mass, self.natural_frequency, self.damping_ratio
+        k = mbar * wn**2  # eq. 11
+        d = 2.0 * zeta * math.sqrt(k * mbar)
+        return np.full(3, mbar), np.full(3, d), np.full(3, k)
+
+    @staticmethod
+    def from_design(apparent_mass: float, natural_frequency: float,
+                    damping_ratio: float) -> "ImpedanceConfig":
+        """An impedance given by eq. 11 design parameters."""
+        return ImpedanceConfig(mass=[], damping=[], stiffness=[],
+                               apparent_mass=apparent_mass,
+                               natural_frequency=natural_frequency,
+                               damping_ratio=damping_ratio)
+
+
+@dc.dataclass
+class NmpcConfig:
+    """The NMPC of eq. 6-8 and its real-time-iteration solver."""
+
+    horizon: float = 1.5
+    """t_h (s)."""
+    num_intervals: int = 15
+    """N shooting intervals (one RK4 step each)."""
+    rate: float = 250.0
+    """Controller rate (Hz)."""
+    weight_position: float = 50.0
+    weight_velocity: float = 50.0
+    weight_acceleration: float = 0.0
+    weight_attitude: float = 5.0e5
+    weight_angular_velocity: float = 1.0
+    weight_angular_acceleration: float = 0.0
+    qp_solver: str = "osqp"
+    """QP back-end: any Drake solver id name that handles QPs ("osqp", "clarabel", ...)."""
+    qp_max_iter: int = 200
+    """Iteration cap of the QP solver (OSQP ``max_iter``)."""
+    qp_eps_abs: float = 1e-4
+    qp_eps_rel: float = 1e-4
+    qp_polishing: bool = False
+    qp_adaptive_rho_interval: int = 25
+    max_consecutive_failures: int = 5
+    """After this many failed QPs in a row the warm start is reset."""
+
+    @property
+    def interval(self) -> float:
+        """Shooting interval length (s)."""
+        return self.horizon / self.num_intervals
+
+
+@dc.dataclass
+class WallConfig:
+    """A rigid wall with its face normal along -x_W (the robot pushes towards +x)."""
+
+    enabled: bool = False
+    face_x: float = 1.0
+    """World x of the wall face (m)."""
+
+
+@dc.dataclass
+class SimulationConfig:
+    """Simulation set-up."""
+
+    duration: float = 5.0
+    """Simulated time (s)."""
+    plant: MultibodyPlantConfig = dc.field(default_factory=lambda: MultibodyPlantConfig(
+        time_step=0.001, discrete_contact_approximation="sap", contact_model="point"))
+    """Drake's MultibodyPlantConfig (time step, contact model, discrete solver)."""
+    initial_position: list[float] = dc.field(default_factory=lambda: [0.0, 0.0, 1.0])
+    """Initial body-origin position in W (m)."""
+    initial_yaw_deg: float = 0.0
+    publish_period: float = 0.01
+    """Logging period (s)."""
+
+
+@dc.dataclass
+class Scenario:
+    """One experiment: which controller, robot, impedance, NMPC, world and run length."""
+
+    name: str = "hover"
+    controller: str = "none"
+    """"pac", "sota" or "none" (rotors held at the hover thrusts)."""
+    robot: RobotConfig = dc.field(default_factory=RobotConfig)
+    impedance: ImpedanceConfig = dc.field(default_factory=ImpedanceConfig)
+    nmpc: NmpcConfig = dc.field(default_factory=NmpcConfig)
+    wall: WallConfig = dc.field(default_factory=WallConfig)
+    simulation: SimulationConfig = dc.field(default_factory=SimulationConfig)
+
+
+CONTROLLERS = ("none", "pac", "sota")
+
+
+def _positive(path: str, value) -> None:
+    values = np.atleast_1d(np.asarray(value, dtype=float))
+    if values.size == 0 or not np.all(np.isfinite(values)) or np.any(values <= 0):
+        raise ConfigError(f"{path}: must be finite and > 0, got {value!r}")
+
+
+def _length(path: str, value, n: int) -> None:
+    if len(value) != n:
+        raise ConfigError(f"{path}: needs {n} entries, got {len(value)}")
+
+
+def validate(s: Scenario) -> Scenario:
+    """Check every rule on the scenario; raise :class:`ConfigError` naming the field.
+
+    Returns the scenario so calls can be chained.
+    """
+    from apc_drake.hexarotor.allocation import hover_thrusts  # late: avoids a cycle
+
+    r = s.robot
+    for name in ("mass", "arm_length", "thrust_coefficient", "drag_coefficient",
+                 "rotor_speed_min", "rotor_speed_max", "tool_tip_mass", "tool_tip_radius"):
+        _positive(f"robot.{name}", getattr(r, name))
+    _length("robot.inertia", r.inertia, 3)
+    _positive("robot.inertia", r.inertia)
+    _length("robot.tool_offset", r.tool_offset, 3)
+    if not np.all(np.isfinite(r.tool_offset)):
+        raise ConfigError(f"robot.tool_offset: must be finite, got {r.tool_offset!r}")
+    if not 0.0 <= r.tilt_deg < 60.0:
+        raise ConfigError(f"robot.tilt_deg: must be in [0, 60) deg, got {r.tilt_deg}")
+    if r.rotor_speed_max <= r.rotor_speed_min:
+        raise ConfigError("robot.rotor_speed_max: must exceed robot.rotor_speed_min "
+                          f"({r.rotor_speed_max} <= {r.rotor_speed_min})")
+    if r.tool_tip_mass >= r.mass:
+        raise ConfigError("robot.tool_tip_mass: must be smaller than robot.mass")
+    Ix, Iy, Iz = r.inertia
+    if Ix + Iy < Iz or Iy + Iz < Ix or Ix + Iz < Iy:
+        raise ConfigError(f"robot.inertia: violates the triangle inequality: {r.inertia}")
+    _length("robot.thrust_rate_limits", r.thrust_rate_limits, 2)
+    lo, hi = r.thrust_rate_limits
+    if not (lo < 0.0 < hi):
+        raise ConfigError(f"robot.thrust_rate_limits: need min < 0 < max, got {r.thrust_rate_limits}")
+    if r.rotor_acceleration_limits:
+        _length("robot.rotor_acceleration_limits", r.rotor_acceleration_limits, 2)
+        lo, hi = r.rotor_acceleration_limits
+        if not (lo < 0.0 < hi):
+            raise ConfigError("robot.rotor_acceleration_limits: need min < 0 < max, "
+                              f"got {r.rotor_acceleration_limits}")
+    gamma = hover_thrusts(r)
+    if np.any(gamma < r.thrust_min) or np.any(gamma > r.thrust_max):
+        raise ConfigError(
+            f"robot: the thrust limits [{r.thrust_min:.4g}, {r.thrust_max:.4g}] N cannot hover "
+            f"the robot (hover needs {np.round(gamma, 4).tolist()} N); check robot.mass, "
+            "robot.rotor_speed_min/max and robot.thrust_coefficient")
+
+    imp = s.impedance
+    if imp.mass or imp.damping or imp.stiffness:
+        for name in ("mass", "damping", "stiffness"):
+            _length(f"impedance.{name}", getattr(imp, name), 3)
+            _positive(f"impedance.{name}", getattr(imp, name))
+    else:
+        for name in ("apparent_mass", "natural_frequency", "damping_ratio"):
+            _positive(f"impedance.{name}", getattr(imp, name))
+
+    n = s.nmpc
+    _positive("nmpc.horizon", n.horizon)
+    if n.num_intervals < 1:
+        raise ConfigError(f"nmpc.num_intervals: must be >= 1, got {n.num_intervals}")
+    _positive("nmpc.rate", n.rate)
+    steps = n.interval * n.rate
+    if abs(steps - round(steps)) > 1e-9:
+        raise ConfigError(
+            f"nmpc.horizon: the shooting interval horizon/num_intervals = {n.interval:g} s "
+            f"is not a whole number of control periods (1/{n.rate:g} s)")
+    for name in ("weight_position", "weight_velocity", "weight_acceleration", "weight_attitude",
+                 "weight_angular_velocity", "weight_angular_acceleration"):
+        w = getattr(n, name)
+        if not (np.isfinite(w) and w >= 0):
+            raise ConfigError(f"nmpc.{name}: must be finite and >= 0, got {w}")
+    if n.qp_max_iter < 1:
+        raise ConfigError(f"nmpc.qp_max_iter: must be >= 1, got {n.qp_max_iter}")
+
+    if s.controller not in CONTROLLERS:
+        raise ConfigError(f"controller: must be one of {CONTROLLERS}, got {s.controller!r}")
+
+    sim = s.simulation
+    _positive("simulation.duration", sim.duration)
+    _positive("simulation.plant.time_step", sim.plant.time_step)
+    _positive("simulation.publish_period", sim.publish_period)
+    _length("simulation.initial_position", sim.initial_position, 3)
+    ctrl_steps = 1.0 / (n.rate * sim.plant.time_step)
+    if abs(ctrl_steps - round(ctrl_steps)) > 1e-9:
+        raise ConfigError("simulation.plant.time_step: the control period 1/nmpc.rate must be a "
+                          f"whole number of plant steps, got {1.0 / n.rate:g} s / "
+                          f"{sim.plant.time_step:g} s")
+    return s
+
+
+def _wrap_yaml_error(exc: Exception, source: str) -> ConfigError:
+    return ConfigError(f"{source}: {exc}")
+
+
+def load_scenario(path: str | Path | None = None, overrides: list[str] | None = None,
+                  data: str | None = None) -> Scenario:
+    """Load a scenario from a YAML file (or a YAML string), apply overrides, validate.
+
+    Each override is a YAML snippet merged on top, e.g. ``"controller: sota"`` or
+    ``"{impedance: {damping_ratio: 0.5}}"``.  Unknown keys raise :class:`ConfigError`.
+    """
+    scenario = Scenario()
+    try:
+        if path is not None:
+            scenario = yaml_load_typed(schema=Scenario, filename=str(path), defaults=scenario)
+        if data is not None:
+            scenario = yaml_load_typed(schema=Scenario, data=data, defaults=scenario)
+        for text in overrides or []:
+            scenario = yaml_load_typed(schema=Scenario, data=text, defaults=scenario)
+    except FileNotFoundError:
+        raise
+    except RuntimeError as exc:
+        raise _wrap_yaml_error(exc, str(path) if path else "scenario YAML") from None
+    return validate(scenario)
+
+
+def dump_scenario(scenario: Scenario) -> str:
+    """The scenario as YAML text (every field, so a result says exactly what produced it)."""
+    return yaml_dump_typed(scenario)

@@ -1,0 +1,96 @@
+"""Rotor geometry and the force / moment allocation of the tilted hexarotor.
+
+Rotor ``i`` (i = 0..5) sits at azimuth ``theta_i = i * 60 deg`` on an arm of length
+``L``, at ``p_BP_i = L [cos theta_i, sin theta_i, 0]``, and is tilted by
+``alpha_i = (-1)^i * tilt`` about its own arm axis.  Its thrust ``gamma_i`` acts along
+the rotor axis ``z_P_i = R_BP_i z``; its drag torque ``kappa_i gamma_i`` acts about the
+same axis with ``kappa_i = -sign(alpha_i) c_d / c_t``, the spin direction that makes the
+drag torque add to the yaw torque the tilt produces (the tilt yaw torque of rotor i is
+``-L sin(alpha_i) gamma_i``).
+
+The allocation (body frame B):  ``f_B = G_f gamma``, ``tau_B = G_tau gamma``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.multibody.plant import PropellerInfo
+from scipy.optimize import linprog
+
+from apc_drake.config import GRAVITY, RobotConfig
+
+NUM_ROTORS = 6
+
+
+def rotor_geometry(robot: RobotConfig):
+    """Return (p_BP (6,3), z_BP (6,3) unit rotor axes, kappa (6,) moment ratios, X_BP list)."""
+    p, z, kappa, X = [], [], [], []
+    for i in range(NUM_ROTORS):
+        theta = np.deg2rad(60.0 * i)
+        alpha = np.deg2rad(robot.tilt_deg) * (-1) ** i
+        arm = np.array([np.cos(theta), np.sin(theta), 0.0])
+        R_BP = RotationMatrix.MakeZRotation(theta) @ RotationMatrix.MakeXRotation(alpha)
+        p_BP = robot.arm_length * arm
+        X.append(RigidTransform(R_BP, p_BP))
+        p.append(p_BP)
+        z.append(R_BP.matrix()[:, 2])
+        kappa.append(-np.sign(alpha) * robot.drag_coefficient / robot.thrust_coefficient
+                     if alpha != 0 else (-1) ** i * robot.drag_coefficient / robot.thrust_coefficient)
+    return np.array(p), np.array(z), np.array(kappa), X
+
+
+def allocation_matrices(robot: RobotConfig) -> tuple[np.ndarray, np.ndarray]:
+    """G_f, G_tau (3x6): body-frame force and moment per unit thrust of each rotor."""
+    p, z, kappa, _ = rotor_geometry(robot)
+    G_f = z.T.copy()
+    G_tau = (np.cross(p, z) + kappa[:, None] * z).T
+    return G_f, G_tau
+
+
+def allocation_condition_number(robot: RobotConfig) -> float:
+    """2-norm condition number of the 6x6 allocation [G_f; G_tau]."""
+    G_f, G_tau = allocation_matrices(robot)
+    return float(np.linalg.cond(np.vstack([G_f, G_tau])))
+
+
+def propeller_infos(robot: RobotConfig, body_index) -> list[PropellerInfo]:
+    """Drake PropellerInfo list: thrust_ratio 1 so each propeller's command is its thrust in N."""
+    _, _, kappa, X = rotor_geometry(robot)
+    return [PropellerInfo(body_index, X_BP=X[i], thrust_ratio=1.0, moment_ratio=float(kappa[i]))
+            for i in range(NUM_ROTORS)]
+
+
+def hover_thrusts(robot: RobotConfig) -> np.ndarray:
+    """Thrusts (N) that hover the robot level: [G_f; G_tau] gamma = [0, 0, m g, 0, 0, 0]."""
+    G_f, G_tau = allocation_matrices(robot)
+    wrench = np.array([0.0, 0.0, robot.mass * GRAVITY, 0.0, 0.0, 0.0])
+    return np.linalg.solve(np.vstack([G_f, G_tau]), wrench)
+
+
+def push_capacity(robot: RobotConfig, direction=(1.0, 0.0, 0.0), pitch_deg: float = 0.0) -> float:
+    """Largest steady force (N) the tool tip can exert on the environment along ``direction`` (W).
+
+    A linear program over the six thrusts within [thrust_min, thrust_max]: the robot holds
+    its attitude (pitch about y_W by ``pitch_deg``, positive nose down) and position while
+    pushing with force ``s * direction`` on the environment, which pushes back with
+    ``-s * direction`` at the tool tip.  Returns the maximum s.
+    """
+    G_f, G_tau = allocation_matrices(robot)
+    R = RotationMatrix.MakeYRotation(np.deg2rad(pitch_deg)).matrix()
+    d = np.asarray(direction, float) / np.linalg.norm(direction)
+    o = np.asarray(robot.tool_offset, float)
+    # variables [gamma (6), s]; force balance in W: R G_f gamma - m g z - s d = 0
+    # moment balance in B: G_tau gamma + o x (R^T (-s d)) = 0
+    A_eq = np.zeros((6, 7))
+    A_eq[:3, :6] = R @ G_f
+    A_eq[:3, 6] = -d
+    A_eq[3:, :6] = G_tau
+    A_eq[3:, 6] = -np.cross(o, R.T @ d)
+    b_eq = np.array([0.0, 0.0, robot.mass * GRAVITY, 0.0, 0.0, 0.0])
+    bounds = [(robot.thrust_min, robot.thrust_max)] * 6 + [(0.0, None)]
+    res = linprog(c=np.r_[np.zeros(6), -1.0], A_eq=A_eq, b_eq=b_eq, bounds=bounds,
+                  method="highs")
+    if not res.success:
+        return 0.0
+    return float(res.x[6])
