@@ -152,10 +152,18 @@ class NmpcConfig:
     """QP back-end: any Drake solver id name that handles QPs ("osqp", "clarabel", ...)."""
     qp_max_iter: int = 200
     """Iteration cap of the QP solver (OSQP ``max_iter``)."""
-    qp_eps_abs: float = 1e-4
-    qp_eps_rel: float = 1e-4
+    qp_eps_abs: float = 1e-3
+    """OSQP absolute tolerance (measured: 1e-4 doubles the QP time, see benchmarks/)."""
+    qp_eps_rel: float = 1e-3
+    qp_check_termination: int = 10
+    """OSQP checks its termination criteria every this many iterations."""
     qp_polishing: bool = False
     qp_adaptive_rho_interval: int = 25
+    step_regularization: float = 0.1
+    """Levenberg-Marquardt weight on the SQP step du (RTI damping).  It vanishes at
+    convergence, so it leaves the OCP's solution unchanged; it bounds the condition
+    number of the condensed QP (about 1e12 without it: the last thrusts barely move
+    the cost) so that OSQP converges in tens of iterations."""
     max_consecutive_failures: int = 5
     """After this many failed QPs in a row the warm start is reset."""
 
@@ -285,6 +293,9 @@ def validate(s: Scenario) -> Scenario:
         w = getattr(n, name)
         if not (np.isfinite(w) and w >= 0):
             raise ConfigError(f"nmpc.{name}: must be finite and >= 0, got {w}")
+    if not (np.isfinite(n.step_regularization) and n.step_regularization >= 0):
+        raise ConfigError(f"nmpc.step_regularization: must be finite and >= 0, "
+                          f"got {n.step_regularization}")
     if n.qp_max_iter < 1:
         raise ConfigError(f"nmpc.qp_max_iter: must be >= 1, got {n.qp_max_iter}")
 

@@ -12,8 +12,9 @@ Two implementations of the same equations live here on purpose:
 
 * :func:`robot_dynamics_generic` works on one state with any numpy dtype, including
   Drake's ``AutoDiffXd`` object arrays; it is the reference the tests differentiate.
-* :func:`robot_dynamics` / :func:`robot_dynamics_and_jacobian` are batched over many
-  states with hand-derived exact Jacobians; the NMPC uses these.
+* :func:`robot_dynamics`, :func:`robot_dynamics_and_jacobian`, :func:`rk4_step` are
+  batched over many states with hand-derived exact Jacobians, compiled with numba in
+  :mod:`apc_drake.hexarotor.kernels`; the NMPC uses these.
 
 The rotation matrix is the homogeneous quadratic form
 ``R(q) = (s^2 - r.r) I + 2 r r^T + 2 s [r]x`` (exact rotation for unit q).
@@ -26,6 +27,7 @@ import dataclasses as dc
 import numpy as np
 
 from apc_drake.config import GRAVITY, ImpedanceConfig, RobotConfig
+from apc_drake.hexarotor import kernels
 from apc_drake.hexarotor.allocation import allocation_matrices
 
 
@@ -108,13 +110,17 @@ def quat_to_rotation(q):
 
 
 def skew(v):
-    """[v]x for (...,3) arrays."""
-    v = np.asarray(v)
-    z = np.zeros_like(v[..., 0])
-    return np.stack([
-        np.stack([z, -v[..., 2], v[..., 1]], axis=-1),
-        np.stack([v[..., 2], z, -v[..., 0]], axis=-1),
-        np.stack([-v[..., 1], v[..., 0], z], axis=-1)], axis=-2)
+    """[v]x for (...,3) float arrays."""
+    v = np.asarray(v, dtype=float)
+    out = np.zeros(v.shape[:-1] + (3, 3))
+    x, y, z = v[..., 0], v[..., 1], v[..., 2]
+    out[..., 0, 1] = -z
+    out[..., 0, 2] = y
+    out[..., 1, 0] = z
+    out[..., 1, 2] = -x
+    out[..., 2, 0] = -y
+    out[..., 2, 1] = x
+    return out
 
 
 def attitude_error(q, q_ref):
@@ -198,69 +204,23 @@ def impedance_matrices(P: ModelParams) -> tuple[np.ndarray, np.ndarray]:
 
 
 # ---------------------------------------------------------------------------------------
-# Batched implementation with exact Jacobians
+# Batched implementation with exact Jacobians (compiled kernels)
 
 
-def _d_rot_times(q, v):
-    """d(R(q) v)/dq, batched: (n,4),(n,3) -> (n,3,4)."""
-    s, r = q[:, 0], q[:, 1:]
-    out = np.empty((q.shape[0], 3, 4))
-    out[:, :, 0] = 2.0 * s[:, None] * v + 2.0 * np.cross(r, v)
-    rv = np.sum(r * v, axis=1)
-    out[:, :, 1:] = (-2.0 * v[:, :, None] * r[:, None, :] + 2.0 * rv[:, None, None] * np.eye(3)
-                     + 2.0 * r[:, :, None] * v[:, None, :] - 2.0 * s[:, None, None] * skew(v))
-    return out
-
-
-def _d_rot_transpose_times(q, v):
-    """d(R(q)^T v)/dq, batched: (n,4),(n,3) -> (n,3,4)."""
-    s, r = q[:, 0], q[:, 1:]
-    out = np.empty((q.shape[0], 3, 4))
-    out[:, :, 0] = 2.0 * s[:, None] * v - 2.0 * np.cross(r, v)
-    rv = np.sum(r * v, axis=1)
-    out[:, :, 1:] = (-2.0 * v[:, :, None] * r[:, None, :] + 2.0 * rv[:, None, None] * np.eye(3)
-                     + 2.0 * r[:, :, None] * v[:, None, :] + 2.0 * s[:, None, None] * skew(v))
-    return out
-
-
-def _mv(A, v):
-    """Batched matrix-vector product (n,a,b),(n,b) -> (n,a)."""
-    return np.einsum("nij,nj->ni", A, v)
+def _params(P: ModelParams):
+    return P.mass, P.J, P.J_inv, P.G_f, P.G_tau, P.o_BE
 
 
 def robot_accelerations(Xs: np.ndarray, P: ModelParams, jacobian: bool = False):
     """Batched eq. 2a/2b.  Returns (a (n,3), w_dot (n,3)) and, with ``jacobian``,
     also (da/dx (n,3,22), dw_dot/dx (n,3,22))."""
-    q, w, gamma, f = Xs[:, X.q], Xs[:, X.w], Xs[:, X.gamma], Xs[:, X.f]
-    o = P.o_BE
-    R = quat_to_rotation(q)
-    RT_f = np.einsum("nji,nj->ni", R, f)
-    Jw = w @ P.J.T
-    tau = -np.cross(w, Jw) + gamma @ P.G_tau.T + np.cross(o, RT_f)
-    w_dot = tau @ P.J_inv.T
-    wo = np.cross(w, o)
-    a_B = gamma @ P.G_f.T / P.mass + np.cross(w_dot, o) + np.cross(w, wo)
-    a = _mv(R, a_B) + f / P.mass
-    a[:, 2] -= GRAVITY
-    if not jacobian:
-        return a, w_dot
+    Xs = np.ascontiguousarray(Xs[:, :X.size], dtype=float)
     n = Xs.shape[0]
-    So = skew(o)
-    dwd = np.zeros((n, 3, X.size))
-    dwd[:, :, X.q] = np.einsum("ij,njk->nik", P.J_inv @ So, _d_rot_transpose_times(q, f))
-    dwd[:, :, X.w] = np.einsum("ij,njk->nik", P.J_inv, -skew(w) @ P.J + skew(Jw))
-    dwd[:, :, X.gamma] = P.J_inv @ P.G_tau
-    dwd[:, :, X.f] = np.einsum("ij,nkj->nik", P.J_inv @ So, R)  # J^-1 [o]x R^T
-    # a_B = G_f gamma/m - [o]x w_dot + w x (w x o)
-    daB = -np.einsum("ij,njk->nik", So, dwd)
-    wdoto = np.sum(w * o, axis=1)
-    daB[:, :, X.w] += (wdoto[:, None, None] * np.eye(3) + w[:, :, None] * o[None, None, :]
-                       - 2.0 * o[None, :, None] * w[:, None, :])
-    daB[:, :, X.gamma] += P.G_f / P.mass
-    da = np.einsum("nij,njk->nik", R, daB)
-    da[:, :, X.q] += _d_rot_times(q, a_B)
-    da[:, :, X.f] += np.eye(3) / P.mass
-    return a, w_dot, da, dwd
+    a, wd = np.empty((n, 3)), np.empty((n, 3))
+    shape = (n, 3, X.size) if jacobian else (1, 3, X.size)
+    da, dwd = np.empty(shape), np.empty(shape)
+    kernels.accelerations_batch(Xs, *_params(P), jacobian, a, wd, da, dwd)
+    return (a, wd, da, dwd) if jacobian else (a, wd)
 
 
 def robot_dynamics(Xs: np.ndarray, Us: np.ndarray, P: ModelParams) -> np.ndarray:
@@ -271,30 +231,45 @@ def robot_dynamics(Xs: np.ndarray, Us: np.ndarray, P: ModelParams) -> np.ndarray
 def robot_dynamics_and_jacobian(Xs: np.ndarray, Us: np.ndarray, P: ModelParams,
                                 jacobian: bool = True):
     """Batched f(x, u) and df/dx (n,22,22).  df/du is the constant :func:`input_matrix`."""
+    Xs = np.ascontiguousarray(Xs, dtype=float)
+    Us = np.ascontiguousarray(Us, dtype=float)
     n = Xs.shape[0]
-    q, w = Xs[:, X.q], Xs[:, X.w]
-    s, r = q[:, 0], q[:, 1:]
-    out = robot_accelerations(Xs, P, jacobian=jacobian)
-    a, w_dot = out[0], out[1]
-    xdot = np.zeros((n, X.size))
-    xdot[:, X.p] = Xs[:, X.v]
-    xdot[:, X.v] = a
-    xdot[:, 6] = -0.5 * np.sum(r * w, axis=1)          # eq. 2c
-    xdot[:, 7:10] = 0.5 * (s[:, None] * w + np.cross(r, w))
-    xdot[:, X.w] = w_dot
-    xdot[:, X.gamma] = Us                              # eq. 3; eq. 4: f_dot = 0
-    if not jacobian:
-        return xdot
-    A = np.zeros((n, X.size, X.size))
-    A[:, X.p, X.v] = np.eye(3)
-    A[:, X.v, :] = out[2]
-    A[:, X.w, :] = out[3]
-    A[:, 6, 7:10] = -0.5 * w
-    A[:, 6, 10:13] = -0.5 * r
-    A[:, 7:10, 6] = 0.5 * w
-    A[:, 7:10, 7:10] = -0.5 * skew(w)
-    A[:, 7:10, 10:13] = 0.5 * (s[:, None, None] * np.eye(3) + skew(r))
-    return xdot, A
+    xdot = np.empty((n, X.size))
+    A = np.empty((n, X.size, X.size))
+    Ak = np.empty((X.size, X.size))
+    for k in range(n):
+        xdot[k] = kernels.dynamics(Xs[k], Us[k], *_params(P), jacobian, Ak)
+        A[k] = Ak
+    return (xdot, A) if jacobian else xdot
+
+
+def rk4_step(Xs: np.ndarray, Us: np.ndarray, h: float, P: ModelParams, jacobian: bool = False):
+    """One RK4 step of length h per row (input held), quaternion renormalized after it.
+
+    Returns Xn (n,22) and, with ``jacobian``, also dXn/dx (n,22,22) and dXn/du (n,22,6).
+    """
+    Xs = np.ascontiguousarray(Xs, dtype=float)
+    Us = np.ascontiguousarray(Us, dtype=float)
+    n = Xs.shape[0]
+    Xn = np.empty((n, X.size))
+    if jacobian:
+        Ax, Bu = np.empty((n, X.size, X.size)), np.empty((n, X.size, NU))
+    else:
+        Ax, Bu = np.empty((1, X.size, X.size)), np.empty((1, X.size, NU))
+    kernels.rk4_steps(Xs, Us, float(h), *_params(P), jacobian, Xn, Ax, Bu)
+    return (Xn, Ax, Bu) if jacobian else Xn
+
+
+def rk4_step_generic(x, u, h: float, P: ModelParams):
+    """Reference RK4 step (with renormalization) for one state, dtype-generic."""
+    k1 = robot_dynamics_generic(x, u, P)
+    k2 = robot_dynamics_generic(x + 0.5 * h * k1, u, P)
+    k3 = robot_dynamics_generic(x + 0.5 * h * k2, u, P)
+    k4 = robot_dynamics_generic(x + h * k3, u, P)
+    xn = x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+    q = xn[X.q]
+    norm = np.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    return np.concatenate([xn[:6], q / norm, xn[10:]])
 
 
 def input_matrix() -> np.ndarray:
