@@ -11,7 +11,6 @@ Defaults are those of ``shared/design/METHOD.md`` (paper Table I / II, and the
 "defaults where the paper is silent" table).
 """
 
-from __future__ import annotations
 
 import dataclasses as dc
 import math
@@ -174,6 +173,31 @@ class NmpcConfig:
 
 
 @dc.dataclass
+class ReferenceConfig:
+    """The motion reference of the tool tip E (world frame), at fixed level attitude.
+
+    ``waypoints`` are ``[t, x, y, z]`` rows with increasing t (s, m).  Between two
+    consecutive waypoints the position follows a quintic (rest-to-rest) blend, so
+    velocity and acceleration are continuous; before the first and after the last it
+    holds.  Empty: hover at the initial tool-tip position.
+    """
+
+    waypoints: list[list[float]] = dc.field(default_factory=list)
+    yaw_deg: float = 0.0
+
+
+@dc.dataclass
+class ExternalForceConfig:
+    """A force on the tool tip E, in W, applied between ``start`` and ``end`` (s)."""
+
+    enabled: bool = False
+    force: list[float] = dc.field(default_factory=lambda: [-4.0, 0.0, 0.0])
+    """N, in W."""
+    start: float = 5.0
+    end: float = 20.0
+
+
+@dc.dataclass
 class WallConfig:
     """A rigid wall with its face normal along -x_W (the robot pushes towards +x)."""
 
@@ -208,11 +232,16 @@ class Scenario:
     robot: RobotConfig = dc.field(default_factory=RobotConfig)
     impedance: ImpedanceConfig = dc.field(default_factory=ImpedanceConfig)
     nmpc: NmpcConfig = dc.field(default_factory=NmpcConfig)
+    reference: ReferenceConfig = dc.field(default_factory=ReferenceConfig)
+    external_force: ExternalForceConfig = dc.field(default_factory=ExternalForceConfig)
     wall: WallConfig = dc.field(default_factory=WallConfig)
+    estimation: str = "perfect"
+    """"perfect": the controller reads the plant's true state and the true force."""
     simulation: SimulationConfig = dc.field(default_factory=SimulationConfig)
 
 
 CONTROLLERS = ("none", "pac", "sota")
+ESTIMATION = ("perfect",)
 
 
 def _positive(path: str, value) -> None:
@@ -302,11 +331,32 @@ def validate(s: Scenario) -> Scenario:
     if s.controller not in CONTROLLERS:
         raise ConfigError(f"controller: must be one of {CONTROLLERS}, got {s.controller!r}")
 
+    if s.estimation not in ESTIMATION:
+        raise ConfigError(f"estimation: must be one of {ESTIMATION}, got {s.estimation!r}")
+    last_t = -np.inf
+    for i, wp in enumerate(s.reference.waypoints):
+        if len(wp) != 4 or not np.all(np.isfinite(wp)):
+            raise ConfigError(f"reference.waypoints[{i}]: needs 4 finite numbers [t, x, y, z], "
+                              f"got {wp!r}")
+        if wp[0] <= last_t:
+            raise ConfigError(f"reference.waypoints[{i}]: times must increase, got t = {wp[0]}")
+        last_t = wp[0]
+    ef = s.external_force
+    _length("external_force.force", ef.force, 3)
+    if not np.all(np.isfinite(ef.force)):
+        raise ConfigError(f"external_force.force: must be finite, got {ef.force!r}")
+    if ef.enabled and ef.end < ef.start:
+        raise ConfigError(f"external_force.end: must be >= start ({ef.end} < {ef.start})")
+
     sim = s.simulation
     _positive("simulation.duration", sim.duration)
     _positive("simulation.plant.time_step", sim.plant.time_step)
     _positive("simulation.publish_period", sim.publish_period)
     _length("simulation.initial_position", sim.initial_position, 3)
+    if sim.plant.contact_model != "point":
+        raise ConfigError("simulation.plant.contact_model: only 'point' is supported (the "
+                          f"tool-force readout uses point-pair results), got "
+                          f"{sim.plant.contact_model!r}")
     ctrl_steps = 1.0 / (n.rate * sim.plant.time_step)
     if abs(ctrl_steps - round(ctrl_steps)) > 1e-9:
         raise ConfigError("simulation.plant.time_step: the control period 1/nmpc.rate must be a "

@@ -279,20 +279,23 @@ def plant_state_to_model_state(plant_state, thrust, force, robot: RobotConfig) -
 
     ``plant_state`` = [q_WB (w first), p_WB, w_WB_W, v_WB_W]; ``force`` is f_c in W.
     """
-    from apc_drake.hexarotor.model import X, quat_to_rotation
+    from apc_drake.hexarotor.model import X
 
-    q = np.asarray(plant_state[0:4], float)
-    q = q / np.linalg.norm(q)
-    p_WB = plant_state[4:7]
+    plant_state = np.asarray(plant_state, float)
+    q = plant_state[0:4] / np.linalg.norm(plant_state[0:4])
+    w, x, y, z = q
+    R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                  [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                  [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
     w_W = plant_state[7:10]
-    v_WB = plant_state[10:13]
-    R = quat_to_rotation(q)
     o_W = R @ np.asarray(robot.tool_offset, float)
-    x = np.zeros(X.size)
-    x[X.p] = p_WB + o_W
-    x[X.v] = v_WB + np.cross(w_W, o_W)
-    x[X.q] = q
-    x[X.w] = R.T @ w_W
-    x[X.gamma] = thrust
-    x[X.f] = force
-    return x
+    out = np.empty(X.size)
+    out[X.p] = plant_state[4:7] + o_W
+    out[X.v] = plant_state[10:13] + np.array([w_W[1] * o_W[2] - w_W[2] * o_W[1],
+                                              w_W[2] * o_W[0] - w_W[0] * o_W[2],
+                                              w_W[0] * o_W[1] - w_W[1] * o_W[0]])
+    out[X.q] = q
+    out[X.w] = R.T @ w_W
+    out[X.gamma] = thrust
+    out[X.f] = force
+    return out

@@ -219,6 +219,43 @@ class NmpcController:
         self.consecutive_failures = 0
         self.steps = 0
 
+    # --- the controller's memory as one flat vector (Drake discrete state) -------------
+    def memory_size(self) -> int:
+        ocp = self.ocp
+        return 1 + (ocp.N + 1) * ocp.nx + ocp.N * ocp.nu + 6 + 1 + 6 + 3 + 3
+
+    def get_memory(self) -> np.ndarray:
+        """Warm start, chi, eq. 6e data and counters packed into one vector."""
+        ocp = self.ocp
+        has_warm = self.X is not None
+        X_ = self.X if has_warm else np.zeros((ocp.N + 1, ocp.nx))
+        U_ = self.U if has_warm else np.zeros((ocp.N, ocp.nu))
+        has_cf = self._chi_force is not None
+        chi_prev, f_prev = self._chi_force if has_cf else (np.zeros(6), np.zeros(3))
+        return np.concatenate([[float(has_warm)], X_.ravel(), U_.ravel(), self.chi,
+                               [float(has_cf)], chi_prev, f_prev,
+                               [self.failures, self.consecutive_failures, self.steps]])
+
+    def set_memory(self, m: np.ndarray) -> None:
+        """Inverse of :meth:`get_memory`."""
+        ocp = self.ocp
+        m = np.asarray(m, float)
+        nX, nU = (ocp.N + 1) * ocp.nx, ocp.N * ocp.nu
+        i = 1
+        X_ = m[i:i + nX].reshape(ocp.N + 1, ocp.nx)
+        i += nX
+        U_ = m[i:i + nU].reshape(ocp.N, ocp.nu)
+        i += nU
+        if m[0] > 0.5:
+            self.X, self.U = X_.copy(), U_.copy()
+        else:
+            self.X = self.U = None
+        self.chi = m[i:i + 6].copy()
+        i += 6
+        self._chi_force = (m[i + 1:i + 7].copy(), m[i + 7:i + 10].copy()) if m[i] > 0.5 else None
+        i += 10
+        self.failures, self.consecutive_failures, self.steps = (int(v) for v in m[i:i + 3])
+
     def control(self, x_robot: np.ndarray, refs: np.ndarray):
         """One control step.  ``x_robot`` (22) already holds the measured contact force
         in its f entries; ``refs`` is (N+1, 19).  Returns (u (6), ControlInfo)."""

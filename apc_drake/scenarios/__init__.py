@@ -1,0 +1,1 @@
+"""Scenario sources, diagram assembly and the ``run(scenario)`` entry point."""

@@ -1,0 +1,111 @@
+"""Assemble the closed loop of a scenario as one Drake Diagram.
+
+::
+
+  reference ──► controller (pac | sota | none) ──u──► rotor_actuators ──► propellers ──► plant
+                   ▲ estimated_state  ▲ contact_force                                    │
+                   └── true_state ◄───┴── tool_contact_force ◄── contact results ◄───────┤
+  external force (TrajectorySource) ──► tool_force_applier ───────────────────────────────┘
+  ideal_impedance (LinearSystem driven by the true force) ──► logger
+
+``scenario.estimation == "perfect"`` feeds the controller the plant's true state and the
+true force on the tool tip.
+"""
+
+from __future__ import annotations
+
+import dataclasses as dc
+
+import numpy as np
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.primitives import ConstantVectorSource, LogVectorOutput
+
+from apc_drake.config import Scenario
+from apc_drake.control.blocks import make_admittance_filter, make_controller
+from apc_drake.hexarotor.plant import add_hexarotor_plant, plant_state_to_model_state
+from apc_drake.hexarotor.model import X
+from apc_drake.scenarios.contact import ToolContactForce
+from apc_drake.scenarios.sources import ReferenceSource, TrueState, make_force_source
+
+LOG_SIGNALS = ("state", "thrust", "force", "reference", "command", "impedance_state",
+               "ideal_impedance", "solver_status", "prediction")
+
+
+@dc.dataclass
+class ClosedLoop:
+    """The built diagram and handles to its parts and loggers."""
+
+    diagram: object
+    scenario: Scenario
+    plant: object
+    hexarotor: object
+    controller: object | None
+    reference: ReferenceSource
+    loggers: dict
+
+
+def initial_tool_position(scenario: Scenario) -> np.ndarray:
+    """p_WE at the initial pose (level, at ``simulation.initial_yaw_deg``)."""
+    sim = scenario.simulation
+    yaw = np.deg2rad(sim.initial_yaw_deg)
+    q = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+    state = np.r_[q, sim.initial_position, np.zeros(6)]
+    return plant_state_to_model_state(state, np.zeros(6), np.zeros(3), scenario.robot)[X.p]
+
+
+def build_closed_loop(scenario: Scenario, prediction_log_period: float = 0.1) -> ClosedLoop:
+    """Build the diagram of ``scenario``; loggers record the signals in :data:`LOG_SIGNALS`."""
+    builder = DiagramBuilder()
+    hx = add_hexarotor_plant(builder, scenario)
+    plant = hx.plant
+    nmpc = scenario.nmpc
+    period = 1.0 / nmpc.rate
+    log_period = scenario.simulation.publish_period
+
+    force = builder.AddNamedSystem("external_force", make_force_source(scenario.external_force))
+    builder.Connect(force.get_output_port(), hx.force_applier.get_input_port())
+    true_state = builder.AddNamedSystem("true_state", TrueState(scenario.robot))
+    builder.Connect(plant.get_state_output_port(), true_state.get_input_port())
+    tool_force = builder.AddNamedSystem("tool_contact_force", ToolContactForce(hx.tool_tip.index()))
+    builder.Connect(plant.get_contact_results_output_port(), tool_force.GetInputPort("contact_results"))
+    builder.Connect(force.get_output_port(), tool_force.GetInputPort("external_force"))
+    reference = builder.AddNamedSystem("reference", ReferenceSource(
+        scenario.reference, initial_tool_position(scenario), nmpc.num_intervals, nmpc.interval))
+    # exact zero-order-hold discretization at the plant step: the true force is
+    # piecewise constant over plant steps, so this is the ideal impedance response
+    ideal = builder.AddNamedSystem("ideal_impedance", make_admittance_filter(
+        scenario, period=scenario.simulation.plant.time_step))
+    builder.Connect(tool_force.get_output_port(), ideal.get_input_port())
+
+    loggers = {}
+
+    def log(name, port, period_s):
+        logger = LogVectorOutput(port, builder, period_s)
+        logger.set_name(f"log_{name}")
+        loggers[name] = logger
+
+    controller = None
+    if scenario.controller == "none":
+        zero = builder.AddNamedSystem("zero_command", ConstantVectorSource(np.zeros(6)))
+        builder.Connect(zero.get_output_port(), hx.actuators.get_input_port())
+    else:
+        controller = builder.AddNamedSystem("controller", make_controller(scenario))
+        builder.Connect(true_state.get_output_port(), controller.GetInputPort("estimated_state"))
+        builder.Connect(hx.actuators.get_output_port(), controller.GetInputPort("thrust"))
+        builder.Connect(tool_force.get_output_port(), controller.GetInputPort("contact_force"))
+        builder.Connect(reference.get_output_port(), controller.GetInputPort("reference"))
+        builder.Connect(controller.GetOutputPort("thrust_rate_command"),
+                        hx.actuators.get_input_port())
+        log("command", controller.GetOutputPort("thrust_rate_command"), period)
+        log("impedance_state", controller.GetOutputPort("impedance_state"), period)
+        log("solver_status", controller.GetOutputPort("solver_status"), period)
+        log("prediction", controller.GetOutputPort("prediction"), prediction_log_period)
+
+    log("state", true_state.get_output_port(), log_period)
+    log("thrust", hx.actuators.get_output_port(), log_period)
+    log("force", tool_force.get_output_port(), log_period)
+    log("reference", reference.get_output_port(), log_period)
+    log("ideal_impedance", ideal.get_output_port(), log_period)
+    diagram = builder.Build()
+    diagram.set_name(f"closed_loop_{scenario.name}")
+    return ClosedLoop(diagram, scenario, plant, hx, controller, reference, loggers)

@@ -1,0 +1,179 @@
+"""``run(scenario)``: build the closed loop, simulate, write the results folder.
+
+The one entry point that the CLI, the tests and the benchmarks call.  A results folder
+holds: ``scenario.yaml`` (the resolved scenario), ``signals.npz`` (every logged signal
+as ``<name>_t``, ``<name>`` and ``<name>_columns``), ``metrics.json``,
+``solve_times.md`` and the plots (PNG).  Every file is written atomically.
+"""
+
+from __future__ import annotations
+
+import dataclasses as dc
+import io
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import EventStatus
+
+from apc_drake import io as aio
+from apc_drake.analysis.metrics import Signal, compute_metrics, solve_time_table
+from apc_drake.config import Scenario, dump_scenario, validate
+from apc_drake.control.blocks import SOLVER_STATUS_FIELDS
+from apc_drake.hexarotor.model import X
+from apc_drake.scenarios.build import build_closed_loop
+
+STATE_COLUMNS = ["p_WE_x", "p_WE_y", "p_WE_z", "v_WE_x", "v_WE_y", "v_WE_z",
+                 "q_w", "q_x", "q_y", "q_z", "w_x", "w_y", "w_z"]
+
+
+def _columns(name: str, width: int, N: int) -> list:
+    xyz = ("x", "y", "z")
+    if name == "state":
+        return STATE_COLUMNS
+    if name in ("thrust", "command"):
+        return [f"{'gamma' if name == 'thrust' else 'gamma_dot'}_{i + 1}" for i in range(6)]
+    if name == "force":
+        return [f"f_{a}" for a in xyz]
+    if name == "impedance_state":
+        return [f"delta_{a}" for a in xyz] + [f"delta_dot_{a}" for a in xyz]
+    if name == "ideal_impedance":
+        return ([f"delta_{a}" for a in xyz] + [f"delta_dot_{a}" for a in xyz]
+                + [f"delta_ddot_{a}" for a in xyz])
+    if name == "solver_status":
+        return list(SOLVER_STATUS_FIELDS)
+    per_node = width // (N + 1)
+    return [f"k{k}_{i}" for k in range(N + 1) for i in range(per_node)]
+
+
+@dc.dataclass
+class RunResult:
+    """What :func:`run` returns."""
+
+    scenario: Scenario
+    signals: dict
+    metrics: dict
+    out_dir: Path | None
+    crashed: str | None = None
+
+
+COS_MAX_TILT = np.cos(np.deg2rad(60.0))
+
+
+def _crash_reason(plant_state: np.ndarray, floor: float) -> str | None:
+    """Why the robot counts as crashed, from the plant state [q_WB, p_WB, ...], or None."""
+    if not np.all(np.isfinite(plant_state)):
+        return "non-finite state"
+    q = plant_state[0:4] / np.linalg.norm(plant_state[0:4])
+    cos_tilt = 1.0 - 2.0 * (q[1] ** 2 + q[2] ** 2)   # body z against world z
+    if cos_tilt < COS_MAX_TILT:
+        return "tilt beyond 60 deg"
+    if plant_state[6] < floor:
+        return f"body altitude below {floor:g} m"
+    return None
+
+
+def run(scenario: Scenario, out_dir: str | Path | None = None, progress: bool = True,
+        plots: bool = True) -> RunResult:
+    """Simulate ``scenario``; with ``out_dir`` write the results folder there.
+
+    Progress goes to stderr (one line per 10 % of simulated time).  A ``Simulator``
+    monitor ends the run early when the robot crashes (tilt beyond 60 deg, the body
+    below 0.05 m, or a non-finite state); ``metrics["crashed"]`` then says why.
+    """
+    validate(scenario)
+    loop = build_closed_loop(scenario)
+    diagram = loop.diagram
+    simulator = Simulator(diagram)
+    simulator.set_target_realtime_rate(0.0)
+    context = simulator.get_mutable_context()
+    plant = loop.plant
+    duration = scenario.simulation.duration
+    crash = {"reason": None, "time": None}
+    next_report = [0.1 * duration]
+    t_wall0 = time.perf_counter()
+
+    def monitor(root_context):
+        t = root_context.get_time()
+        state = plant.GetPositionsAndVelocities(plant.GetMyContextFromRoot(root_context))
+        reason = _crash_reason(state, floor=0.05)
+        if reason is not None:
+            crash["reason"], crash["time"] = reason, t
+            return EventStatus.ReachedTermination(diagram, f"crashed: {reason}")
+        if progress and t >= next_report[0] - 1e-9:
+            elapsed = time.perf_counter() - t_wall0
+            print(f"[{scenario.name}/{scenario.controller}] t = {t:6.2f} / {duration:g} s  "
+                  f"wall {elapsed:6.1f} s  (x{t / max(elapsed, 1e-9):.2f} real time)",
+                  file=sys.stderr, flush=True)
+            next_report[0] += 0.1 * duration
+        return EventStatus.Succeeded()
+
+    simulator.set_monitor(monitor)
+    simulator.Initialize()
+    simulator.AdvanceTo(duration)
+    wall = time.perf_counter() - t_wall0
+    sim_time = context.get_time()
+
+    N = scenario.nmpc.num_intervals
+    signals = {}
+    for name, logger in loop.loggers.items():
+        log = logger.FindLog(context)
+        data = log.data().T.copy()
+        signals[name] = Signal(log.sample_times().copy(), data,
+                               _columns(name, data.shape[1], N))
+    metrics = compute_metrics(scenario, signals, wall, sim_time)
+    metrics["crashed"] = crash["reason"] is not None
+    metrics["crash_time"] = crash["time"]
+    metrics["crash_reason"] = crash["reason"]
+    result = RunResult(scenario, signals, metrics, Path(out_dir) if out_dir else None,
+                       crash["reason"])
+    if out_dir is not None:
+        write_results(result, plots=plots)
+    if progress:
+        print(f"[{scenario.name}/{scenario.controller}] done: {sim_time:.2f} s simulated in "
+              f"{wall:.1f} s (x{metrics['realtime_factor']:.2f} real time)",
+              file=sys.stderr, flush=True)
+    return result
+
+
+def save_signals(path: Path, signals: dict) -> None:
+    arrays = {}
+    for name, s in signals.items():
+        arrays[f"{name}_t"] = s.t
+        arrays[name] = s.data
+        arrays[f"{name}_columns"] = np.array(s.columns)
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **arrays)
+    with aio.atomic_open(path, "wb") as f:
+        f.write(buffer.getvalue())
+
+
+def load_signals(path) -> dict:
+    """Read ``signals.npz`` back into ``name -> Signal``."""
+    with np.load(path) as z:
+        names = [k for k in z.files if not k.endswith("_t") and not k.endswith("_columns")]
+        return {n: Signal(z[f"{n}_t"], z[n], list(z[f"{n}_columns"])) for n in names}
+
+
+def format_solve_times(table: dict) -> str:
+    if not table:
+        return "No controller in this run.\n"
+    lines = ["| quantity | min | median | p90 | p99 | max |", "|---|---|---|---|---|---|"]
+    for name, row in table.items():
+        lines.append(f"| {name} | " + " | ".join(f"{row[k]:.3f}" for k in
+                                                   ("min", "median", "p90", "p99", "max")) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def write_results(result: RunResult, plots: bool = True) -> None:
+    out = result.out_dir
+    out.mkdir(parents=True, exist_ok=True)
+    aio.write_text(out / "scenario.yaml", dump_scenario(result.scenario))
+    save_signals(out / "signals.npz", result.signals)
+    aio.write_json(out / "metrics.json", result.metrics)
+    aio.write_text(out / "solve_times.md", format_solve_times(solve_time_table(result.signals)))
+    if plots:
+        from apc_drake.analysis.plots import plot_run
+        plot_run(result.scenario, result.signals, out)

@@ -1,0 +1,130 @@
+"""Sources of the closed loop: the motion reference, the external force, the true state."""
+
+from __future__ import annotations
+
+import numpy as np
+from pydrake.math import RollPitchYaw
+from pydrake.systems.framework import LeafSystem
+from pydrake.trajectories import PiecewisePolynomial
+from pydrake.systems.primitives import TrajectorySource
+
+from apc_drake.config import ExternalForceConfig, ReferenceConfig
+from apc_drake.control.blocks import ESTIMATED_STATE_SIZE
+from apc_drake.hexarotor.plant import plant_state_to_model_state
+from apc_drake.nmpc.ocp import REF
+
+
+class WaypointTrajectory:
+    """Rest-to-rest quintic blends between ``[t, x, y, z]`` waypoints (holds outside).
+
+    :meth:`evaluate` returns position, velocity and acceleration at an array of times.
+    """
+
+    def __init__(self, waypoints, hold_position):
+        wp = np.asarray(waypoints, float).reshape(-1, 4)
+        if wp.shape[0] == 0:
+            wp = np.array([[0.0, *hold_position]])
+        self.t = wp[:, 0]
+        self.p = wp[:, 1:]
+
+    def evaluate(self, times):
+        times = np.atleast_1d(np.asarray(times, float))
+        p = np.empty((times.size, 3))
+        v = np.zeros((times.size, 3))
+        a = np.zeros((times.size, 3))
+        idx = np.searchsorted(self.t, times, side="right")  # waypoint index after t
+        for n, (t, i) in enumerate(zip(times, idx)):
+            if i == 0:
+                p[n] = self.p[0]
+            elif i >= len(self.t):
+                p[n] = self.p[-1]
+            else:
+                t0, t1 = self.t[i - 1], self.t[i]
+                T = t1 - t0
+                tau = (t - t0) / T
+                s = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
+                ds = (30 * tau**2 - 60 * tau**3 + 30 * tau**4) / T
+                dds = (60 * tau - 180 * tau**2 + 120 * tau**3) / T**2
+                d = self.p[i] - self.p[i - 1]
+                p[n] = self.p[i - 1] + s * d
+                v[n] = ds * d
+                a[n] = dds * d
+        return p, v, a
+
+
+class ReferenceSource(LeafSystem):
+    """The NMPC reference over the horizon.
+
+    .. pydrake_system::
+
+        name: ReferenceSource
+        output_ports:
+        - reference
+
+    ``reference`` ((N+1) x 19): the tool-tip reference at t + k h, k = 0..N, with level
+    attitude at ``yaw_deg`` and zero angular velocity / acceleration.
+    """
+
+    def __init__(self, config: ReferenceConfig, hold_position, num_intervals: int,
+                 interval: float):
+        super().__init__()
+        self.trajectory = WaypointTrajectory(config.waypoints, hold_position)
+        self._offsets = interval * np.arange(num_intervals + 1)
+        q = RollPitchYaw(0.0, 0.0, np.deg2rad(config.yaw_deg)).ToQuaternion()
+        self._q = np.array([q.w(), q.x(), q.y(), q.z()])
+        self.DeclareVectorOutputPort("reference", (num_intervals + 1) * REF.size, self._calc)
+
+    def reference_at(self, t: float) -> np.ndarray:
+        """The (N+1, 19) reference array at time t."""
+        p, v, a = self.trajectory.evaluate(t + self._offsets)
+        ref = np.zeros((self._offsets.size, REF.size))
+        ref[:, REF.p], ref[:, REF.v], ref[:, REF.a] = p, v, a
+        ref[:, REF.q] = self._q
+        return ref
+
+    def _calc(self, context, output):
+        output.SetFromVector(self.reference_at(context.get_time()).ravel())
+
+
+def make_force_source(config: ExternalForceConfig) -> TrajectorySource:
+    """The external force pulse as Drake's TrajectorySource on a zero-order-hold
+    PiecewisePolynomial: ``force`` (N, on the tool tip, in W) during [start, end),
+    zero elsewhere (and always zero when not enabled)."""
+    f = np.asarray(config.force, float)
+    zero = np.zeros(3)
+    if not config.enabled or config.end <= config.start:
+        times, values = [0.0, 1.0], [zero, zero]
+    elif config.start <= 0.0:
+        times, values = [0.0, config.end, config.end + 1.0], [f, zero, zero]
+    else:
+        times = [0.0, config.start, config.end, config.end + 1.0]
+        values = [zero, f, zero, zero]
+    pp = PiecewisePolynomial.ZeroOrderHold(times, np.column_stack(values))
+    return TrajectorySource(pp, output_derivative_order=0, zero_derivatives_beyond_limits=True)
+
+
+class TrueState(LeafSystem):
+    """The plant's true state in the controller's terms (perfect information).
+
+    .. pydrake_system::
+
+        name: TrueState
+        input_ports:
+        - plant_state
+        output_ports:
+        - estimated_state
+
+    ``estimated_state`` (13) = [p_WE, v_WE, q_WB, w_WB_B] from the free body's state
+    and the tool offset.
+    """
+
+    def __init__(self, robot):
+        super().__init__()
+        self._robot = robot
+        self.DeclareVectorInputPort("plant_state", 13)
+        self.DeclareVectorOutputPort("estimated_state", ESTIMATED_STATE_SIZE, self._calc)
+
+    def _calc(self, context, output):
+        x = plant_state_to_model_state(self.get_input_port(0).Eval(context), np.zeros(6),
+                                       np.zeros(3), self._robot)
+        output.SetFromVector(x[:ESTIMATED_STATE_SIZE])
