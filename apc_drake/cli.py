@@ -1,0 +1,145 @@
+"""The ``apc`` command line: run scenarios, sweep the impedance, render diagrams.
+
+``main()`` only parses arguments; the work is done by :func:`apc_drake.scenarios.run.run`
+and the other library functions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+from apc_drake.config import ConfigError, load_scenario
+
+
+def _load(args):
+    return load_scenario(args.scenario, overrides=args.set)
+
+
+def _add_scenario_args(p):
+    p.add_argument("scenario", type=Path, help="scenario YAML file (see diagrams/)")
+    p.add_argument("--set", action="append", default=[], metavar="YAML",
+                   help="override as a YAML snippet, e.g. --set 'controller: sota' or "
+                        "--set '{impedance: {damping_ratio: 0.5}}' (repeatable)")
+
+
+def cmd_run(args) -> int:
+    from apc_drake.scenarios.run import run
+
+    scenario = _load(args)
+    out = args.out or Path("results") / f"{scenario.name}_{scenario.controller}"
+    result = run(scenario, out_dir=out, progress=not args.quiet)
+    m = result.metrics
+    print(f"results in {out}")
+    keys = ("e_p_rms", "e_p_max", "e_v_rms", "e_v_max", "solve_ms_median", "solve_ms_p99",
+            "qp_failures", "thrust_saturated_fraction", "realtime_factor", "crashed")
+    for k in keys:
+        v = m.get(k)
+        print(f"  {k:28s} {v:.6g}" if isinstance(v, float) else f"  {k:28s} {v}")
+    return 0
+
+
+def cmd_sweep(args) -> int:
+    from apc_drake.analysis.sweep import run_sweep
+
+    scenario = _load(args)
+    out = args.out or Path("results") / f"sweep_{scenario.name}"
+    run_sweep(scenario, out, jobs=args.jobs, progress=not args.quiet)
+    print(f"sweep results in {out}")
+    return 0
+
+
+def cmd_diagram(args) -> int:
+    from apc_drake.scenarios.build import build_closed_loop
+
+    scenario = _load(args)
+    loop = build_closed_loop(scenario)
+    dot = loop.diagram.GetGraphvizString(max_depth=args.depth)
+    out = Path(args.output)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    from apc_drake import io as aio
+
+    if out.suffix == ".dot":
+        aio.write_text(out, dot)
+        print(f"wrote {out}")
+        return 0
+    dot_path = out.with_suffix(".dot")
+    aio.write_text(dot_path, dot)
+    exe = shutil.which("dot")
+    if exe is None:
+        print(f"wrote {dot_path}; the Graphviz 'dot' program is missing, so no {out.suffix} "
+              "was rendered. Install it (Debian/Ubuntu: 'sudo apt-get install graphviz', "
+              f"macOS: 'brew install graphviz') and run: dot -T{out.suffix[1:]} {dot_path} "
+              f"-o {out}", file=sys.stderr)
+        return 1
+    fmt = out.suffix[1:] or "svg"
+    rendered = subprocess.run([exe, f"-T{fmt}", str(dot_path)], check=True,
+                              capture_output=True).stdout
+    with aio.atomic_open(out, "wb") as f:
+        f.write(rendered)
+    print(f"wrote {out} (and {dot_path})")
+    return 0
+
+
+def cmd_capacity(args) -> int:
+    from apc_drake.hexarotor.allocation import allocation_condition_number, push_capacity
+
+    scenario = _load(args)
+    r = scenario.robot
+    print(f"allocation condition number: {allocation_condition_number(r):.4f}")
+    print(f"thrust range per rotor: [{r.thrust_min:.4f}, {r.thrust_max:.4f}] N")
+    for pitch in (-2.0, -1.0, 0.0, 1.0, 2.0, 5.0):
+        print(f"push capacity along +x_W at pitch {pitch:+.0f} deg: "
+              f"{push_capacity(r, pitch_deg=pitch):.3f} N")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="apc", description="Predictive Admittance Control for aerial robots, on Drake.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("run", help="simulate one scenario and write its results folder")
+    _add_scenario_args(p)
+    p.add_argument("--out", type=Path, help="results folder (default results/NAME_CONTROLLER)")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("sweep", help="the Fig. 5 impedance sweep (apparent mass x damping "
+                                     "ratio) for both controllers, in parallel processes")
+    _add_scenario_args(p)
+    p.add_argument("--out", type=Path, help="results folder (default results/sweep_NAME)")
+    p.add_argument("--jobs", type=int, default=2, help="parallel processes (default 2)")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser("diagram", help="render the closed-loop diagram (Graphviz)")
+    _add_scenario_args(p)
+    p.add_argument("-o", "--output", required=True, help="output file: .svg, .png or .dot")
+    p.add_argument("--depth", type=int, default=1, help="subsystem depth to expand")
+    p.set_defaults(func=cmd_diagram)
+
+    p = sub.add_parser("capacity", help="allocation conditioning and push capacity of the robot")
+    _add_scenario_args(p)
+    p.set_defaults(func=cmd_capacity)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except ConfigError as exc:
+        print(f"apc: configuration error: {exc}", file=sys.stderr)
+        return 2
+    except FileNotFoundError as exc:
+        print(f"apc: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

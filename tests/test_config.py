@@ -1,0 +1,88 @@
+"""Typed scenario loading and validation: every rule names its field."""
+
+import numpy as np
+import pytest
+
+from apc_drake.config import (ConfigError, ImpedanceConfig, Scenario, dump_scenario,
+                              load_scenario, validate)
+from conftest import DIAGRAMS
+
+
+def test_defaults_validate_and_round_trip():
+    s = validate(Scenario())
+    text = dump_scenario(s)
+    again = load_scenario(data=text)
+    assert dump_scenario(again) == text
+    assert s.robot.thrust_min == pytest.approx(0.3008)
+    assert s.robot.thrust_max == pytest.approx(14.2175)
+
+
+@pytest.mark.parametrize("override, field", [
+    ("{robot: {mass: -1.0}}", "robot.mass"),
+    ("{robot: {mass: 0.0}}", "robot.mass"),
+    ("{robot: {inertia: [0.1, 0.1]}}", "robot.inertia"),
+    ("{robot: {inertia: [0.1, -0.1, 0.1]}}", "robot.inertia"),
+    ("{robot: {inertia: [0.01, 0.01, 0.5]}}", "robot.inertia"),
+    ("{robot: {thrust_rate_limits: [5.0, 25.0]}}", "robot.thrust_rate_limits"),
+    ("{robot: {rotor_speed_max: 10.0}}", "robot.rotor_speed_max"),
+    ("{robot: {tilt_deg: 75.0}}", "robot.tilt_deg"),
+    ("{impedance: {mass: [2.8, 2.8, 0.0]}}", "impedance.mass"),
+    ("{impedance: {damping: [1.0, -1.0, 1.0]}}", "impedance.damping"),
+    ("{impedance: {stiffness: [1.0, 1.0]}}", "impedance.stiffness"),
+    ("{impedance: {mass: [], damping: [], stiffness: [], apparent_mass: 0.0}}",
+     "impedance.apparent_mass"),
+    ("{nmpc: {horizon: 1.5, num_intervals: 7}}", "nmpc.horizon"),
+    ("{nmpc: {num_intervals: 0}}", "nmpc.num_intervals"),
+    ("{nmpc: {weight_attitude: -1.0}}", "nmpc.weight_attitude"),
+    ("{nmpc: {step_regularization: -1.0}}", "nmpc.step_regularization"),
+    ("{controller: mpc}", "controller"),
+    ("{estimation: magic}", "estimation"),
+    ("{simulation: {duration: 0.0}}", "simulation.duration"),
+    ("{simulation: {plant: {time_step: 0.003}}}", "simulation.plant.time_step"),
+    ("{simulation: {plant: {contact_model: hydroelastic}}}", "simulation.plant.contact_model"),
+    ("{reference: {waypoints: [[1.0, 0, 0, 1], [0.5, 0, 0, 1]]}}", "reference.waypoints[1]"),
+    ("{reference: {waypoints: [[1.0, 0, 0]]}}", "reference.waypoints[0]"),
+    ("{external_force: {force: [1.0, .nan, 0.0]}}", "external_force.force"),
+])
+def test_validation_names_the_field(override, field):
+    with pytest.raises(ConfigError) as info:
+        load_scenario(overrides=[override])
+    assert str(info.value).startswith(field), str(info.value)
+
+
+def test_thrust_limits_that_cannot_hover():
+    # hover needs 4.87 N per rotor; cap the rotor speed so that thrust_max is 3.4 N
+    with pytest.raises(ConfigError, match="cannot hover"):
+        load_scenario(overrides=["{robot: {rotor_speed_max: 54.0}}"])
+    with pytest.raises(ConfigError, match="cannot hover"):
+        load_scenario(overrides=["{robot: {mass: 9.0}}"])
+
+
+def test_unknown_key_is_an_error():
+    with pytest.raises(ConfigError, match="masss"):
+        load_scenario(overrides=["{robot: {masss: 2.0}}"])
+    with pytest.raises(ConfigError, match="controler"):
+        load_scenario(overrides=["controler: pac"])
+
+
+def test_overrides_apply_in_order(tmp_path):
+    path = tmp_path / "s.yaml"
+    path.write_text("name: x\ncontroller: pac\n")
+    s = load_scenario(path, overrides=["controller: sota", "{nmpc: {rate: 100.0}}"])
+    assert s.controller == "sota" and s.nmpc.rate == 100.0 and s.name == "x"
+
+
+def test_impedance_design_eq11():
+    imp = ImpedanceConfig.from_design(apparent_mass=2.8, natural_frequency=2.0,
+                                      damping_ratio=1.0)
+    M, D, K = imp.matrices()
+    np.testing.assert_allclose(K, 2.8 * 4.0)
+    np.testing.assert_allclose(D, 2.0 * 1.0 * np.sqrt(11.2 * 2.8))
+    # the paper's base case: M = 2.8, D = K = 11.2 at w_n = 2, zeta = 1
+    np.testing.assert_allclose(D, 11.2)
+
+
+@pytest.mark.parametrize("path", DIAGRAMS, ids=[p.name for p in DIAGRAMS])
+def test_every_shipped_yaml_loads(path):
+    s = load_scenario(path)
+    assert s.name == path.stem

@@ -1,0 +1,195 @@
+"""The Drake plant: allocation, Propeller wrenches, the cross-model test, hover, actuators."""
+
+import numpy as np
+import pytest
+from pydrake.math import RigidTransform
+from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
+
+from apc_drake.config import GRAVITY, RobotConfig, Scenario, load_scenario
+from apc_drake.hexarotor import kernels
+from apc_drake.hexarotor.allocation import (allocation_condition_number, allocation_matrices,
+                                            hover_thrusts, propeller_infos, push_capacity)
+from apc_drake.hexarotor.model import ModelParams, X, quat_to_rotation, robot_accelerations
+from apc_drake.hexarotor.plant import (HEXAROTOR_URL, RotorActuators, add_hexarotor_plant,
+                                       make_parser, make_plant_diagram)
+
+
+def test_allocation_full_rank_and_hover():
+    r = RobotConfig()
+    G_f, G_tau = allocation_matrices(r)
+    G = np.vstack([G_f, G_tau])
+    assert np.linalg.matrix_rank(G) == 6
+    assert allocation_condition_number(r) == pytest.approx(np.linalg.cond(G))
+    assert allocation_condition_number(r) < 10.0
+    gamma = hover_thrusts(r)
+    np.testing.assert_allclose(G_f @ gamma, [0, 0, r.mass * GRAVITY], atol=1e-9)
+    np.testing.assert_allclose(G_tau @ gamma, 0.0, atol=1e-9)
+    # symmetric hover: each rotor carries m g / (6 cos(tilt))
+    np.testing.assert_allclose(gamma, r.mass * GRAVITY / (6 * np.cos(np.deg2rad(20.0))))
+
+
+def test_spin_directions_add_drag_to_tilt_yaw():
+    r = RobotConfig()
+    G_f, G_tau = allocation_matrices(r)
+    no_drag = RobotConfig(drag_coefficient=1e-12)
+    _, G_tau_tilt = allocation_matrices(no_drag)
+    # for every rotor the drag torque about z has the sign of the tilt-induced yaw torque
+    assert np.all(np.sign(G_tau[2]) == np.sign(G_tau_tilt[2]))
+    assert np.all(np.abs(G_tau[2]) > np.abs(G_tau_tilt[2]))
+
+
+def test_push_capacity_matches_method_fact():
+    r = RobotConfig()
+    cap = push_capacity(r)
+    assert cap == pytest.approx(5.4, abs=0.05)
+    # about +0.5 N per degree of nose-down pitch
+    assert push_capacity(r, pitch_deg=1.0) - cap == pytest.approx(0.5, abs=0.1)
+    # the binding limit is the minimum rotor speed: raising thrust_max changes nothing
+    bigger = RobotConfig(rotor_speed_max=150.0)
+    assert push_capacity(bigger) == pytest.approx(cap, rel=1e-6)
+
+
+def _continuous_plant(scenario=None):
+    scenario = scenario or Scenario()
+    scenario.simulation.plant.time_step = 0.0
+    builder = DiagramBuilder()
+    hx = add_hexarotor_plant(builder, scenario)
+    return builder.Build(), hx
+
+
+def test_propeller_wrenches_equal_allocation(rng):
+    r = RobotConfig()
+    diagram, hx = _continuous_plant()
+    G_f, G_tau = allocation_matrices(r)
+    for _ in range(5):
+        context = diagram.CreateDefaultContext()
+        gamma = rng.uniform(r.thrust_min, r.thrust_max, 6)
+        prop_ctx = hx.propeller.GetMyContextFromRoot(context)
+        hx.propeller.get_command_input_port().FixValue(prop_ctx, gamma)
+        forces = hx.propeller.get_spatial_forces_output_port().Eval(prop_ctx)
+        F = np.zeros(3)
+        tau = np.zeros(3)
+        for applied in forces:   # body at the identity pose: W = B
+            assert applied.body_index == hx.body.index()
+            p = applied.p_BoBq_B
+            F += applied.F_Bq_W.translational()
+            tau += applied.F_Bq_W.rotational() + np.cross(p, applied.F_Bq_W.translational())
+        np.testing.assert_allclose(F, G_f @ gamma, atol=1e-12)
+        np.testing.assert_allclose(tau, G_tau @ gamma, atol=1e-12)
+
+
+def test_multibody_plant_matches_prediction_model(rng):
+    """Cross-model test: MultibodyPlant + Propeller + tool force against eq. 2a / 2b."""
+    scenario = Scenario()
+    diagram, hx = _continuous_plant(scenario)
+    plant = hx.plant
+    P = ModelParams.from_config(scenario.robot)
+    for _ in range(10):
+        context = diagram.CreateDefaultContext()
+        pc = plant.GetMyContextFromRoot(context)
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        w_B = rng.normal(size=3)
+        gamma = rng.uniform(0.5, 12.0, 6)
+        f = rng.normal(size=3) * 5.0
+        R = quat_to_rotation(q)
+        plant.SetPositions(pc, np.r_[q, rng.normal(size=3)])
+        plant.SetVelocities(pc, np.r_[R @ w_B, rng.normal(size=3)])
+        hx.propeller.get_command_input_port().FixValue(
+            hx.propeller.GetMyContextFromRoot(context), gamma)
+        hx.force_applier.get_input_port().FixValue(
+            hx.force_applier.GetMyContextFromRoot(context), f)
+        vdot = diagram.EvalTimeDerivatives(context).get_generalized_velocity().CopyToVector()
+        alpha_W, a_WB = vdot[:3], vdot[3:]
+        o_W = R @ P.o_BE
+        w_W = R @ w_B
+        a_WE = a_WB + np.cross(alpha_W, o_W) + np.cross(w_W, np.cross(w_W, o_W))
+        x = np.zeros(X.size)
+        x[X.q], x[X.w], x[X.gamma], x[X.f] = q, w_B, gamma, f
+        a, w_dot = robot_accelerations(x[None], P)
+        np.testing.assert_allclose(a[0], a_WE, atol=1e-9)
+        np.testing.assert_allclose(w_dot[0], R.T @ alpha_W, atol=1e-9)
+
+
+def test_plant_gravity_matches_model_constant():
+    builder = DiagramBuilder()
+    plant, _ = AddMultibodyPlant(MultibodyPlantConfig(), builder)
+    plant.Finalize()
+    g = plant.gravity_field().gravity_vector()
+    assert -g[2] == pytest.approx(GRAVITY)
+    assert kernels.GRAVITY == GRAVITY
+
+
+def test_shipped_sdf_loads_by_package_url_and_matches_config():
+    """models/hexarotor.sdf through package:// holds the default robot's numbers."""
+    builder = DiagramBuilder()
+    plant, _ = AddMultibodyPlant(MultibodyPlantConfig(), builder)
+    (model,) = make_parser(plant).AddModels(url=HEXAROTOR_URL)
+    plant.Finalize()
+    context = plant.CreateDefaultContext()
+    r = RobotConfig()
+    body = plant.GetBodyByName("body", model)
+    tip = plant.GetBodyByName("tool_tip", model)
+    total = plant.CalcTotalMass(context)
+    assert total == pytest.approx(r.mass)
+    com = plant.CalcCenterOfMassPositionInWorld(context)
+    np.testing.assert_allclose(com, 0.0, atol=1e-9)
+    M = plant.CalcSpatialInertia(context, body.body_frame(), [body.index(), tip.index()])
+    np.testing.assert_allclose(M.CalcRotationalInertia().CopyToFullMatrix3(),
+                               np.diag(r.inertia), atol=1e-9)
+    X_BE = plant.GetJointByName("ft_sensor", model).frame_on_parent().GetFixedPoseInBodyFrame()
+    np.testing.assert_allclose(X_BE.translation(), r.tool_offset)
+
+
+def test_hover_holds_position_for_5_s():
+    scenario = load_scenario(overrides=["{simulation: {duration: 5.0}}"])
+    diagram, hx = make_plant_diagram(scenario)
+    context = diagram.CreateDefaultContext()
+    diagram.GetInputPort("thrust_rate_command").FixValue(context, np.zeros(6))
+    diagram.GetInputPort("external_force").FixValue(context, np.zeros(3))
+    simulator = Simulator(diagram, context)
+    simulator.AdvanceTo(5.0)
+    state = diagram.GetOutputPort("plant_state").Eval(context)
+    np.testing.assert_allclose(state[4:7], scenario.simulation.initial_position, atol=1e-3)
+    assert np.linalg.norm(state[4:7] - scenario.simulation.initial_position) < 1e-3
+    # the FT reading at hover is the tool tip's weight, pushed up by the body, in E (= W here)
+    ft = diagram.GetOutputPort("ft_wrench").Eval(context)
+    np.testing.assert_allclose(ft[3:], [0, 0, scenario.robot.tool_tip_mass * GRAVITY], atol=1e-6)
+
+
+def _run_actuator(robot, commands, period=1e-3):
+    """Thrust after each periodic update, one command per update."""
+    act = RotorActuators(robot, period)
+    simulator = Simulator(act)
+    context = simulator.get_mutable_context()
+    out = []
+    for k, u in enumerate(commands):
+        act.get_input_port().FixValue(context, u)
+        simulator.AdvanceTo((k + 0.5) * period)   # processes the update at t = k * period
+        out.append(act.get_output_port().Eval(context).copy())
+    return np.array(out)
+
+
+def test_actuator_respects_limits_under_random_commands(rng):
+    for robot in (RobotConfig(), RobotConfig(rotor_acceleration_limits=[-600.0, 600.0])):
+        commands = rng.uniform(-500, 500, size=(3000, 6))
+        gammas = _run_actuator(robot, commands)
+        assert np.all(gammas >= robot.thrust_min - 1e-12)
+        assert np.all(gammas <= robot.thrust_max + 1e-12)
+        rates = np.diff(gammas, axis=0) / 1e-3
+        lo, hi = robot.thrust_rate_bounds(gammas[:-1])
+        assert np.all(rates >= lo - 1e-6) and np.all(rates <= hi + 1e-6)
+        assert np.max(rates) > 0.9 * np.min(hi)  # the bounds are reached, not avoided
+
+
+def test_actuator_matches_analytic_ramp_and_holds_on_nan():
+    robot = RobotConfig()
+    u = np.array([10.0, -10.0, 5.0, -5.0, 20.0, -15.0])
+    gammas = _run_actuator(robot, [u] * 100)
+    t = 1e-3 * np.arange(1, 101)
+    expected = hover_thrusts(robot)[None, :] + t[:, None] * u[None, :]
+    np.testing.assert_allclose(gammas, expected, atol=1e-12)
+    held = _run_actuator(robot, [np.full(6, np.nan)] * 3)
+    np.testing.assert_allclose(held[-1], hover_thrusts(robot))
