@@ -1,0 +1,244 @@
+"""The RTI solver: converged SQP against an independent NLP solve, PAC vs tracking,
+predicted impedance against the analytic response, failure fallbacks."""
+
+import numpy as np
+import pytest
+import scipy.linalg
+from pydrake.autodiffutils import AutoDiffXd
+from pydrake.solvers import IpoptSolver, MathematicalProgram, SnoptSolver, SolverOptions
+
+from apc_drake.config import ImpedanceConfig, NmpcConfig, RobotConfig
+from apc_drake.hexarotor.allocation import hover_thrusts
+from apc_drake.hexarotor.model import CHI, X, ModelParams, impedance_matrices, rk4_step_generic
+from apc_drake.nmpc.ocp import REF, OcpModel, hover_reference
+from apc_drake.nmpc.rti import (STATUS_INVALID_INPUT, STATUS_OK, STATUS_QP_FAILED,
+                                NmpcController, RtiSolver, initial_guess)
+
+ROBOT = RobotConfig()
+P_HOVER = np.array([0.4, 0.0, 1.0])
+
+
+def hover_state(offset=(0.0, 0.0, 0.0), force=(0.0, 0.0, 0.0)):
+    x = np.zeros(X.size)
+    x[X.p] = P_HOVER + np.asarray(offset)
+    x[X.q] = [1.0, 0.0, 0.0, 0.0]
+    x[X.gamma] = hover_thrusts(ROBOT)
+    x[X.f] = force
+    return x
+
+
+# ----------------------------------------------------------------------------- the NLP
+def _residual_generic(x, ref, chi, f):
+    """eq. 8 (position, velocity, attitude, angular velocity rows), written independently."""
+    s, r = x[6], x[7:10]
+    sr, rr = ref[REF.q][0], -ref[REF.q][1:]           # q_ref conjugate
+    # vector part of q_ref* ⊗ q
+    vec = sr * r + s * rr + np.array([rr[1] * r[2] - rr[2] * r[1], rr[2] * r[0] - rr[0] * r[2],
+                                      rr[0] * r[1] - rr[1] * r[0]])
+    w_part = sr * s - (rr[0] * r[0] + rr[1] * r[1] + rr[2] * r[2])
+    sign = 1.0 if float(w_part.value() if isinstance(w_part, AutoDiffXd) else w_part) >= 0 else -1.0
+    return np.concatenate([x[X.p] - ref[REF.p] - chi[CHI.delta],
+                           x[X.v] - ref[REF.v] - chi[CHI.delta_dot],
+                           2.0 * sign * vec, x[X.w] - ref[REF.w]])
+
+
+def solve_full_nlp(ocp: OcpModel, x0, refs, Xguess, Uguess, solver="snopt"):
+    """The OCP of eq. 6-8 as one nonlinear program for IPOPT (tests only)."""
+    N, nx = ocp.N, ocp.nx
+    P = ocp.P
+    prog = MathematicalProgram()
+    Xv = prog.NewContinuousVariables(N + 1, nx, "x")
+    Uv = prog.NewContinuousVariables(N, 6, "u")
+    prog.AddBoundingBoxConstraint(x0, x0, Xv[0])
+    A_chi, B_chi = impedance_matrices(P)
+    h = ocp.h
+
+    def chi_step(chi, f):  # one RK4 step of the linear impedance ODE, written out
+        g = lambda c: A_chi @ c + B_chi @ f  # noqa: E731
+        k1 = g(chi)
+        k2 = g(chi + 0.5 * h * k1)
+        k3 = g(chi + 0.5 * h * k2)
+        k4 = g(chi + h * k3)
+        return chi + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+    def defect(z):
+        xk, uk, xn = z[:nx], z[nx:nx + 6], z[nx + 6:]
+        out = [rk4_step_generic(xk[:X.size], uk, h, P) - xn[:X.size]]
+        if ocp.use_impedance:
+            out.append(chi_step(xk[X.size:], xk[X.f]) - xn[X.size:])
+        return np.concatenate(out)
+
+    for k in range(N):
+        prog.AddConstraint(defect, np.zeros(nx), np.zeros(nx), np.r_[Xv[k], Uv[k], Xv[k + 1]])
+        prog.AddBoundingBoxConstraint(ROBOT.thrust_min, ROBOT.thrust_max, Xv[k + 1][X.gamma])
+        lo, hi = ROBOT.thrust_rate_limits
+        prog.AddBoundingBoxConstraint(lo, hi, Uv[k])
+    w = np.r_[np.full(3, ocp.nmpc.weight_position), np.full(3, ocp.nmpc.weight_velocity),
+              np.full(3, ocp.nmpc.weight_attitude), np.full(3, ocp.nmpc.weight_angular_velocity)]
+    for k in range(N + 1):
+        def cost(xk, ref=refs[k]):
+            chi = xk[X.size:] if ocp.use_impedance else np.zeros(6)
+            r = _residual_generic(xk, ref, chi, xk[X.f])
+            return np.sum(w * r * r)
+        prog.AddCost(cost, Xv[k])
+    prog.SetInitialGuess(Xv, Xguess)
+    prog.SetInitialGuess(Uv, Uguess)
+    options = SolverOptions()
+    if solver == "snopt":
+        nlp = SnoptSolver()
+        options.SetOption(nlp.id(), "Major optimality tolerance", 1e-9)
+        options.SetOption(nlp.id(), "Major feasibility tolerance", 1e-10)
+        options.SetOption(nlp.id(), "Major iterations limit", 2000)
+    else:
+        nlp = IpoptSolver()
+        options.SetOption(nlp.id(), "tol", 1e-10)
+        options.SetOption(nlp.id(), "max_iter", 3000)
+    result = nlp.Solve(prog, None, options)
+    # SNOPT info 41 = "current point cannot be improved": the requested 1e-9 optimality
+    # is beyond its numerical reach here; the comparison below still checks the point.
+    ok = result.is_success() or (solver == "snopt" and _details(result) == 41)
+    assert ok, (result.get_solution_result(), _details(result))
+    return result.GetSolution(Xv), result.GetSolution(Uv), result.get_optimal_cost()
+
+
+def _details(result):
+    d = result.get_solver_details()
+    return getattr(d, "info", getattr(d, "status", None))
+
+
+@pytest.mark.parametrize("use_impedance", [False, True], ids=["tracking", "pac"])
+def test_converged_sqp_equals_full_nlp(use_impedance):
+    nmpc = NmpcConfig(horizon=0.5, num_intervals=5, step_regularization=1e-9, qp_eps_abs=1e-9,
+                      qp_eps_rel=1e-9, qp_max_iter=200000, qp_polishing=True,
+                      qp_check_termination=25)
+    ocp = OcpModel(ROBOT, nmpc, ImpedanceConfig(), use_impedance=use_impedance)
+    solver = RtiSolver(ocp)
+    x0 = hover_state(offset=(0.15, -0.1, 0.05), force=(-3.0, 0.0, 0.0))
+    x0[X.v] = [0.1, 0.0, -0.1]
+    if use_impedance:
+        x0 = np.r_[x0, [-0.05, 0.0, 0.0, -0.1, 0.0, 0.0]]
+    refs = hover_reference(P_HOVER, ocp.N + 1)
+    Xg, Ug = initial_guess(ocp, x0)
+    X_nlp, U_nlp, cost_nlp = solve_full_nlp(ocp, x0, refs, Xg, Ug)
+    Xs, Us = Xg, Ug
+    for _ in range(60):
+        res = solver.step(x0, refs, Xs, Us)
+        assert res.ok
+        step = np.max(np.abs(res.U - Us))
+        Xs, Us = res.X, res.U
+        if step < 1e-9:
+            break
+    assert step < 1e-7, "the SQP did not converge"
+    # the constraints hold at the SQP solution: dynamics, thrust and rate bounds
+    defects = ocp.step(Xs[:-1], Us) - Xs[1:]
+    assert np.max(np.abs(defects)) < 1e-8
+    assert np.all(Xs[1:, X.gamma] >= ROBOT.thrust_min - 1e-6)
+    assert np.all(Xs[1:, X.gamma] <= ROBOT.thrust_max + 1e-6)
+    assert np.all(Us >= -20.0 - 1e-6) and np.all(Us <= 25.0 + 1e-6)
+    # some rate bound is active, so the comparison exercises the inequality constraints
+    assert np.any(np.isclose(Us, -20.0, atol=1e-4) | np.isclose(Us, 25.0, atol=1e-4))
+    assert ocp.cost(Xs, refs) == pytest.approx(cost_nlp, rel=1e-6)
+    # The cost is nearly flat along the last thrust rates (Hessian eigenvalues ~1e-5
+    # against ~1e6), so two solvers agree on those to ~1e-3 N/s while the applied first
+    # input, the states and the cost agree tightly.
+    np.testing.assert_allclose(Us[0], U_nlp[0], atol=1e-4)
+    np.testing.assert_allclose(Us, U_nlp, atol=5e-3)
+    np.testing.assert_allclose(Xs[:, :X.gamma.start], X_nlp[:, :X.gamma.start], atol=1e-5)
+    np.testing.assert_allclose(Xs, X_nlp, atol=5e-4)
+
+
+def test_free_flight_pac_equals_tracking():
+    """With f_c = 0 and chi = 0 the impedance stays at zero: PAC is a plain tracker."""
+    nmpc = NmpcConfig()
+    pac = NmpcController(OcpModel(ROBOT, nmpc, ImpedanceConfig(), True), 1 / 250)
+    trk = NmpcController(OcpModel(ROBOT, nmpc, ImpedanceConfig(), False), 1 / 250)
+    refs = hover_reference(P_HOVER, nmpc.num_intervals + 1)
+    x = hover_state(offset=(0.05, -0.03, 0.02))
+    for _ in range(10):
+        u_pac, i_pac = pac.control(x, refs)
+        u_trk, i_trk = trk.control(x, refs)
+        assert i_pac.status == i_trk.status == STATUS_OK
+        np.testing.assert_allclose(u_pac, u_trk, atol=1e-6)
+        np.testing.assert_allclose(pac.X[:, :X.size], trk.X, atol=1e-7)
+        np.testing.assert_array_equal(pac.X[:, X.size:], 0.0)
+        x[X.gamma] += u_pac / 250
+
+
+def test_pac_predicted_delta_matches_analytic_impedance_response():
+    imp = ImpedanceConfig(mass=[2.8] * 3, damping=[5.0] * 3, stiffness=[11.2] * 3)
+    nmpc = NmpcConfig()
+    ocp = OcpModel(ROBOT, nmpc, imp, True)
+    ctl = NmpcController(ocp, 1 / 250)
+    f = np.array([-4.0, 2.0, 0.0])
+    x = hover_state(force=f)
+    refs = hover_reference(P_HOVER, nmpc.num_intervals + 1)
+    ctl.control(x, refs)
+    # chi_0 = 0 at the first step; the prediction at t_k = k h is the step response
+    M, D, K = imp.matrices()
+    times = ocp.h * np.arange(ocp.N + 1)
+    for axis in range(3):
+        A = np.array([[0.0, 1.0], [-K[axis] / M[axis], -D[axis] / M[axis]]])
+        b = np.array([0.0, 1.0 / M[axis]])
+        x_ss = -np.linalg.solve(A, b * f[axis])
+        analytic = np.array([x_ss - scipy.linalg.expm(A * t) @ x_ss for t in times])
+        pred = ctl.X[:, X.size:][:, [axis, 3 + axis]]
+        np.testing.assert_allclose(pred, analytic, atol=2e-5 * max(1.0, abs(f[axis])))
+    # eq. 6e: chi_0 of the next step is the previous prediction at t + Ts (exactly)
+    chi_prev = ctl.X[0, X.size:].copy()
+    ctl.control(x, refs)
+    Phi, Gamma = ocp.impedance_transition(1 / 250)
+    np.testing.assert_allclose(ctl.chi, Phi @ chi_prev + Gamma @ f, atol=1e-14)
+
+
+def test_qp_failure_falls_back_to_shifted_solution():
+    ocp = OcpModel(ROBOT, NmpcConfig(qp_max_iter=1, max_consecutive_failures=3),
+                   ImpedanceConfig(), True)
+    ctl = NmpcController(ocp, 1 / 250)
+    refs = hover_reference(P_HOVER, ocp.N + 1)
+    x = hover_state(offset=(0.2, 0.0, 0.0))
+    statuses = []
+    for _ in range(7):
+        u, info = ctl.control(x, refs)
+        statuses.append(info.status)
+        assert np.all(np.isfinite(u))
+        lo, hi = ROBOT.thrust_rate_bounds(x[X.gamma])
+        assert np.all(u >= lo) and np.all(u <= hi)
+    assert all(s == STATUS_QP_FAILED for s in statuses)
+    assert ctl.failures == 7
+    # the warm start was reset after 3 failures in a row, twice
+    assert ctl.consecutive_failures == 1
+
+
+def test_non_finite_inputs_fall_back_without_exception():
+    ocp = OcpModel(ROBOT, NmpcConfig(), ImpedanceConfig(), True)
+    ctl = NmpcController(ocp, 1 / 250)
+    refs = hover_reference(P_HOVER, ocp.N + 1)
+    x = hover_state(offset=(0.05, 0.0, 0.0))
+    u_ok, info = ctl.control(x, refs)
+    assert info.status == STATUS_OK
+    bad = x.copy()
+    bad[X.f][0] = np.nan
+    u_bad, info = ctl.control(bad, refs)
+    assert info.status == STATUS_INVALID_INPUT and np.all(np.isfinite(u_bad))
+    bad_refs = refs.copy()
+    bad_refs[3, 0] = np.inf
+    u_bad, info = ctl.control(x, bad_refs)
+    assert info.status == STATUS_INVALID_INPUT and np.all(np.isfinite(u_bad))
+    assert np.all(np.isfinite(ctl.chi))
+    u, info = ctl.control(x, refs)
+    assert info.status == STATUS_OK
+
+
+def test_memory_round_trip():
+    ocp = OcpModel(ROBOT, NmpcConfig(), ImpedanceConfig(), True)
+    ctl = NmpcController(ocp, 1 / 250)
+    refs = hover_reference(P_HOVER, ocp.N + 1)
+    ctl.control(hover_state(force=(-2.0, 0.0, 0.0)), refs)
+    m = ctl.get_memory()
+    assert m.size == ctl.memory_size()
+    other = NmpcController(ocp, 1 / 250)
+    other.set_memory(m)
+    np.testing.assert_array_equal(other.get_memory(), m)
+    u1, _ = ctl.control(hover_state(force=(-2.0, 0.0, 0.0)), refs)
+    u2, _ = other.control(hover_state(force=(-2.0, 0.0, 0.0)), refs)
+    np.testing.assert_allclose(u1, u2, atol=1e-9)
