@@ -1,0 +1,122 @@
+"""Diagram-level tests: controller ports, swapping, the admittance filter, smoke runs."""
+
+import numpy as np
+import pytest
+from pydrake.systems.analysis import Simulator
+
+from apc_drake.config import load_scenario
+from apc_drake.control.blocks import make_admittance_filter, make_controller
+from apc_drake.scenarios.build import build_closed_loop
+from apc_drake.scenarios.run import run
+from conftest import DIAGRAMS
+
+
+def _ports(system):
+    ins = [(system.get_input_port(i).get_name(), system.get_input_port(i).size())
+           for i in range(system.num_input_ports())]
+    outs = [(system.get_output_port(i).get_name(), system.get_output_port(i).size())
+            for i in range(system.num_output_ports())]
+    return ins, outs
+
+
+def test_pac_and_sota_have_the_same_ports():
+    scenario = load_scenario()
+    pac = make_controller(scenario, "pac")
+    sota = make_controller(scenario, "sota")
+    assert _ports(pac) == _ports(sota)
+    names = [n for n, _ in _ports(pac)[0]] + [n for n, _ in _ports(pac)[1]]
+    assert names == ["estimated_state", "thrust", "contact_force", "reference",
+                     "thrust_rate_command", "prediction", "solver_status", "impedance_state"]
+    with pytest.raises(ValueError, match="mpc"):
+        make_controller(scenario, "mpc")
+
+
+def test_admittance_filter_matches_analytic_step_response():
+    scenario = load_scenario(overrides=[
+        "{impedance: {mass: [2.0, 2.8, 1.0], damping: [2.0, 11.2, 30.0], "
+        "stiffness: [8.0, 11.2, 50.0]}}"])
+    M, D, K = scenario.impedance.matrices()
+    f = np.array([-4.0, 2.0, 1.5])
+    period = 0.004
+    system = make_admittance_filter(scenario, period)
+    simulator = Simulator(system)
+    context = simulator.get_mutable_context()
+    system.get_input_port().FixValue(context, f)
+    times = np.arange(1, 400) * period
+    for k, t in enumerate(times):
+        simulator.AdvanceTo(t)   # the update at t itself is handled on the next step
+        y = system.get_output_port().Eval(context)
+        for i in range(3):
+            wn = np.sqrt(K[i] / M[i])
+            zeta = D[i] / (2 * np.sqrt(K[i] * M[i]))
+            x_ss = f[i] / K[i]
+            if zeta < 1:   # underdamped closed form
+                wd = wn * np.sqrt(1 - zeta**2)
+                e = np.exp(-zeta * wn * t)
+                delta = x_ss * (1 - e * (np.cos(wd * t) + zeta * wn / wd * np.sin(wd * t)))
+                delta_dot = x_ss * e * (wn**2 / wd) * np.sin(wd * t)
+            elif zeta == 1:
+                e = np.exp(-wn * t)
+                delta = x_ss * (1 - e * (1 + wn * t))
+                delta_dot = x_ss * wn**2 * t * e
+            else:
+                s1 = -wn * (zeta - np.sqrt(zeta**2 - 1))
+                s2 = -wn * (zeta + np.sqrt(zeta**2 - 1))
+                delta = x_ss * (1 + (s2 * np.exp(s1 * t) - s1 * np.exp(s2 * t)) / (s1 - s2))
+                delta_dot = x_ss * s1 * s2 * (np.exp(s1 * t) - np.exp(s2 * t)) / (s1 - s2)
+            np.testing.assert_allclose(y[i], delta, atol=1e-10)
+            np.testing.assert_allclose(y[3 + i], delta_dot, atol=1e-10)
+            np.testing.assert_allclose(y[6 + i], (f[i] - D[i] * y[3 + i] - K[i] * y[i]) / M[i],
+                                       atol=1e-10)
+
+
+@pytest.mark.parametrize("controller", ["pac", "sota"])
+def test_swapping_the_controller_builds_and_runs(controller):
+    scenario = load_scenario(DIAGRAMS[0].parent / "free_flight_pulse.yaml", overrides=[
+        f"{{controller: {controller}, simulation: {{duration: 0.2}}, "
+        "external_force: {start: 0.0, end: 1.0}}"])
+    result = run(scenario, progress=False)
+    assert not result.metrics["crashed"]
+    assert result.metrics["qp_failures"] == 0
+    assert result.metrics["controller_steps"] == 50
+    # the force acts from t = 0: the controller's impedance state has moved along -x
+    delta = result.signals["impedance_state"].col("delta_dot_x")
+    assert delta[-1] < 0.0
+
+
+@pytest.mark.parametrize("path", DIAGRAMS, ids=[p.name for p in DIAGRAMS])
+def test_smoke_run_every_scenario(path):
+    scenario = load_scenario(path, overrides=["{simulation: {duration: 0.1}}"])
+    result = run(scenario, progress=False)
+    assert result.metrics["sim_time"] == pytest.approx(0.1)
+    assert not result.metrics["crashed"]
+    assert np.all(np.isfinite(result.signals["state"].data))
+
+
+def test_pac_holds_hover():
+    scenario = load_scenario(overrides=["{controller: pac, simulation: {duration: 2.0}}"])
+    result = run(scenario, progress=False)
+    assert result.metrics["tracking_error_max"] < 1e-3
+    assert result.metrics["qp_failures"] == 0
+
+
+def test_free_flight_pac_follows_ideal_impedance_better_than_sota():
+    """A 1.5 s pulse at mbar = m, zeta = 0.5: PAC's e_p is well below the baseline's."""
+    base = DIAGRAMS[0].parent / "free_flight_pulse.yaml"
+    errors = {}
+    for controller in ("pac", "sota"):
+        scenario = load_scenario(base, overrides=[
+            f"{{controller: {controller}, simulation: {{duration: 2.0}}, "
+            "external_force: {start: 0.5, end: 2.0}, "
+            "impedance: {mass: [], damping: [], stiffness: [], apparent_mass: 2.8, "
+            "natural_frequency: 2.0, damping_ratio: 0.5}}"])
+        errors[controller] = run(scenario, progress=False).metrics["e_p_rms"]
+    assert errors["pac"] < 0.3 * errors["sota"], errors
+
+
+def test_diagram_renders_with_named_blocks():
+    scenario = load_scenario(DIAGRAMS[0].parent / "free_flight_pulse.yaml")
+    dot = build_closed_loop(scenario).diagram.GetGraphvizString(max_depth=1)
+    for block in ("controller", "rotor_actuators", "propellers", "plant", "scene_graph",
+                  "reference", "ideal_impedance", "external_force", "true_state"):
+        assert block in dot, block
