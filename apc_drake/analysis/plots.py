@@ -71,3 +71,97 @@ def plot_run(scenario, signals: dict, out_dir) -> list[Path]:
     path = out_dir / "run.png"
     save_figure(fig, path)
     return [path]
+
+
+def _load_cell(out_dir: Path, name: str):
+    from apc_drake.scenarios.run import load_signals
+
+    path = out_dir / name / "signals.npz"
+    return load_signals(path) if path.is_file() else None
+
+
+def actuator_force_x(signals: dict, robot) -> tuple[np.ndarray, np.ndarray]:
+    """(t, x_W component of the rotor force R_WB G_f gamma)."""
+    from apc_drake.hexarotor.allocation import allocation_matrices
+    from apc_drake.hexarotor.model import quat_to_rotation
+
+    G_f, _ = allocation_matrices(robot)
+    st, th = signals["state"], signals["thrust"]
+    n = min(len(st.t), len(th.t))
+    R = quat_to_rotation(st.data[:n, 6:10])
+    f_B = th.data[:n] @ G_f.T
+    return st.t[:n], np.einsum("nij,nj->ni", R, f_B)[:, 0]
+
+
+def plot_sweep_figures(out_dir, base) -> list[Path]:
+    """Fig. 4 (base cell), Fig. 5 (3x3 grids of e_p and e_v), Fig. 6 (mbar = 0.1 m,
+    zeta = 1.5 thrusts and actuator force) from the sweep's saved signals."""
+    from apc_drake.analysis.sweep import DAMPING_RATIOS, MASS_FACTORS, Cell
+
+    out_dir = Path(out_dir)
+    written = []
+    colors = {"pac": "tab:blue", "sota": "tab:red"}
+    labels = {"pac": "PAC", "sota": "SoTA"}
+    # Fig. 4: base case mbar = m, zeta = 1
+    fig, ax = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    for c in ("pac", "sota"):
+        sig = _load_cell(out_dir, Cell(c, 1.0, 1.0).name)
+        if sig is None:
+            continue
+        st, ref, ideal = sig["state"], sig["reference"], sig["ideal_impedance"]
+        ax[0].plot(st.t, st.col("p_WE_x"), color=colors[c], label=labels[c])
+        ax[1].plot(st.t, st.col("v_WE_x"), color=colors[c], label=labels[c])
+        if c == "pac":
+            ax[0].plot(st.t, ref.data[:len(st.t), REF.p.start] + ideal.col("delta_x")[:len(st.t)],
+                       "k--", label="ideal impedance")
+            ax[1].plot(st.t, ref.data[:len(st.t), REF.v.start]
+                       + ideal.col("delta_dot_x")[:len(st.t)], "k--", label="ideal impedance")
+    ax[0].set_ylabel("$p_x$ (m)")
+    ax[1].set_ylabel(r"$\dot p_x$ (m/s)")
+    ax[1].set_xlabel("t (s)")
+    ax[0].legend()
+    fig.suptitle(r"Fig. 4: free-flight pulse, $\bar m = m$, $\zeta = 1$")
+    save_figure(fig, out_dir / "fig4_base.png")
+    written.append(out_dir / "fig4_base.png")
+    # Fig. 5: grids
+    for which, title in (("e_p", "$e_p$ (m)"), ("e_v", "$e_v$ (m/s)")):
+        fig, axes = plt.subplots(3, 3, figsize=(12, 9), sharex=True)
+        for i, m in enumerate(MASS_FACTORS):
+            for j, z in enumerate(DAMPING_RATIOS):
+                a = axes[i, j]
+                for c in ("pac", "sota"):
+                    sig = _load_cell(out_dir, Cell(c, m, z).name)
+                    if sig is None:
+                        continue
+                    t, e_p, e_v = impedance_errors(sig)
+                    a.plot(t, e_p if which == "e_p" else e_v, color=colors[c], label=labels[c],
+                           lw=1)
+                a.set_title(rf"$\bar m$ = {m:g} m, $\zeta$ = {z:g}", fontsize=9)
+                a.axhline(0.0, color="k", lw=0.5)
+                if j == 0:
+                    a.set_ylabel(title)
+        axes[0, 0].legend(fontsize=8)
+        fig.suptitle(f"Fig. 5: {title} against the ideal impedance")
+        path = out_dir / f"fig5_{which}.png"
+        save_figure(fig, path)
+        written.append(path)
+    # Fig. 6: mbar = 0.1 m, zeta = 1.5
+    fig, ax = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    for c, ls in (("pac", "-"), ("sota", "--")):
+        sig = _load_cell(out_dir, Cell(c, 0.1, 1.5).name)
+        if sig is None:
+            continue
+        th = sig["thrust"]
+        for i in range(3):
+            ax[0].plot(th.t, th.data[:, i], ls, color=f"C{i}", label=f"{labels[c]} rotor {i + 1}")
+        t, fx = actuator_force_x(sig, base.robot)
+        ax[1].plot(t, fx, ls, color=colors[c], label=labels[c])
+    ax[0].set_ylabel("thrust (N)")
+    ax[0].legend(fontsize=7, ncol=2)
+    ax[1].set_ylabel("rotor force along $x_W$ (N)")
+    ax[1].set_xlabel("t (s)")
+    ax[1].legend()
+    fig.suptitle(r"Fig. 6: $\bar m$ = 0.1 m, $\zeta$ = 1.5")
+    save_figure(fig, out_dir / "fig6_thrusts.png")
+    written.append(out_dir / "fig6_thrusts.png")
+    return written
