@@ -1,4 +1,4 @@
-"""The ``apc`` command line: run scenarios, sweep the impedance, render diagrams.
+"""The ``apc`` command line: run scenarios, sweep the impedance, render diagrams, reports.
 
 ``main()`` only parses arguments; the work is done by :func:`apc_drake.scenarios.run.run`
 and the other library functions.
@@ -31,7 +31,16 @@ def cmd_run(args) -> int:
 
     scenario = _load(args)
     out = args.out or Path("results") / f"{scenario.name}_{scenario.controller}"
-    result = run(scenario, out_dir=out, progress=not args.quiet)
+    meshcat = None
+    if args.meshcat:
+        from pydrake.geometry import Meshcat
+
+        meshcat = Meshcat()
+        print(f"Meshcat: open {meshcat.web_url()} in a browser", flush=True)
+    result = run(scenario, out_dir=out, progress=not args.quiet, meshcat=meshcat,
+                 record=args.record)
+    if args.record:
+        print(f"Meshcat recording in {args.record}")
     m = result.metrics
     print(f"results in {out}")
     keys = ("e_p_rms", "e_p_max", "e_v_rms", "e_v_max", "solve_ms_median", "solve_ms_p99",
@@ -84,6 +93,14 @@ def cmd_diagram(args) -> int:
     return 0
 
 
+def cmd_report(args) -> int:
+    from apc_drake.analysis.report import write_report
+
+    for folder in args.folders:
+        print(f"wrote {write_report(folder)}")
+    return 0
+
+
 def cmd_capacity(args) -> int:
     from apc_drake.hexarotor.allocation import allocation_condition_number, push_capacity
 
@@ -106,6 +123,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scenario_args(p)
     p.add_argument("--out", type=Path, help="results folder (default results/NAME_CONTROLLER)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument("--meshcat", action="store_true", help="show the run live in Meshcat")
+    p.add_argument("--record", type=Path, metavar="FILE.html",
+                   help="save a self-contained Meshcat recording of the run")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("sweep", help="the Fig. 5 impedance sweep (apparent mass x damping "
@@ -121,6 +141,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True, help="output file: .svg, .png or .dot")
     p.add_argument("--depth", type=int, default=1, help="subsystem depth to expand")
     p.set_defaults(func=cmd_diagram)
+
+    p = sub.add_parser("report", help="write report.md for run or sweep folders")
+    p.add_argument("folders", nargs="+", type=Path, help="results folders")
+    p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("capacity", help="allocation conditioning and push capacity of the robot")
     _add_scenario_args(p)

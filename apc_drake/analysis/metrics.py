@@ -103,3 +103,68 @@ def compute_metrics(scenario: Scenario, signals: dict, wall_time: float,
     return m
 
 
+
+
+CONTACT_THRESHOLD = 0.05
+"""Normal force (N) above which the tool counts as in contact."""
+SETTLE_TIME = 1.0
+"""Seconds after a reference move before its steady window starts."""
+
+
+def pitch_angles(quaternions: np.ndarray) -> np.ndarray:
+    """Pitch (rad, about y, positive nose down for a tool along +x) of w-first quaternions."""
+    w, x, y, z = quaternions.T
+    return np.arcsin(np.clip(2.0 * (w * y - z * x), -1.0, 1.0))
+
+
+def steady_windows(scenario: Scenario, t_end: float) -> list[tuple[float, float]]:
+    """Windows where the reference holds still after a move: from the end of each move
+    plus :data:`SETTLE_TIME` to the start of the next move (or the end of the run)."""
+    wp = np.asarray(scenario.reference.waypoints, float).reshape(-1, 4)
+    windows = []
+    for i in range(1, len(wp)):
+        if np.all(wp[i, 1:] == wp[i - 1, 1:]):
+            continue                     # not the end of a move
+        start = wp[i, 0] + SETTLE_TIME
+        stop = t_end
+        for j in range(i + 1, len(wp)):  # the next move starts at wp[j - 1, 0]
+            if np.any(wp[j, 1:] != wp[j - 1, 1:]):
+                stop = wp[j - 1, 0]
+                break
+        if stop > start:
+            windows.append((float(start), float(min(stop, t_end))))
+    return windows
+
+
+def contact_metrics(scenario: Scenario, signals: dict) -> dict:
+    """Wall-contact metrics: first contact, contact losses, steady normal force, pitch."""
+    f = signals["force"]
+    normal = -f.data[:, 0]            # the wall pushes the tool along -x_W
+    t = f.t
+    in_contact = normal > CONTACT_THRESHOLD
+    m: dict = {}
+    if not np.any(in_contact):
+        m.update(first_contact_time=None, contact_losses=0, contact_loss_duration=0.0,
+                 peak_force=float(np.max(normal, initial=0.0)))
+    else:
+        first = int(np.argmax(in_contact))
+        m["first_contact_time"] = float(t[first])
+        after = in_contact[first:]
+        losses = int(np.sum(after[:-1] & ~after[1:]))
+        dt = np.diff(t).mean() if len(t) > 1 else 0.0
+        m["contact_losses"] = losses
+        m["contact_loss_duration"] = float(np.sum(~after) * dt)
+        m["peak_force"] = float(np.max(normal))
+    windows = []
+    for i, (a, b) in enumerate(steady_windows(scenario, float(t[-1]))):
+        sel = (t >= a) & (t <= b)
+        if not np.any(sel):
+            continue
+        fn = normal[sel]
+        windows.append({"start": a, "end": b, "normal_force_mean": float(np.mean(fn)),
+                        "normal_force_std": float(np.std(fn)),
+                        "normal_force_peak_to_peak": float(np.ptp(fn))})
+    m["steady_windows"] = windows
+    st = signals["state"]
+    m["max_pitch_deg"] = float(np.rad2deg(np.max(np.abs(pitch_angles(st.data[:, 6:10])))))
+    return m

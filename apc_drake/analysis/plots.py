@@ -70,7 +70,10 @@ def plot_run(scenario, signals: dict, out_dir) -> list[Path]:
     fig.suptitle(f"{scenario.name}: controller {scenario.controller}")
     path = out_dir / "run.png"
     save_figure(fig, path)
-    return [path]
+    paths = [path]
+    if scenario.wall.enabled:
+        paths += plot_wall(scenario, signals, out_dir)
+    return paths
 
 
 def _load_cell(out_dir: Path, name: str):
@@ -165,3 +168,78 @@ def plot_sweep_figures(out_dir, base) -> list[Path]:
     save_figure(fig, out_dir / "fig6_thrusts.png")
     written.append(out_dir / "fig6_thrusts.png")
     return written
+
+
+def _shade_contact(ax, t, in_contact):
+    """Shade the in-contact intervals."""
+    edges = np.flatnonzero(np.diff(np.r_[0, in_contact.astype(int), 0]))
+    for a, b in zip(edges[::2], edges[1::2]):
+        ax.axvspan(t[a], t[min(b, len(t) - 1)], color="0.85", lw=0, zorder=0)
+
+
+def plot_wall(scenario, signals: dict, out_dir) -> list[Path]:
+    """Fig. 8 (reference, modified reference, pitch, normal force, thrusts, contact shaded)
+    and Fig. 9 (the NMPC's predicted modified reference and position at successive
+    instants)."""
+    from apc_drake.analysis.metrics import CONTACT_THRESHOLD, pitch_angles
+    from apc_drake.hexarotor.model import X
+
+    out_dir = Path(out_dir)
+    st, ref, f, th = signals["state"], signals["reference"], signals["force"], signals["thrust"]
+    n = min(len(st.t), len(ref.t), len(f.t))
+    t = st.t[:n]
+    normal = -f.data[:n, 0]
+    contact = normal > CONTACT_THRESHOLD
+    fig, ax = plt.subplots(4, 1, figsize=(8, 10), sharex=True)
+    for a in ax:
+        _shade_contact(a, t, contact)
+    ax[0].plot(t, ref.data[:n, REF.p.start], "k:", label="reference $p_{r,x}$")
+    if "impedance_state" in signals:
+        imp = signals["impedance_state"]
+        ax[0].plot(imp.t, np.interp(imp.t, t, ref.data[:n, REF.p.start]) + imp.col("delta_x"),
+                   "--", color="tab:orange", label=r"modified reference $p_{r,x} + \delta_x$")
+    ax[0].plot(t, st.col("p_WE_x")[:n], color="tab:blue", label="tool tip $p_x$")
+    ax[0].axhline(scenario.wall.face_x, color="tab:brown", lw=1.0, label="wall face")
+    ax[0].set_ylabel("x (m)")
+    ax[0].legend(fontsize=8)
+    ax[1].plot(t, np.rad2deg(pitch_angles(st.data[:n, 6:10])))
+    ax[1].set_ylabel("pitch (deg)")
+    ax[2].plot(t, normal)
+    ax[2].set_ylabel("normal force (N)")
+    for i in range(6):
+        ax[3].plot(th.t, th.data[:, i], label=f"rotor {i + 1}", lw=1)
+    r = scenario.robot
+    ax[3].axhline(r.thrust_min, color="k", ls=":", lw=0.8)
+    ax[3].axhline(r.thrust_max, color="k", ls=":", lw=0.8)
+    ax[3].set_ylabel("thrust (N)")
+    ax[3].set_xlabel("t (s)  (shaded: in contact)")
+    ax[3].legend(fontsize=7, ncol=3)
+    fig.suptitle(f"Fig. 8: wall push, controller {scenario.controller}")
+    paths = [out_dir / "fig8_wall.png"]
+    save_figure(fig, paths[0])
+    if "prediction" in signals:
+        pred = signals["prediction"]
+        N = scenario.nmpc.num_intervals
+        h = scenario.nmpc.interval
+        width = pred.data.shape[1] // (N + 1)
+        instants = [x for x in (1.0, 1.5, 2.0, 3.0, 12.0, 12.5, 13.0, 14.0)
+                    if x < pred.t[-1]]
+        fig, ax = plt.subplots(1, 1, figsize=(9, 5))
+        for k, t0 in enumerate(instants):
+            i = int(np.argmin(np.abs(pred.t - t0)))
+            rows = pred.data[i].reshape(N + 1, width)
+            tt = pred.t[i] + h * np.arange(N + 1)
+            j = int(np.argmin(np.abs(ref.t - pred.t[i])))
+            p_r = ref.data[j].reshape(N + 1, REF.size)[:, REF.p.start]
+            color = f"C{k % 10}"
+            ax.plot(tt, rows[:, X.p.start], "-", color=color, label=f"t = {pred.t[i]:.1f} s")
+            ax.plot(tt, p_r + rows[:, X.size], "--", color=color)
+        ax.axhline(scenario.wall.face_x, color="tab:brown", lw=1.0)
+        ax.set_xlabel("t (s)")
+        ax.set_ylabel("x (m)")
+        ax.set_title("Fig. 9: predicted position (solid) and predicted modified reference "
+                     "(dashed) over the horizon")
+        ax.legend(fontsize=8, ncol=2)
+        paths.append(out_dir / "fig9_prediction.png")
+        save_figure(fig, paths[-1])
+    return paths

@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 from apc_drake import io as aio
-from apc_drake.config import ImpedanceConfig, Scenario, validate
+from apc_drake.config import ImpedanceConfig, Scenario, dump_scenario, load_scenario, validate
 
 MASS_FACTORS = (0.1, 1.0, 10.0)
 DAMPING_RATIOS = (0.5, 1.0, 1.5)
@@ -53,10 +53,11 @@ def cell_scenario(base: Scenario, cell: Cell) -> Scenario:
 
 
 def _run_cell(args):
-    base, cell, out = args
+    base_yaml, cell, out = args   # YAML text: Drake's config types do not pickle
     from apc_drake.scenarios.run import run
 
     t0 = time.perf_counter()
+    base = load_scenario(data=base_yaml)
     result = run(cell_scenario(base, cell), out_dir=out, progress=False)
     return cell, result.metrics, time.perf_counter() - t0
 
@@ -66,7 +67,8 @@ def run_sweep(base: Scenario, out_dir, jobs: int = 2, progress: bool = True) -> 
     ``{Cell: metrics}``."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    todo = [(base, c, out_dir / c.name) for c in cells()]
+    base_yaml = dump_scenario(base)
+    todo = [(base_yaml, c, out_dir / c.name) for c in cells()]
     results = {}
     t0 = time.perf_counter()
     ctx = multiprocessing.get_context("spawn")

@@ -17,9 +17,10 @@ is a Levenberg-Marquardt term on the *step*: it vanishes at convergence, so it d
 change the solution of the OCP, and it keeps the QP well enough conditioned for OSQP.
 
 Failure handling: a QP that fails, hits its iteration cap or returns non-finite values
-is rejected; :class:`NmpcController` then applies the shifted previous solution,
+(or whose linearization is not finite) is rejected; :class:`NmpcController` then applies the shifted previous solution,
 counts the failure and, after ``max_consecutive_failures`` in a row, resets the warm
-start to a hover-like guess.  Non-finite state, force or reference inputs are treated
+start to a hover-like guess; a warm start that has diverged (non-finite, or beyond
+:data:`DIVERGED`) is replaced by the cold-start guess at once.  Non-finite state, force or reference inputs are treated
 the same way (status ``invalid_input``) instead of raising inside the control loop.
 """
 
@@ -37,6 +38,9 @@ from apc_drake.nmpc.ocp import OcpModel
 
 QP_SOLVERS = {"osqp": OsqpSolver, "clarabel": ClarabelSolver, "scs": ScsSolver}
 """QP back-ends by name (any Drake solver that accepts a convex QP)."""
+
+DIVERGED = 1e6
+"""A warm start with any entry beyond this magnitude is discarded (cold start)."""
 
 STATUS_OK = 0
 STATUS_QP_FAILED = 1
@@ -134,8 +138,12 @@ class RtiSolver:
             (tmin - gam).reshape(-1), (tmax - gam).reshape(-1))
         lo, hi = ocp.rate_bounds(Xg[:-1, X.gamma])
         self.rate_con.evaluator().set_bounds((lo - Ug).reshape(-1), (hi - Ug).reshape(-1))
-        self.cost.evaluator().UpdateCoefficients(H, g, 0.0, is_convex=True)
         t2 = time.perf_counter()
+        if not (np.all(np.isfinite(H)) and np.all(np.isfinite(g))):
+            # a diverged linearization point (e.g. RK4 unstable at a huge angular rate):
+            # report a failure without handing garbage to the QP solver
+            return QpResult(Xg, Ug, False, 0, t1 - t0, t2 - t1, 0.0, t2 - t0)
+        self.cost.evaluator().UpdateCoefficients(H, g, 0.0, is_convex=True)
         # --- QP
         result = self.solver.Solve(self.prog, self._zero_guess if du_guess is None else du_guess,
                                    self.options)
@@ -278,8 +286,12 @@ class NmpcController:
         if self.X is None:
             Xg, Ug = initial_guess(ocp, x0)
         else:
-            Xg, Ug = shift(ocp, self.X, self.U, self.period)
-        res = self.solver.step(x0, refs, Xg, Ug)
+            with np.errstate(all="ignore"):
+                Xg, Ug = shift(ocp, self.X, self.U, self.period)
+            if not (np.all(np.isfinite(Xg)) and np.all(np.abs(Xg) < DIVERGED)):
+                Xg, Ug = initial_guess(ocp, x0)   # the warm start diverged: cold start now
+        with np.errstate(all="ignore"):
+            res = self.solver.step(x0, refs, Xg, Ug)
         if not res.ok:
             Xg[0] = x0
             self.X, self.U = Xg, Ug

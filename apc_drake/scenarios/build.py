@@ -17,6 +17,8 @@ from __future__ import annotations
 import dataclasses as dc
 
 import numpy as np
+from pydrake.geometry import MeshcatVisualizer, MeshcatVisualizerParams
+from pydrake.multibody.meshcat import ContactVisualizer, ContactVisualizerParams
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource, LogVectorOutput
 
@@ -53,8 +55,13 @@ def initial_tool_position(scenario: Scenario) -> np.ndarray:
     return plant_state_to_model_state(state, np.zeros(6), np.zeros(3), scenario.robot)[X.p]
 
 
-def build_closed_loop(scenario: Scenario, prediction_log_period: float = 0.1) -> ClosedLoop:
-    """Build the diagram of ``scenario``; loggers record the signals in :data:`LOG_SIGNALS`."""
+def build_closed_loop(scenario: Scenario, prediction_log_period: float = 0.1,
+                      meshcat=None) -> ClosedLoop:
+    """Build the diagram of ``scenario``; loggers record the signals in :data:`LOG_SIGNALS`.
+
+    With a ``pydrake.geometry.Meshcat``, the robot and the wall are drawn there
+    (``MeshcatVisualizer``) with the contact forces as arrows (``ContactVisualizer``).
+    """
     builder = DiagramBuilder()
     hx = add_hexarotor_plant(builder, scenario)
     plant = hx.plant
@@ -106,6 +113,11 @@ def build_closed_loop(scenario: Scenario, prediction_log_period: float = 0.1) ->
     log("force", tool_force.get_output_port(), log_period)
     log("reference", reference.get_output_port(), log_period)
     log("ideal_impedance", ideal.get_output_port(), log_period)
+    if meshcat is not None:
+        MeshcatVisualizer.AddToBuilder(builder, hx.scene_graph, meshcat,
+                                       MeshcatVisualizerParams(publish_period=1.0 / 30.0))
+        ContactVisualizer.AddToBuilder(builder, plant, meshcat, ContactVisualizerParams(
+            publish_period=1.0 / 30.0, newtons_per_meter=20.0, force_threshold=0.05))
     diagram = builder.Build()
     diagram.set_name(f"closed_loop_{scenario.name}")
     return ClosedLoop(diagram, scenario, plant, hx, controller, reference, loggers)

@@ -19,7 +19,8 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import EventStatus
 
 from apc_drake import io as aio
-from apc_drake.analysis.metrics import Signal, compute_metrics, solve_time_table
+from apc_drake.analysis.metrics import (Signal, compute_metrics, contact_metrics,
+                                        solve_time_table)
 from apc_drake.config import Scenario, dump_scenario, validate
 from apc_drake.control.blocks import SOLVER_STATUS_FIELDS
 from apc_drake.hexarotor.model import X
@@ -76,20 +77,37 @@ def _crash_reason(plant_state: np.ndarray, floor: float) -> str | None:
 
 
 def run(scenario: Scenario, out_dir: str | Path | None = None, progress: bool = True,
-        plots: bool = True) -> RunResult:
+        plots: bool = True, meshcat=None, record: str | Path | None = None) -> RunResult:
     """Simulate ``scenario``; with ``out_dir`` write the results folder there.
 
     Progress goes to stderr (one line per 10 % of simulated time).  A ``Simulator``
     monitor ends the run early when the robot crashes (tilt beyond 60 deg, the body
-    below 0.05 m, or a non-finite state); ``metrics["crashed"]`` then says why.
+    below 0.05 m, a non-finite state, or the airframe itself touching the wall);
+    ``metrics["crashed"]``, ``crash_time`` and ``crash_reason`` then say so.
+
+    ``meshcat`` (a ``pydrake.geometry.Meshcat``) shows the run live; ``record`` saves a
+    self-contained Meshcat recording (``StaticHtml``) to that HTML file.
     """
     validate(scenario)
-    loop = build_closed_loop(scenario)
+    if record is not None and meshcat is None:
+        from pydrake.geometry import Meshcat
+
+        meshcat = Meshcat()
+    loop = build_closed_loop(scenario, meshcat=meshcat)
     diagram = loop.diagram
     simulator = Simulator(diagram)
     simulator.set_target_realtime_rate(0.0)
     context = simulator.get_mutable_context()
     plant = loop.plant
+    body_index = loop.hexarotor.body.index()
+
+    def _body_contact(results):
+        for i in range(results.num_point_pair_contacts()):
+            info = results.point_pair_contact_info(i)
+            if body_index in (info.bodyA_index(), info.bodyB_index()):
+                return "the airframe touched the wall"
+        return None
+
     duration = scenario.simulation.duration
     crash = {"reason": None, "time": None}
     next_report = [0.1 * duration]
@@ -97,8 +115,11 @@ def run(scenario: Scenario, out_dir: str | Path | None = None, progress: bool = 
 
     def monitor(root_context):
         t = root_context.get_time()
-        state = plant.GetPositionsAndVelocities(plant.GetMyContextFromRoot(root_context))
+        plant_context = plant.GetMyContextFromRoot(root_context)
+        state = plant.GetPositionsAndVelocities(plant_context)
         reason = _crash_reason(state, floor=0.05)
+        if reason is None and scenario.wall.enabled:
+            reason = _body_contact(plant.get_contact_results_output_port().Eval(plant_context))
         if reason is not None:
             crash["reason"], crash["time"] = reason, t
             return EventStatus.ReachedTermination(diagram, f"crashed: {reason}")
@@ -111,8 +132,14 @@ def run(scenario: Scenario, out_dir: str | Path | None = None, progress: bool = 
         return EventStatus.Succeeded()
 
     simulator.set_monitor(monitor)
+    if record is not None:
+        meshcat.StartRecording(frames_per_second=30.0, set_visualizations_while_recording=False)
     simulator.Initialize()
     simulator.AdvanceTo(duration)
+    if record is not None:
+        meshcat.StopRecording()
+        meshcat.PublishRecording()
+        aio.write_text(record, meshcat.StaticHtml())
     wall = time.perf_counter() - t_wall0
     sim_time = context.get_time()
 
@@ -124,6 +151,8 @@ def run(scenario: Scenario, out_dir: str | Path | None = None, progress: bool = 
         signals[name] = Signal(log.sample_times().copy(), data,
                                _columns(name, data.shape[1], N))
     metrics = compute_metrics(scenario, signals, wall, sim_time)
+    if scenario.wall.enabled:
+        metrics.update(contact_metrics(scenario, signals))
     metrics["crashed"] = crash["reason"] is not None
     metrics["crash_time"] = crash["time"]
     metrics["crash_reason"] = crash["reason"]

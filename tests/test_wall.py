@@ -1,0 +1,128 @@
+"""Wall contact sanity: static push, FT reading against contact results, no early contact,
+crash detection, reports and the Meshcat recording."""
+
+import json
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
+
+from apc_drake.analysis.report import write_report
+from apc_drake.config import GRAVITY, load_scenario
+from apc_drake.hexarotor.allocation import allocation_matrices, hover_thrusts
+from apc_drake.hexarotor.plant import add_hexarotor_plant
+from apc_drake.scenarios.contact import ToolContactForce
+from apc_drake.scenarios.run import run
+from conftest import ROOT
+
+WALL = ROOT / "diagrams" / "wall_push.yaml"
+
+
+def _static_push(push_force: float, gap: float = 0.002, duration: float = 3.0):
+    """Open-loop rotors set to hover + push_force along +x_W; the tip starts ``gap`` from
+    the wall.  Returns (times, tip x, contact force on the tool, FT wrench)."""
+    scenario = load_scenario(WALL, overrides=[
+        "{simulation: {initial_position: [%r, 0.0, 1.0]}}" % (0.45 - 0.4 - gap)])
+    G_f, G_tau = allocation_matrices(scenario.robot)
+    gamma = hover_thrusts(scenario.robot) + np.linalg.solve(
+        np.vstack([G_f, G_tau]), [push_force, 0, 0, 0, 0, 0])
+    builder = DiagramBuilder()
+    hx = add_hexarotor_plant(builder, scenario, initial_thrust=gamma)
+    contact = builder.AddSystem(ToolContactForce(hx.tool_tip.index()))
+    builder.Connect(hx.plant.get_contact_results_output_port(), contact.get_input_port(0))
+    diagram = builder.Build()
+    simulator = Simulator(diagram)
+    ctx = simulator.get_mutable_context()
+    hx.actuators.get_input_port().FixValue(hx.actuators.GetMyContextFromRoot(ctx), np.zeros(6))
+    hx.force_applier.get_input_port().FixValue(hx.force_applier.GetMyContextFromRoot(ctx),
+                                               np.zeros(3))
+    contact.get_input_port(1).FixValue(contact.GetMyContextFromRoot(ctx), np.zeros(3))
+    rows = []
+    for t in np.arange(0.0, duration, 0.005):
+        simulator.AdvanceTo(t)
+        pc = hx.plant.GetMyContextFromRoot(ctx)
+        p_tip = hx.plant.EvalBodyPoseInWorld(pc, hx.tool_tip).translation()
+        f = contact.get_output_port().Eval(contact.GetMyContextFromRoot(ctx))
+        ft = hx.ft_wrench.get_output_port().Eval(hx.ft_wrench.GetMyContextFromRoot(ctx))
+        rows.append(np.r_[t, p_tip[0], f, ft])
+    return np.array(rows), scenario
+
+
+def test_static_push_gives_the_pushed_force():
+    rows, scenario = _static_push(3.0)
+    t, x_tip, f, ft = rows[:, 0], rows[:, 1], rows[:, 2:5], rows[:, 5:11]
+    steady = t > 2.0
+    np.testing.assert_allclose(-f[steady, 0], 3.0, atol=0.02)
+    np.testing.assert_allclose(f[steady, 1:], 0.0, atol=0.02)
+    # no contact before the tip reaches the wall face
+    before = x_tip < 0.45 - 1e-4
+    assert np.any(before)
+    np.testing.assert_array_equal(f[before], 0.0)
+    # the FT joint reads the force of the body on the tip: minus the contact force plus
+    # the tip's weight (E is aligned with W here up to the small settled pitch)
+    m_tip = scenario.robot.tool_tip_mass
+    np.testing.assert_allclose(ft[steady, 3:], -f[steady] + [0, 0, m_tip * GRAVITY], atol=0.05)
+
+
+def test_wall_scenario_metrics_and_report(tmp_path):
+    scenario = load_scenario(WALL, overrides=["{simulation: {duration: 3.5}}"])
+    result = run(scenario, out_dir=tmp_path / "wall", progress=False)
+    m = result.metrics
+    assert not m["crashed"], m["crash_reason"]
+    assert m["first_contact_time"] is not None and 1.0 < m["first_contact_time"] < 2.5
+    for key in ("contact_losses", "contact_loss_duration", "peak_force", "max_pitch_deg",
+                "steady_windows", "thrust_saturated_fraction", "rate_saturated_fraction"):
+        assert key in m
+    (window,) = m["steady_windows"]
+    assert window["start"] == pytest.approx(3.0)
+    assert window["normal_force_mean"] > 1.0
+    for name in ("fig8_wall.png", "fig9_prediction.png", "run.png"):
+        assert (tmp_path / "wall" / name).is_file()
+    report = write_report(tmp_path / "wall").read_text()
+    assert "first_contact_time" in report and "fig8_wall.png" in report
+    assert "```yaml" in report
+    assert json.loads((tmp_path / "wall" / "metrics.json").read_text())["crashed"] is False
+
+
+def test_airframe_touching_the_wall_ends_the_run():
+    # the wall face 0.1 m in front of the body origin: behind the tool tip, so the hub hits
+    scenario = load_scenario(WALL, overrides=[
+        "{controller: none, wall: {face_x: 0.1}, simulation: {duration: 1.0, "
+        "initial_position: [-0.045, 0.0, 1.0]}}"])
+    result = run(scenario, progress=False)
+    assert result.metrics["crashed"]
+    assert "wall" in result.metrics["crash_reason"]
+    assert result.metrics["sim_time"] < 0.5
+
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="Chromium is not installed (Debian package "
+                                             "'chromium'; .ci/run installs it)")
+def test_meshcat_recording_renders_in_headless_chromium(tmp_path):
+    html = tmp_path / "wall.html"
+    scenario = load_scenario(WALL, overrides=["{simulation: {duration: 0.3}}"])
+    run(scenario, progress=False, plots=False, record=html)
+    text = html.read_text()
+    assert "<html" in text.lower() and len(text) > 10_000
+    shot = tmp_path / "shot.png"
+    profile = tmp_path / "profile"
+    profile.mkdir()
+    subprocess.run([CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu",
+                    "--disable-background-networking", "--disable-component-update",
+                    "--disable-sync", "--no-first-run", f"--user-data-dir={profile}",
+                    "--window-size=800,600", "--virtual-time-budget=5000",
+                    f"--screenshot={shot}", html.as_uri()],
+                   check=True, capture_output=True, timeout=120)
+    import matplotlib.image
+
+    img = matplotlib.image.imread(shot)
+    assert img.shape[0] > 100 and img.shape[1] > 100
+    # not blank: many distinct colours, not one flat fill
+    flat = img[..., :3].reshape(-1, 3)
+    assert np.std(flat) > 0.02
+    assert len(np.unique((flat * 255).astype(int), axis=0)) > 20
