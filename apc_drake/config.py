@@ -207,6 +207,94 @@ class WallConfig:
 
 
 @dc.dataclass
+class ImuConfig:
+    """IMU (gyroscope + accelerometer) at the body origin, axes of B.
+
+    Defaults: a flight-controller MEMS IMU (Bosch BMI088 class) with the noise densities
+    raised about 3x for rotor vibration.
+    """
+
+    rate: float = 500.0
+    """Sample rate (Hz)."""
+    gyro_noise_density: float = 5.0e-4
+    """rad/s/sqrt(Hz)."""
+    accel_noise_density: float = 5.0e-3
+    """m/s^2/sqrt(Hz)."""
+    gyro_bias_random_walk: float = 2.0e-5
+    """rad/s^2/sqrt(Hz)."""
+    accel_bias_random_walk: float = 2.0e-4
+    """m/s^3/sqrt(Hz)."""
+    gyro_bias_initial: float = 0.005
+    """Standard deviation of the initial gyro bias per axis (rad/s)."""
+    accel_bias_initial: float = 0.05
+    """Standard deviation of the initial accelerometer bias per axis (m/s^2)."""
+
+
+@dc.dataclass
+class MocapConfig:
+    """Motion capture of the body pose."""
+
+    rate: float = 150.0
+    """Sample rate (Hz)."""
+    position_noise: float = 5.0e-4
+    """Standard deviation per axis (m)."""
+    attitude_noise: float = 0.2
+    """Standard deviation per axis of the attitude error (deg)."""
+    latency: float = 0.0
+    """Delay of each sample (s)."""
+    dropouts: list[list[float]] = dc.field(default_factory=list)
+    """[start, end] windows (s) with no samples."""
+
+
+@dc.dataclass
+class FtConfig:
+    """6-axis force/torque sensor at E and its signal chain."""
+
+    rate: float = 1000.0
+    """Sample rate (Hz)."""
+    force_noise: float = 0.05
+    """Standard deviation per axis (N)."""
+    torque_noise: float = 0.005
+    """Standard deviation per axis (N m)."""
+    cutoff: float = 10.0
+    """Butterworth cut-off (Hz)."""
+    order: int = 2
+    """Butterworth order."""
+    deadband: float = 0.2
+    """Deadband half-width per axis after the filter (N)."""
+
+
+@dc.dataclass
+class UkfConfig:
+    """The Unscented Kalman Filter fusing IMU and motion capture."""
+
+    rate: float = 250.0
+    """Update rate (Hz)."""
+    alpha: float = 1.0
+    """Sigma-point spread (scaled unscented transform)."""
+    beta: float = 2.0
+    kappa: float = 0.0
+    initial_position_std: float = 0.01
+    initial_velocity_std: float = 0.05
+    initial_attitude_std: float = 2.0
+    """deg."""
+    process_noise_scale: float = 1.0
+    """Multiplies the IMU noise densities in the process noise."""
+
+
+@dc.dataclass
+class SensorsConfig:
+    """Sensor models and the estimator (used with ``estimation: true``)."""
+
+    seed: int = 1
+    """Seed of every noise generator."""
+    imu: ImuConfig = dc.field(default_factory=ImuConfig)
+    mocap: MocapConfig = dc.field(default_factory=MocapConfig)
+    ft: FtConfig = dc.field(default_factory=FtConfig)
+    ukf: UkfConfig = dc.field(default_factory=UkfConfig)
+
+
+@dc.dataclass
 class SimulationConfig:
     """Simulation set-up."""
 
@@ -236,12 +324,14 @@ class Scenario:
     external_force: ExternalForceConfig = dc.field(default_factory=ExternalForceConfig)
     wall: WallConfig = dc.field(default_factory=WallConfig)
     estimation: str = "perfect"
-    """"perfect": the controller reads the plant's true state and the true force."""
+    """"perfect": the controller reads the plant's true state and the true force;
+    "true": the UKF estimate and the filtered force/torque-sensor reading."""
+    sensors: SensorsConfig = dc.field(default_factory=SensorsConfig)
     simulation: SimulationConfig = dc.field(default_factory=SimulationConfig)
 
 
 CONTROLLERS = ("none", "pac", "sota")
-ESTIMATION = ("perfect",)
+ESTIMATION = ("perfect", "true")
 
 
 def _positive(path: str, value) -> None:
@@ -341,6 +431,28 @@ def validate(s: Scenario) -> Scenario:
         if wp[0] <= last_t:
             raise ConfigError(f"reference.waypoints[{i}]: times must increase, got t = {wp[0]}")
         last_t = wp[0]
+    se = s.sensors
+    for name in ("imu.rate", "imu.gyro_noise_density", "imu.accel_noise_density",
+                 "mocap.rate", "ft.rate", "ft.cutoff", "ukf.rate"):
+        group, field = name.split(".")
+        _positive(f"sensors.{name}", getattr(getattr(se, group), field))
+    for name in ("imu.gyro_bias_random_walk", "imu.accel_bias_random_walk",
+                 "imu.gyro_bias_initial", "imu.accel_bias_initial", "mocap.position_noise",
+                 "mocap.attitude_noise", "mocap.latency", "ft.force_noise", "ft.torque_noise",
+                 "ft.deadband"):
+        group, field = name.split(".")
+        v = getattr(getattr(se, group), field)
+        if not (np.isfinite(v) and v >= 0):
+            raise ConfigError(f"sensors.{name}: must be finite and >= 0, got {v}")
+    if se.ft.cutoff >= 0.5 * se.ft.rate:
+        raise ConfigError(f"sensors.ft.cutoff: must be below the Nyquist frequency "
+                          f"{0.5 * se.ft.rate:g} Hz, got {se.ft.cutoff}")
+    if se.ft.order < 1:
+        raise ConfigError(f"sensors.ft.order: must be >= 1, got {se.ft.order}")
+    for i, w in enumerate(se.mocap.dropouts):
+        if len(w) != 2 or not w[0] < w[1]:
+            raise ConfigError(f"sensors.mocap.dropouts[{i}]: needs [start, end] with "
+                              f"start < end, got {w!r}")
     ef = s.external_force
     _length("external_force.force", ef.force, 3)
     if not np.all(np.isfinite(ef.force)):

@@ -1,0 +1,1 @@
+"""Sensor models (IMU, motion capture, force/torque chain) and the UKF."""

@@ -1,0 +1,329 @@
+"""Sensor models, the UKF block and the force/torque signal chain, as Drake systems.
+
+Every sampled block owns its rate (a periodic discrete update) and its discrete state.
+Noise is drawn from a generator seeded by ``(seed, stream, sample index)``, so a run is
+reproducible and a context fully determines the noise to come.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import scipy.signal
+from pydrake.systems.framework import LeafSystem
+from pydrake.systems.primitives import LinearSystem
+
+from apc_drake.config import GRAVITY, FtConfig, ImuConfig, MocapConfig, RobotConfig, UkfConfig
+from apc_drake.hexarotor.model import quat_multiply, quat_to_rotation
+from apc_drake.sensing.ukf import NE, NX, Ukf, quat_exp
+
+ESTIMATOR_STATUS_FIELDS = ("imu_samples", "imu_rejected", "mocap_updates", "mocap_rejected")
+
+
+def _rng(seed: int, stream: int, index: int) -> np.random.Generator:
+    return np.random.Generator(np.random.PCG64([int(seed), int(stream), int(index)]))
+
+
+class ImuModel(LeafSystem):
+    """Noise and drifting biases on Drake's ideal ``Gyroscope`` and ``Accelerometer``.
+
+    .. pydrake_system::
+
+        name: ImuModel
+        input_ports:
+        - gyro_ideal
+        - accel_ideal
+        output_ports:
+        - samples
+
+    Sampled at ``imu.rate``: ``gyro = w_B + b_g + n_g``, ``accel = f_B + b_a + n_a`` with
+    white noise of the configured densities (std = density * sqrt(rate)) and biases
+    doing random walks.  ``samples`` holds the last ``buffer`` samples as rows
+    ``[t, gyro (3), accel (3)]`` (oldest first; t = -1 marks an empty slot), so a slower
+    estimator can consume every sample.
+    """
+
+    STREAM = 1
+
+    def __init__(self, imu: ImuConfig, seed: int, buffer: int):
+        super().__init__()
+        self.cfg, self.seed, self.buffer = imu, int(seed), int(buffer)
+        self.period = 1.0 / imu.rate
+        rng = _rng(seed, self.STREAM, 2**40)
+        bias0 = np.r_[rng.normal(0.0, imu.gyro_bias_initial, 3),
+                      rng.normal(0.0, imu.accel_bias_initial, 3)]
+        self.DeclareVectorInputPort("gyro_ideal", 3)
+        self.DeclareVectorInputPort("accel_ideal", 3)
+        empty = np.zeros((self.buffer, 7))
+        empty[:, 0] = -1.0
+        self._samples = self.DeclareDiscreteState(empty.ravel())
+        self._bias = self.DeclareDiscreteState(bias0)
+        self._count = self.DeclareDiscreteState(1)
+        self.DeclarePeriodicDiscreteUpdateEvent(self.period, 0.0, self._update)
+        self.DeclareStateOutputPort("samples", self._samples)
+        self.DeclareStateOutputPort("bias", self._bias)
+
+    def _update(self, context, state):
+        k = int(context.get_discrete_state(self._count).get_value()[0])
+        rng = _rng(self.seed, self.STREAM, k)
+        c = self.cfg
+        bias = context.get_discrete_state(self._bias).get_value().copy()
+        rate = c.rate
+        bias[:3] += c.gyro_bias_random_walk * math.sqrt(self.period) * rng.normal(size=3)
+        bias[3:] += c.accel_bias_random_walk * math.sqrt(self.period) * rng.normal(size=3)
+        gyro = (self.get_input_port(0).Eval(context) + bias[:3]
+                + c.gyro_noise_density * math.sqrt(rate) * rng.normal(size=3))
+        accel = (self.get_input_port(1).Eval(context) + bias[3:]
+                 + c.accel_noise_density * math.sqrt(rate) * rng.normal(size=3))
+        rows = context.get_discrete_state(self._samples).get_value().reshape(self.buffer, 7)
+        rows = np.vstack([rows[1:], np.r_[context.get_time(), gyro, accel]])
+        state.get_mutable_vector(self._samples).SetFromVector(rows.ravel())
+        state.get_mutable_vector(self._bias).SetFromVector(bias)
+        state.get_mutable_vector(self._count).SetFromVector([k + 1])
+
+
+class MocapModel(LeafSystem):
+    """Motion capture of the body pose, with noise, latency and dropouts.
+
+    .. pydrake_system::
+
+        name: MocapModel
+        input_ports:
+        - plant_state
+        output_ports:
+        - sample
+
+    Every 1/rate s a sample ``[t_taken, p_WB (3), q_WB (4)]`` is taken (none inside a
+    dropout window) and delivered ``latency`` s later; ``sample`` holds the latest
+    delivered one (``t_taken = -1`` before the first).
+    """
+
+    STREAM = 2
+
+    def __init__(self, mocap: MocapConfig, seed: int):
+        super().__init__()
+        self.cfg, self.seed = mocap, int(seed)
+        self.period = 1.0 / mocap.rate
+        self.pending = int(math.ceil(mocap.latency / self.period)) + 1
+        self.DeclareVectorInputPort("plant_state", 13)
+        init = np.zeros((self.pending + 1, 8))
+        init[:, 0] = -1.0
+        # row 0: delivered sample; rows 1..: pending samples, oldest first
+        self._buf = self.DeclareDiscreteState(init.ravel())
+        self._count = self.DeclareDiscreteState(1)
+        self.DeclarePeriodicDiscreteUpdateEvent(self.period, 0.0, self._update)
+        self.DeclareVectorOutputPort("sample", 8, self._calc,
+                                     prerequisites_of_calc={self.discrete_state_ticket(self._buf)})
+
+    def _in_dropout(self, t: float) -> bool:
+        return any(a <= t < b for a, b in self.cfg.dropouts)
+
+    def _update(self, context, state):
+        t = context.get_time()
+        k = int(context.get_discrete_state(self._count).get_value()[0])
+        rows = context.get_discrete_state(self._buf).get_value().reshape(-1, 8).copy()
+        if not self._in_dropout(t):
+            rng = _rng(self.seed, self.STREAM, k)
+            x = self.get_input_port(0).Eval(context)
+            q = np.asarray(x[0:4]) / np.linalg.norm(x[0:4])
+            p = np.asarray(x[4:7]) + self.cfg.position_noise * rng.normal(size=3)
+            dq = quat_exp(np.deg2rad(self.cfg.attitude_noise) * rng.normal(size=3))
+            q = quat_multiply(q, dq)
+            pend = rows[1:]
+            rows[1:] = np.vstack([pend[1:], np.r_[t, p, q]])
+        # deliver the newest pending sample that is old enough
+        ready = [r for r in rows[1:] if r[0] >= 0.0 and r[0] <= t - self.cfg.latency + 1e-12]
+        if ready:
+            newest = max(ready, key=lambda r: r[0])
+            if newest[0] > rows[0, 0]:
+                rows[0] = newest
+        state.get_mutable_vector(self._buf).SetFromVector(rows.ravel())
+        state.get_mutable_vector(self._count).SetFromVector([k + 1])
+
+    def _calc(self, context, output):
+        output.SetFromVector(context.get_discrete_state(self._buf).get_value()[:8])
+
+
+class UkfEstimator(LeafSystem):
+    """The UKF of :mod:`apc_drake.sensing.ukf` at ``ukf.rate``.
+
+    .. pydrake_system::
+
+        name: UkfEstimator
+        input_ports:
+        - imu_samples
+        - mocap_sample
+        output_ports:
+        - estimated_state
+        - covariance
+        - estimator_status
+        - body_state
+
+    Each update propagates through every IMU sample newer than the last one used
+    (non-finite samples are skipped) and fuses the mocap sample if a new one arrived
+    (non-finite or outlying samples are rejected).  Outputs: ``estimated_state`` (13)
+    [p_WE, v_WE, q_WB, w_B] from the body estimate and the tool offset, with w_B the last
+    gyro sample minus the estimated bias; ``covariance`` (15x15, row-major, error state
+    [dp, dv, dtheta, db_g, db_a] of the body); ``estimator_status``
+    (:data:`ESTIMATOR_STATUS_FIELDS`, running counts); ``body_state`` (16) the nominal
+    state [p_WB, v_WB, q_WB, b_g, b_a].
+    """
+
+    def __init__(self, ukf: UkfConfig, imu: ImuConfig, mocap: MocapConfig, robot: RobotConfig,
+                 x0: np.ndarray, imu_buffer: int):
+        super().__init__()
+        self.filter = Ukf(ukf, imu, mocap, x0)
+        self.o_BE = np.asarray(robot.tool_offset, float)
+        self.period = 1.0 / ukf.rate
+        self.imu_buffer = int(imu_buffer)
+        self.DeclareVectorInputPort("imu_samples", 7 * self.imu_buffer)
+        self.DeclareVectorInputPort("mocap_sample", 8)
+        self._x = self.DeclareDiscreteState(self.filter.x)
+        self._P = self.DeclareDiscreteState(self.filter.P.ravel())
+        # [t of last IMU sample used, t of last mocap sample used, last gyro (3)]
+        self._aux = self.DeclareDiscreteState(np.r_[-1.0, -1.0, np.zeros(3)])
+        self._stats = self.DeclareDiscreteState(len(ESTIMATOR_STATUS_FIELDS))
+        self.DeclarePeriodicDiscreteUpdateEvent(self.period, 0.0, self._update)
+        deps = {self.discrete_state_ticket(self._x), self.discrete_state_ticket(self._aux)}
+        self.DeclareVectorOutputPort("estimated_state", 13, self._calc_estimate,
+                                     prerequisites_of_calc=deps)
+        self.DeclareStateOutputPort("covariance", self._P)
+        self.DeclareStateOutputPort("estimator_status", self._stats)
+        self.DeclareStateOutputPort("body_state", self._x)
+
+    def _update(self, context, state):
+        f = self.filter
+        f.x = context.get_discrete_state(self._x).get_value().copy()
+        f.P = context.get_discrete_state(self._P).get_value().reshape(NE, NE).copy()
+        aux = context.get_discrete_state(self._aux).get_value().copy()
+        stats = context.get_discrete_state(self._stats).get_value()
+        (f.stats.imu_samples, f.stats.imu_rejected, f.stats.mocap_updates,
+         f.stats.mocap_rejected) = (int(v) for v in stats)
+        rows = np.asarray(self.get_input_port(0).Eval(context)).reshape(self.imu_buffer, 7)
+        samples = []
+        t_prev = aux[0]
+        for r in rows:
+            if r[0] < 0.0 or r[0] <= aux[0]:
+                continue
+            dt = r[0] - t_prev if t_prev >= 0.0 else 0.0
+            if dt > 0.0:
+                samples.append((dt, r[1:4], r[4:7]))
+            if np.all(np.isfinite(r[1:4])):
+                aux[2:5] = r[1:4]
+            t_prev = r[0]
+        if t_prev > aux[0]:
+            aux[0] = t_prev
+        f.predict(samples)
+        m = np.asarray(self.get_input_port(1).Eval(context))
+        if m[0] >= 0.0 and m[0] > aux[1]:
+            aux[1] = m[0]
+            f.update_mocap(m[1:4], m[4:8])
+        state.get_mutable_vector(self._x).SetFromVector(f.x)
+        state.get_mutable_vector(self._P).SetFromVector(f.P.ravel())
+        state.get_mutable_vector(self._aux).SetFromVector(aux)
+        s = f.stats
+        state.get_mutable_vector(self._stats).SetFromVector(
+            [s.imu_samples, s.imu_rejected, s.mocap_updates, s.mocap_rejected])
+
+    def _calc_estimate(self, context, output):
+        x = context.get_discrete_state(self._x).get_value()
+        aux = context.get_discrete_state(self._aux).get_value()
+        q = x[6:10]
+        R = quat_to_rotation(q)
+        w_B = aux[2:5] - x[10:13]
+        o_W = R @ self.o_BE
+        out = np.empty(13)
+        out[0:3] = x[0:3] + o_W
+        out[3:6] = x[3:6] + np.cross(R @ w_B, o_W)
+        out[6:10] = q
+        out[10:13] = w_B
+        output.SetFromVector(out)
+
+
+class FtSensorModel(LeafSystem):
+    """Samples the ``ft_sensor`` joint reaction with noise and turns it into f_c in W.
+
+    .. pydrake_system::
+
+        name: FtSensorModel
+        input_ports:
+        - wrench
+        - estimated_state
+        output_ports:
+        - force
+        - status
+
+    ``wrench`` is :class:`apc_drake.hexarotor.plant.FtSensorWrench`'s [torque; force] of
+    the body on the tool tip at E, in E (= body axes).  Each sample adds noise, removes
+    the tool tip's weight and rotates with the *estimated* attitude:
+    ``f_c = -R_WB F_E + m_tip g z_W`` (the environment's force on the tip, quasi-static).
+    A non-finite sample is rejected (the previous value is held; ``status`` counts
+    [samples, rejected]).
+    """
+
+    STREAM = 3
+
+    def __init__(self, ft: FtConfig, robot: RobotConfig, seed: int):
+        super().__init__()
+        self.cfg, self.seed = ft, int(seed)
+        self.m_tip = robot.tool_tip_mass
+        self.period = 1.0 / ft.rate
+        self.DeclareVectorInputPort("wrench", 6)
+        self.DeclareVectorInputPort("estimated_state", 13)
+        self._f = self.DeclareDiscreteState(3)
+        self._status = self.DeclareDiscreteState(2)
+        self.DeclarePeriodicDiscreteUpdateEvent(self.period, 0.0, self._update)
+        self.DeclareStateOutputPort("force", self._f)
+        self.DeclareStateOutputPort("status", self._status)
+
+    def _update(self, context, state):
+        n, rejected = context.get_discrete_state(self._status).get_value()
+        rng = _rng(self.seed, self.STREAM, int(n))
+        F = np.asarray(self.get_input_port(0).Eval(context))[3:6]
+        F = F + self.cfg.force_noise * rng.normal(size=3)
+        q = np.asarray(self.get_input_port(1).Eval(context))[6:10]
+        if np.all(np.isfinite(F)) and np.all(np.isfinite(q)) and np.linalg.norm(q) > 0.5:
+            R = quat_to_rotation(q / np.linalg.norm(q))
+            f = -R @ F + np.array([0.0, 0.0, self.m_tip * GRAVITY])
+            state.get_mutable_vector(self._f).SetFromVector(f)
+        else:
+            rejected += 1
+        state.get_mutable_vector(self._status).SetFromVector([n + 1, rejected])
+
+
+def butterworth_state_space(ft: FtConfig):
+    """Discrete state-space (A, B, C, D) of the Butterworth low-pass for one channel."""
+    return scipy.signal.butter(ft.order, ft.cutoff, btype="low", fs=ft.rate, output="ss")
+
+
+def make_butterworth(ft: FtConfig, channels: int = 3) -> LinearSystem:
+    """The Butterworth low-pass of every channel as one discrete Drake ``LinearSystem``
+    at the sensor rate (coefficients from ``scipy.signal.butter``)."""
+    A, B, C, D = butterworth_state_space(ft)
+    I = np.eye(channels)
+    return LinearSystem(np.kron(I, A), np.kron(I, B), np.kron(I, C), np.kron(I, D),
+                        time_period=1.0 / ft.rate)
+
+
+class Deadband(LeafSystem):
+    """Per-axis deadband: ``y = sign(u) max(|u| - width, 0)`` (zero inside, continuous).
+
+    .. pydrake_system::
+
+        name: Deadband
+        input_ports:
+        - u
+        output_ports:
+        - y
+    """
+
+    def __init__(self, width: float, size: int = 3):
+        super().__init__()
+        self.width = float(width)
+        self.DeclareVectorInputPort("u", size)
+        self.DeclareVectorOutputPort("y", size, self._calc)
+
+    def _calc(self, context, output):
+        u = np.asarray(self.get_input_port(0).Eval(context))
+        output.SetFromVector(np.sign(u) * np.maximum(np.abs(u) - self.width, 0.0))

@@ -1,0 +1,194 @@
+"""Error-state Unscented Kalman Filter on the manifold of the body pose (plain numpy).
+
+Nominal state (16): ``p_WB`` (3), ``v_WB`` (3), ``q_WB`` (4, w first), gyro bias ``b_g``
+(3, rad/s), accelerometer bias ``b_a`` (3, m/s^2).  The covariance lives on the 15-d
+error state ``[dp, dv, dtheta, db_g, db_a]`` with the attitude error a rotation vector
+on the right (body side): ``q = q_hat ⊗ exp(dtheta)``.  Sigma points are drawn in
+the error space and retracted onto the manifold, so no sigma point is an invalid
+quaternion and the attitude mean is taken in the tangent space (plain Euclidean sigma
+points on a quaternion would be wrong).
+
+Propagation is driven by IMU samples (gyro and specific force in B); updates use motion
+capture position and attitude.  Drake systems wrap this in
+:class:`apc_drake.sensing.blocks.UkfEstimator`.
+"""
+
+from __future__ import annotations
+
+import dataclasses as dc
+
+import numpy as np
+
+from apc_drake.config import GRAVITY, ImuConfig, MocapConfig, UkfConfig
+from apc_drake.hexarotor.model import quat_multiply, quat_to_rotation
+
+NX = 16
+NE = 15
+G_W = np.array([0.0, 0.0, -GRAVITY])
+
+
+class E:
+    """Slices of the 15-d error state."""
+
+    p = slice(0, 3)
+    v = slice(3, 6)
+    th = slice(6, 9)
+    bg = slice(9, 12)
+    ba = slice(12, 15)
+
+
+def quat_exp(phi: np.ndarray) -> np.ndarray:
+    """exp of rotation vectors (...,3) -> unit quaternions (...,4)."""
+    phi = np.asarray(phi, float)
+    angle = np.linalg.norm(phi, axis=-1, keepdims=True)
+    half = 0.5 * angle
+    # sin(half)/angle, with its limit 1/2 at zero
+    k = np.where(angle > 1e-12, np.sin(half) / np.where(angle > 1e-12, angle, 1.0), 0.5)
+    return np.concatenate([np.cos(half), k * phi], axis=-1)
+
+
+def quat_log(q: np.ndarray) -> np.ndarray:
+    """log of unit quaternions (...,4) -> rotation vectors (...,3), shortest rotation."""
+    q = np.asarray(q, float)
+    q = np.where(q[..., :1] < 0.0, -q, q)
+    v = q[..., 1:]
+    s = np.linalg.norm(v, axis=-1, keepdims=True)
+    angle = 2.0 * np.arctan2(s, q[..., :1])
+    k = np.where(s > 1e-12, angle / np.where(s > 1e-12, s, 1.0), 2.0)
+    return k * v
+
+
+def retract(x: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """x ⊞ d for nominal states (...,16) and errors (...,15)."""
+    out = np.array(x, float, copy=True)
+    out[..., 0:6] += d[..., 0:6]
+    q = quat_multiply(x[..., 6:10], quat_exp(d[..., E.th]))
+    out[..., 6:10] = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    out[..., 10:16] += d[..., 9:15]
+    return out
+
+
+def local(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """y ⊟ x (the error d with x ⊞ d = y)."""
+    d = np.empty(np.broadcast_shapes(x.shape, y.shape)[:-1] + (NE,))
+    d[..., 0:6] = y[..., 0:6] - x[..., 0:6]
+    conj = x[..., 6:10] * np.array([1.0, -1.0, -1.0, -1.0])
+    d[..., E.th] = quat_log(quat_multiply(conj, y[..., 6:10]))
+    d[..., 9:15] = y[..., 10:16] - x[..., 10:16]
+    return d
+
+
+def imu_step(X: np.ndarray, gyro: np.ndarray, accel: np.ndarray, dt: float) -> np.ndarray:
+    """Strapdown propagation of nominal states (n,16) over one IMU sample."""
+    w = gyro - X[:, 10:13]
+    a_B = accel - X[:, 13:16]
+    R = quat_to_rotation(X[:, 6:10])
+    a_W = np.einsum("nij,nj->ni", R, a_B) + G_W
+    out = X.copy()
+    out[:, 0:3] += X[:, 3:6] * dt + 0.5 * a_W * dt * dt
+    out[:, 3:6] += a_W * dt
+    q = quat_multiply(X[:, 6:10], quat_exp(w * dt))
+    out[:, 6:10] = q / np.linalg.norm(q, axis=1, keepdims=True)
+    return out
+
+
+@dc.dataclass
+class UkfStats:
+    imu_samples: int = 0
+    imu_rejected: int = 0
+    mocap_updates: int = 0
+    mocap_rejected: int = 0
+
+
+class Ukf:
+    """The filter.  ``x`` (16) and ``P`` (15x15) are public; :meth:`predict` and
+    :meth:`update_mocap` change them in place and return whether the data was used."""
+
+    GATE = 40.0
+    """Mocap innovations with a Mahalanobis distance^2 above this (chi^2, 6 dof, far in
+    the tail) are rejected as outliers."""
+
+    def __init__(self, ukf: UkfConfig, imu: ImuConfig, mocap: MocapConfig, x0: np.ndarray,
+                 P0: np.ndarray | None = None):
+        self.cfg, self.imu, self.mocap = ukf, imu, mocap
+        self.x = np.array(x0, float)
+        if P0 is None:
+            P0 = np.diag(np.r_[np.full(3, ukf.initial_position_std ** 2),
+                               np.full(3, ukf.initial_velocity_std ** 2),
+                               np.full(3, np.deg2rad(ukf.initial_attitude_std) ** 2),
+                               np.full(3, imu.gyro_bias_initial ** 2),
+                               np.full(3, imu.accel_bias_initial ** 2)])
+        self.P = np.array(P0, float)
+        n = NE
+        lam = ukf.alpha ** 2 * (n + ukf.kappa) - n
+        self._scale = np.sqrt(n + lam)
+        self.wm = np.full(2 * n + 1, 0.5 / (n + lam))
+        self.wc = self.wm.copy()
+        self.wm[0] = lam / (n + lam)
+        self.wc[0] = self.wm[0] + (1 - ukf.alpha ** 2 + ukf.beta)
+        s = ukf.process_noise_scale
+        self._q_rates = np.r_[np.zeros(3), np.full(3, (s * imu.accel_noise_density) ** 2),
+                              np.full(3, (s * imu.gyro_noise_density) ** 2),
+                              np.full(3, (s * imu.gyro_bias_random_walk) ** 2),
+                              np.full(3, (s * imu.accel_bias_random_walk) ** 2)]
+        self.R_mocap = np.diag(np.r_[np.full(3, mocap.position_noise ** 2),
+                                     np.full(3, np.deg2rad(mocap.attitude_noise) ** 2)])
+        self.stats = UkfStats()
+
+    def _sigma_offsets(self) -> np.ndarray:
+        P = 0.5 * (self.P + self.P.T)
+        try:
+            L = np.linalg.cholesky(P)
+        except np.linalg.LinAlgError:
+            w, V = np.linalg.eigh(P)
+            L = V * np.sqrt(np.maximum(w, 1e-12))
+        D = self._scale * L.T           # rows: sigma directions
+        return np.vstack([np.zeros(NE), D, -D])
+
+    def predict(self, samples) -> int:
+        """Propagate through IMU samples ``[(dt, gyro (3), accel (3)), ...]`` (in order).
+        Non-finite samples are skipped (counted); returns the number used."""
+        used = 0
+        for dt, gyro, accel in samples:
+            self.stats.imu_samples += 1
+            if not (np.isfinite(dt) and dt > 0 and np.all(np.isfinite(gyro))
+                    and np.all(np.isfinite(accel))):
+                self.stats.imu_rejected += 1
+                continue
+            D = self._sigma_offsets()
+            Xs = imu_step(retract(self.x[None, :], D), gyro, accel, dt)
+            d = local(Xs[0:1], Xs)
+            mean = self.wm @ d
+            self.x = retract(Xs[0], mean)
+            dev = d - mean
+            self.P = (dev.T * self.wc) @ dev + np.diag(self._q_rates * dt)
+            used += 1
+        return used
+
+    def update_mocap(self, p_meas: np.ndarray, q_meas: np.ndarray) -> bool:
+        """Fuse one motion-capture sample (p_WB, q_WB).  Rejects non-finite or outlying
+        samples (counted) and returns whether the sample was used."""
+        if not (np.all(np.isfinite(p_meas)) and np.all(np.isfinite(q_meas))
+                and np.linalg.norm(q_meas) > 0.5):
+            self.stats.mocap_rejected += 1
+            return False
+        q_meas = np.asarray(q_meas, float) / np.linalg.norm(q_meas)
+        D = self._sigma_offsets()
+        Xs = retract(self.x[None, :], D)
+        conj = self.x[6:10] * np.array([1.0, -1.0, -1.0, -1.0])
+        Z = np.hstack([Xs[:, 0:3], quat_log(quat_multiply(conj, Xs[:, 6:10]))])
+        z_mean = self.wm @ Z
+        dz = Z - z_mean
+        S = (dz.T * self.wc) @ dz + self.R_mocap
+        C = (D.T * self.wc) @ dz
+        nu = np.r_[p_meas, quat_log(quat_multiply(conj, q_meas))] - z_mean
+        Sinv_nu = np.linalg.solve(S, nu)
+        if float(nu @ Sinv_nu) > self.GATE:
+            self.stats.mocap_rejected += 1
+            return False
+        K = np.linalg.solve(S, C.T).T
+        self.x = retract(self.x, K @ nu)
+        self.P = self.P - K @ S @ K.T
+        self.P = 0.5 * (self.P + self.P.T)
+        self.stats.mocap_updates += 1
+        return True
