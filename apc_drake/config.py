@@ -14,6 +14,7 @@ Defaults are those of ``shared/design/METHOD.md`` (paper Table I / II, and the
 
 import dataclasses as dc
 import math
+import typing
 from pathlib import Path
 
 import numpy as np
@@ -323,15 +324,20 @@ class Scenario:
     reference: ReferenceConfig = dc.field(default_factory=ReferenceConfig)
     external_force: ExternalForceConfig = dc.field(default_factory=ExternalForceConfig)
     wall: WallConfig = dc.field(default_factory=WallConfig)
-    estimation: str = "perfect"
-    """"perfect": the controller reads the plant's true state and the true force;
-    "true": the UKF estimate and the filtered force/torque-sensor reading."""
+    estimation: typing.Union[bool, str] = "perfect"
+    """``perfect``: the controller reads the plant's true state and the true force;
+    ``true``: the UKF estimate and the filtered force/torque-sensor reading."""
     sensors: SensorsConfig = dc.field(default_factory=SensorsConfig)
     simulation: SimulationConfig = dc.field(default_factory=SimulationConfig)
 
 
 CONTROLLERS = ("none", "pac", "sota")
 ESTIMATION = ("perfect", "true")
+
+
+def uses_estimation(s: "Scenario") -> bool:
+    """Whether the controller reads the estimator and the sensor chain (``estimation: true``)."""
+    return s.estimation is True or s.estimation == "true"
 
 
 def _positive(path: str, value) -> None:
@@ -421,8 +427,8 @@ def validate(s: Scenario) -> Scenario:
     if s.controller not in CONTROLLERS:
         raise ConfigError(f"controller: must be one of {CONTROLLERS}, got {s.controller!r}")
 
-    if s.estimation not in ESTIMATION:
-        raise ConfigError(f"estimation: must be one of {ESTIMATION}, got {s.estimation!r}")
+    if not (s.estimation is True or s.estimation in ESTIMATION):
+        raise ConfigError(f"estimation: must be true or perfect, got {s.estimation!r}")
     last_t = -np.inf
     for i, wp in enumerate(s.reference.waypoints):
         if len(wp) != 4 or not np.all(np.isfinite(wp)):

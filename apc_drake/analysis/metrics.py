@@ -168,3 +168,41 @@ def contact_metrics(scenario: Scenario, signals: dict) -> dict:
     st = signals["state"]
     m["max_pitch_deg"] = float(np.rad2deg(np.max(np.abs(pitch_angles(st.data[:, 6:10])))))
     return m
+
+
+def estimation_errors(signals: dict) -> dict:
+    """UKF against the truth: errors (n,15) in the error-state coordinates, NEES (n,)."""
+    from apc_drake.sensing.ukf import NE, local
+
+    est, truth_plant, bias = (signals["body_estimate"], signals["plant_state"],
+                              signals["imu_bias"])
+    n = min(len(est.t), len(truth_plant.t), len(bias.t), len(signals["covariance"].t))
+    # a log sample at t holds the estimate of the last update, made for estimate_time;
+    # compare with the truth at that time (the logs share their sample times)
+    t_est = signals["estimate_time"].data[:n, 0]
+    idx = np.clip(np.searchsorted(truth_plant.t, t_est - 1e-9), 0, len(truth_plant.t) - 1)
+    ps = truth_plant.data[idx]
+    truth = np.hstack([ps[:, 4:7], ps[:, 10:13], ps[:, 0:4], bias.data[idx]])
+    err = local(est.data[:n], truth)
+    P = signals["covariance"].data[:n].reshape(n, NE, NE)
+    nees = np.einsum("ni,ni->n", err, np.linalg.solve(P, err[..., None])[..., 0])
+    return {"t": t_est, "errors": err, "nees": nees, "covariance": P}
+
+
+def estimation_metrics(signals: dict, skip: float = 1.0) -> dict:
+    """RMS position (m) and attitude (deg) errors of the UKF after ``skip`` seconds, the
+    NEES fraction inside its two-sided 95 % chi-square interval (15 dof)."""
+    from scipy.stats import chi2
+
+    e = estimation_errors(signals)
+    sel = e["t"] >= skip
+    err = e["errors"][sel]
+    lo, hi = chi2.ppf([0.025, 0.975], 15)
+    nees = e["nees"][sel]
+    return {"ukf_position_rms": float(np.sqrt(np.mean(np.sum(err[:, 0:3] ** 2, axis=1)))),
+            "ukf_velocity_rms": float(np.sqrt(np.mean(np.sum(err[:, 3:6] ** 2, axis=1)))),
+            "ukf_attitude_rms_deg": float(np.rad2deg(np.sqrt(np.mean(np.sum(err[:, 6:9] ** 2,
+                                                                                axis=1))))),
+            "ukf_nees_mean": float(np.mean(nees)),
+            "ukf_nees_in_95": float(np.mean((nees >= lo) & (nees <= hi))),
+            "ukf_nees_below_upper": float(np.mean(nees <= hi))}

@@ -60,7 +60,7 @@ class NmpcSystem(LeafSystem):
     so a context fully determines the controller.  See the module docstring for ports.
     """
 
-    def __init__(self, scenario: Scenario, use_impedance: bool):
+    def __init__(self, scenario: Scenario, use_impedance: bool, offset: float = 0.0):
         super().__init__()
         self.ocp = OcpModel(scenario.robot, scenario.nmpc, scenario.impedance, use_impedance)
         self.period = 1.0 / scenario.nmpc.rate
@@ -74,7 +74,7 @@ class NmpcSystem(LeafSystem):
         self._cmd = self.DeclareDiscreteState(6)
         self._mem = self.DeclareDiscreteState(self.controller.get_memory())
         self._status = self.DeclareDiscreteState(len(SOLVER_STATUS_FIELDS))
-        self.DeclarePeriodicDiscreteUpdateEvent(self.period, 0.0, self._update)
+        self.DeclarePeriodicDiscreteUpdateEvent(self.period, float(offset), self._update)
         self.DeclareStateOutputPort("thrust_rate_command", self._cmd)
         self.DeclareVectorOutputPort("prediction", (N + 1) * PREDICTION_WIDTH,
                                      self._calc_prediction,
@@ -166,18 +166,20 @@ class _PredictionWithOffset(LeafSystem):
         output.SetFromVector(pred.ravel())
 
 
-def make_controller(scenario: Scenario, name: str | None = None):
-    """The controller block named by ``scenario.controller`` ("pac" or "sota")."""
+def make_controller(scenario: Scenario, name: str | None = None, offset: float = 0.0):
+    """The controller block named by ``scenario.controller`` ("pac" or "sota"); its
+    periodic updates run at ``nmpc.rate`` starting at ``offset`` seconds."""
     kind = name or scenario.controller
     if kind == "pac":
-        system = NmpcSystem(scenario, use_impedance=True)
+        system = NmpcSystem(scenario, use_impedance=True, offset=offset)
         system.set_name("pac_controller")
         return system
     if kind != "sota":
         raise ValueError(f"controller: no controller block named {kind!r} (pac, sota)")
     period = 1.0 / scenario.nmpc.rate
     builder = DiagramBuilder()
-    nmpc = builder.AddNamedSystem("tracking_nmpc", NmpcSystem(scenario, use_impedance=False))
+    nmpc = builder.AddNamedSystem("tracking_nmpc", NmpcSystem(scenario, use_impedance=False,
+                                                              offset=offset))
     N = nmpc.ocp.N
     admittance = builder.AddNamedSystem("admittance_filter",
                                         make_admittance_filter(scenario, period))

@@ -9,7 +9,9 @@
   ideal_impedance (LinearSystem driven by the true force) ──► logger
 
 ``scenario.estimation == "perfect"`` feeds the controller the plant's true state and the
-true force on the tool tip.
+true force on the tool tip; ``"true"`` feeds it the UKF estimate (IMU 500 Hz + mocap
+150 Hz) and the force/torque sensor's filtered reading (noise, weight compensation with
+the estimated attitude, Butterworth, deadband).
 """
 
 from __future__ import annotations
@@ -19,18 +21,71 @@ import dataclasses as dc
 import numpy as np
 from pydrake.geometry import MeshcatVisualizer, MeshcatVisualizerParams
 from pydrake.multibody.meshcat import ContactVisualizer, ContactVisualizerParams
+from pydrake.math import RigidTransform
 from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.sensors import Accelerometer, Gyroscope
 from pydrake.systems.primitives import ConstantVectorSource, LogVectorOutput
 
-from apc_drake.config import Scenario
+from apc_drake.config import Scenario, uses_estimation
 from apc_drake.control.blocks import make_admittance_filter, make_controller
 from apc_drake.hexarotor.plant import add_hexarotor_plant, plant_state_to_model_state
 from apc_drake.hexarotor.model import X
 from apc_drake.scenarios.contact import ToolContactForce
+from apc_drake.sensing.blocks import (Deadband, FtSensorModel, ImuModel, MocapModel,
+                                      UkfEstimator, make_butterworth)
 from apc_drake.scenarios.sources import ReferenceSource, TrueState, make_force_source
 
 LOG_SIGNALS = ("state", "thrust", "force", "reference", "command", "impedance_state",
                "ideal_impedance", "solver_status", "prediction")
+
+
+def _add_estimation(builder, scenario: Scenario, hx, log):
+    """IMU (Drake Gyroscope + Accelerometer + noise), mocap, UKF and the FT chain
+    (noise, weight compensation, Butterworth LinearSystem, deadband).  Returns the
+    (estimated_state, contact_force) output ports the controller reads."""
+    plant, body = hx.plant, hx.body
+    se = scenario.sensors
+    gyro = builder.AddNamedSystem("gyroscope", Gyroscope(body, RigidTransform()))
+    accel = builder.AddNamedSystem("accelerometer", Accelerometer(
+        body, RigidTransform(), plant.gravity_field().gravity_vector()))
+    for sensor in (gyro, accel):
+        builder.Connect(plant.get_body_poses_output_port(), sensor.get_body_poses_input_port())
+        builder.Connect(plant.get_body_spatial_velocities_output_port(),
+                        sensor.get_body_velocities_input_port())
+    builder.Connect(plant.get_body_spatial_accelerations_output_port(),
+                    accel.get_body_accelerations_input_port())
+    buffer = int(np.ceil(se.imu.rate / se.ukf.rate)) + 2
+    imu = builder.AddNamedSystem("imu", ImuModel(se.imu, se.seed, buffer))
+    builder.Connect(gyro.get_measurement_output_port(), imu.GetInputPort("gyro_ideal"))
+    builder.Connect(accel.get_measurement_output_port(), imu.GetInputPort("accel_ideal"))
+    mocap = builder.AddNamedSystem("mocap", MocapModel(se.mocap, se.seed))
+    builder.Connect(plant.get_state_output_port(), mocap.get_input_port())
+    sim = scenario.simulation
+    yaw = np.deg2rad(sim.initial_yaw_deg)
+    x0 = np.zeros(16)
+    x0[0:3] = sim.initial_position
+    x0[6:10] = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
+    ukf = builder.AddNamedSystem("ukf", UkfEstimator(se.ukf, se.imu, se.mocap, scenario.robot,
+                                                     x0, buffer))
+    builder.Connect(imu.GetOutputPort("samples"), ukf.GetInputPort("imu_samples"))
+    builder.Connect(mocap.get_output_port(), ukf.GetInputPort("mocap_sample"))
+    ft = builder.AddNamedSystem("ft_sensor", FtSensorModel(se.ft, scenario.robot, se.seed))
+    builder.Connect(hx.ft_wrench.get_output_port(), ft.GetInputPort("wrench"))
+    builder.Connect(ukf.GetOutputPort("estimated_state"), ft.GetInputPort("estimated_state"))
+    butter = builder.AddNamedSystem("ft_butterworth", make_butterworth(se.ft))
+    builder.Connect(ft.GetOutputPort("force"), butter.get_input_port())
+    deadband = builder.AddNamedSystem("ft_deadband", Deadband(se.ft.deadband))
+    builder.Connect(butter.get_output_port(), deadband.get_input_port())
+    period = 1.0 / scenario.nmpc.rate
+    log("estimated_state", ukf.GetOutputPort("estimated_state"), period)
+    log("body_estimate", ukf.GetOutputPort("body_state"), period)
+    log("covariance", ukf.GetOutputPort("covariance"), period)
+    log("estimate_time", ukf.GetOutputPort("estimate_time"), period)
+    log("estimator_status", ukf.GetOutputPort("estimator_status"), period)
+    log("plant_state", plant.get_state_output_port(), period)
+    log("imu_bias", imu.GetOutputPort("bias"), period)
+    log("measured_force", deadband.get_output_port(), scenario.simulation.publish_period)
+    return ukf.GetOutputPort("estimated_state"), deadband.get_output_port()
 
 
 @dc.dataclass
@@ -91,15 +146,25 @@ def build_closed_loop(scenario: Scenario, prediction_log_period: float = 0.1,
         logger.set_name(f"log_{name}")
         loggers[name] = logger
 
+    # what the controller reads: the true values, or the sensors' chain
+    state_port = true_state.get_output_port()
+    force_port = tool_force.get_output_port()
+    if uses_estimation(scenario):
+        state_port, force_port = _add_estimation(builder, scenario, hx, log)
+
     controller = None
     if scenario.controller == "none":
         zero = builder.AddNamedSystem("zero_command", ConstantVectorSource(np.zeros(6)))
         builder.Connect(zero.get_output_port(), hx.actuators.get_input_port())
     else:
-        controller = builder.AddNamedSystem("controller", make_controller(scenario))
-        builder.Connect(true_state.get_output_port(), controller.GetInputPort("estimated_state"))
+        # with the estimator, the controller runs one plant step after it, so it reads the
+        # estimate made for that control instant rather than the one of the last period
+        offset = scenario.simulation.plant.time_step if uses_estimation(scenario) else 0.0
+        controller = builder.AddNamedSystem("controller", make_controller(scenario,
+                                                                          offset=offset))
+        builder.Connect(state_port, controller.GetInputPort("estimated_state"))
         builder.Connect(hx.actuators.get_output_port(), controller.GetInputPort("thrust"))
-        builder.Connect(tool_force.get_output_port(), controller.GetInputPort("contact_force"))
+        builder.Connect(force_port, controller.GetInputPort("contact_force"))
         builder.Connect(reference.get_output_port(), controller.GetInputPort("reference"))
         builder.Connect(controller.GetOutputPort("thrust_rate_command"),
                         hx.actuators.get_input_port())

@@ -20,9 +20,10 @@ from pydrake.systems.framework import EventStatus
 
 from apc_drake import io as aio
 from apc_drake.analysis.metrics import (Signal, compute_metrics, contact_metrics,
-                                        solve_time_table)
+                                        estimation_metrics, solve_time_table)
 from apc_drake.config import Scenario, dump_scenario, validate
 from apc_drake.control.blocks import SOLVER_STATUS_FIELDS
+from apc_drake.sensing.blocks import ESTIMATOR_STATUS_FIELDS
 from apc_drake.hexarotor.model import X
 from apc_drake.scenarios.build import build_closed_loop
 
@@ -45,6 +46,22 @@ def _columns(name: str, width: int, N: int) -> list:
                 + [f"delta_ddot_{a}" for a in xyz])
     if name == "solver_status":
         return list(SOLVER_STATUS_FIELDS)
+    if name == "estimated_state":
+        return STATE_COLUMNS
+    if name == "measured_force":
+        return [f"f_{a}" for a in xyz]
+    if name == "estimator_status":
+        return list(ESTIMATOR_STATUS_FIELDS)
+    if name == "plant_state":
+        return ["q_w", "q_x", "q_y", "q_z", "p_x", "p_y", "p_z", "w_x", "w_y", "w_z",
+                "v_x", "v_y", "v_z"]
+    if name == "body_estimate":
+        return (["p_x", "p_y", "p_z", "v_x", "v_y", "v_z", "q_w", "q_x", "q_y", "q_z"]
+                + [f"b_g_{a}" for a in xyz] + [f"b_a_{a}" for a in xyz])
+    if name == "estimate_time":
+        return ["t_estimate"]
+    if name == "imu_bias":
+        return [f"b_g_{a}" for a in xyz] + [f"b_a_{a}" for a in xyz]
     per_node = width // (N + 1)
     return [f"k{k}_{i}" for k in range(N + 1) for i in range(per_node)]
 
@@ -153,6 +170,8 @@ def run(scenario: Scenario, out_dir: str | Path | None = None, progress: bool = 
     metrics = compute_metrics(scenario, signals, wall, sim_time)
     if scenario.wall.enabled:
         metrics.update(contact_metrics(scenario, signals))
+    if "body_estimate" in signals:
+        metrics.update(estimation_metrics(signals))
     metrics["crashed"] = crash["reason"] is not None
     metrics["crash_time"] = crash["time"]
     metrics["crash_reason"] = crash["reason"]

@@ -159,15 +159,20 @@ class UkfEstimator(LeafSystem):
         - covariance
         - estimator_status
         - body_state
+        - estimate_time
 
-    Each update propagates through every IMU sample newer than the last one used
-    (non-finite samples are skipped) and fuses the mocap sample if a new one arrived
-    (non-finite or outlying samples are rejected).  Outputs: ``estimated_state`` (13)
+    Each update takes the new IMU samples and the new mocap sample in time order: the
+    filter is propagated with the held IMU reading (zero-order hold) up to each event,
+    a mocap sample is fused at its own time stamp (or at once if the filter is already
+    past it, as with latency), and at the end the filter is propagated to the current
+    time, so the estimate refers to now.  Non-finite IMU samples are skipped (the
+    previous reading is held); non-finite or outlying mocap samples are rejected.  Outputs: ``estimated_state`` (13)
     [p_WE, v_WE, q_WB, w_B] from the body estimate and the tool offset, with w_B the last
     gyro sample minus the estimated bias; ``covariance`` (15x15, row-major, error state
     [dp, dv, dtheta, db_g, db_a] of the body); ``estimator_status``
     (:data:`ESTIMATOR_STATUS_FIELDS`, running counts); ``body_state`` (16) the nominal
-    state [p_WB, v_WB, q_WB, b_g, b_a].
+    state [p_WB, v_WB, q_WB, b_g, b_a]; ``estimate_time`` (1) the time the estimate
+    refers to (the time of the last update).
     """
 
     def __init__(self, ukf: UkfConfig, imu: ImuConfig, mocap: MocapConfig, robot: RobotConfig,
@@ -181,8 +186,11 @@ class UkfEstimator(LeafSystem):
         self.DeclareVectorInputPort("mocap_sample", 8)
         self._x = self.DeclareDiscreteState(self.filter.x)
         self._P = self.DeclareDiscreteState(self.filter.P.ravel())
-        # [t of last IMU sample used, t of last mocap sample used, last gyro (3)]
-        self._aux = self.DeclareDiscreteState(np.r_[-1.0, -1.0, np.zeros(3)])
+        # [time of the filter state, of the last IMU sample, of the last mocap sample,
+        #  the held IMU reading: gyro (3), specific force (3)]; until the first sample
+        # the reading is that of hover at rest
+        self._aux = self.DeclareDiscreteState(np.r_[0.0, -1.0, -1.0, np.zeros(3),
+                                                    0.0, 0.0, GRAVITY])
         self._stats = self.DeclareDiscreteState(len(ESTIMATOR_STATUS_FIELDS))
         self.DeclarePeriodicDiscreteUpdateEvent(self.period, 0.0, self._update)
         deps = {self.discrete_state_ticket(self._x), self.discrete_state_ticket(self._aux)}
@@ -191,47 +199,62 @@ class UkfEstimator(LeafSystem):
         self.DeclareStateOutputPort("covariance", self._P)
         self.DeclareStateOutputPort("estimator_status", self._stats)
         self.DeclareStateOutputPort("body_state", self._x)
+        self.DeclareVectorOutputPort("estimate_time", 1, self._calc_time,
+                                     prerequisites_of_calc={self.discrete_state_ticket(self._aux)})
+
+    def _calc_time(self, context, output):
+        output.SetFromVector(context.get_discrete_state(self._aux).get_value()[:1])
 
     def _update(self, context, state):
         f = self.filter
         f.x = context.get_discrete_state(self._x).get_value().copy()
         f.P = context.get_discrete_state(self._P).get_value().reshape(NE, NE).copy()
         aux = context.get_discrete_state(self._aux).get_value().copy()
-        stats = context.get_discrete_state(self._stats).get_value()
         (f.stats.imu_samples, f.stats.imu_rejected, f.stats.mocap_updates,
-         f.stats.mocap_rejected) = (int(v) for v in stats)
-        rows = np.asarray(self.get_input_port(0).Eval(context)).reshape(self.imu_buffer, 7)
-        samples = []
-        t_prev = aux[0]
-        for r in rows:
-            if r[0] < 0.0 or r[0] <= aux[0]:
-                continue
-            dt = r[0] - t_prev if t_prev >= 0.0 else 0.0
-            if dt > 0.0:
-                samples.append((dt, r[1:4], r[4:7]))
-            if np.all(np.isfinite(r[1:4])):
-                aux[2:5] = r[1:4]
-            t_prev = r[0]
-        if t_prev > aux[0]:
-            aux[0] = t_prev
-        f.predict(samples)
+         f.stats.mocap_rejected) = (int(v) for v in context.get_discrete_state(
+             self._stats).get_value())
+        t_filter, t_imu, t_mocap = aux[0], aux[1], aux[2]
+        held = aux[3:9]
+        # events in time order: new IMU samples (they change the held reading) and a new
+        # mocap sample (fused at its own time when the filter has not passed it yet)
+        events = []
+        for r in np.asarray(self.get_input_port(0).Eval(context)).reshape(self.imu_buffer, 7):
+            if r[0] >= 0.0 and r[0] > t_imu:
+                events.append((r[0], 0, r[1:7]))
         m = np.asarray(self.get_input_port(1).Eval(context))
-        if m[0] >= 0.0 and m[0] > aux[1]:
-            aux[1] = m[0]
-            f.update_mocap(m[1:4], m[4:8])
+        if m[0] >= 0.0 and m[0] > t_mocap:
+            events.append((m[0], 1, m[1:8]))
+        for t_event, kind, data in sorted(events, key=lambda e: (e[0], e[1])):
+            if t_event > t_filter and np.all(np.isfinite(held)):
+                f.predict([(t_event - t_filter, held[0:3], held[3:6])])
+                t_filter = t_event
+            if kind == 0:
+                t_imu = t_event
+                f.stats.imu_samples += 1
+                if np.all(np.isfinite(data)):
+                    held = data.copy()
+                else:
+                    f.stats.imu_rejected += 1       # keep the previous reading
+            else:
+                t_mocap = t_event
+                f.update_mocap(data[0:3], data[3:7])
+        t = context.get_time()
+        if t > t_filter and np.all(np.isfinite(held)):
+            f.predict([(t - t_filter, held[0:3], held[3:6])])
+            t_filter = t
         state.get_mutable_vector(self._x).SetFromVector(f.x)
         state.get_mutable_vector(self._P).SetFromVector(f.P.ravel())
-        state.get_mutable_vector(self._aux).SetFromVector(aux)
-        s = f.stats
+        state.get_mutable_vector(self._aux).SetFromVector(np.r_[t_filter, t_imu, t_mocap, held])
+        st = f.stats
         state.get_mutable_vector(self._stats).SetFromVector(
-            [s.imu_samples, s.imu_rejected, s.mocap_updates, s.mocap_rejected])
+            [st.imu_samples, st.imu_rejected, st.mocap_updates, st.mocap_rejected])
 
     def _calc_estimate(self, context, output):
         x = context.get_discrete_state(self._x).get_value()
         aux = context.get_discrete_state(self._aux).get_value()
         q = x[6:10]
         R = quat_to_rotation(q)
-        w_B = aux[2:5] - x[10:13]
+        w_B = aux[3:6] - x[10:13]
         o_W = R @ self.o_BE
         out = np.empty(13)
         out[0:3] = x[0:3] + o_W
@@ -294,7 +317,9 @@ class FtSensorModel(LeafSystem):
 
 def butterworth_state_space(ft: FtConfig):
     """Discrete state-space (A, B, C, D) of the Butterworth low-pass for one channel."""
-    return scipy.signal.butter(ft.order, ft.cutoff, btype="low", fs=ft.rate, output="ss")
+    b, a = scipy.signal.butter(ft.order, ft.cutoff, btype="low", fs=ft.rate)
+    # tf2ss is pure polynomial algebra: b(z)/a(z) = C (zI - A)^-1 B + D
+    return scipy.signal.tf2ss(b, a)
 
 
 def make_butterworth(ft: FtConfig, channels: int = 3) -> LinearSystem:

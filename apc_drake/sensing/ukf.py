@@ -60,7 +60,9 @@ def quat_log(q: np.ndarray) -> np.ndarray:
 
 def retract(x: np.ndarray, d: np.ndarray) -> np.ndarray:
     """x ⊞ d for nominal states (...,16) and errors (...,15)."""
-    out = np.array(x, float, copy=True)
+    x = np.asarray(x, float)
+    d = np.asarray(d, float)
+    out = np.array(np.broadcast_to(x, d.shape[:-1] + (NX,)), copy=True)
     out[..., 0:6] += d[..., 0:6]
     q = quat_multiply(x[..., 6:10], quat_exp(d[..., E.th]))
     out[..., 6:10] = q / np.linalg.norm(q, axis=-1, keepdims=True)
@@ -147,10 +149,10 @@ class Ukf:
 
     def predict(self, samples) -> int:
         """Propagate through IMU samples ``[(dt, gyro (3), accel (3)), ...]`` (in order).
-        Non-finite samples are skipped (counted); returns the number used."""
+        Non-finite samples are skipped (counted in ``stats.imu_rejected``); returns the
+        number used."""
         used = 0
         for dt, gyro, accel in samples:
-            self.stats.imu_samples += 1
             if not (np.isfinite(dt) and dt > 0 and np.all(np.isfinite(gyro))
                     and np.all(np.isfinite(accel))):
                 self.stats.imu_rejected += 1
