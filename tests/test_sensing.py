@@ -1,0 +1,182 @@
+"""Sensing: Butterworth against scipy, deadband, the UKF alone and in closed loop."""
+
+import numpy as np
+import pytest
+import scipy.signal
+from pydrake.systems.analysis import Simulator
+
+from apc_drake.hexarotor.model import quat_multiply, quat_to_rotation
+from apc_drake.config import FtConfig, ImuConfig, MocapConfig, UkfConfig, load_scenario
+from apc_drake.sensing.blocks import Deadband, butterworth_state_space, make_butterworth
+from apc_drake.sensing.ukf import Ukf, imu_step, local, quat_exp, quat_log, retract
+from apc_drake.scenarios.run import run
+from conftest import ROOT
+
+FREE_FLIGHT = ROOT / "diagrams" / "free_flight_pulse.yaml"
+
+
+def test_butterworth_frequency_response_matches_design():
+    ft = FtConfig()
+    A, B, C, D = butterworth_state_space(ft)
+    b, a = scipy.signal.butter(2, 10.0, fs=ft.rate)
+    freqs = np.array([0.5, 5.0, 10.0, 20.0, 100.0])
+    z = np.exp(2j * np.pi * freqs / ft.rate)
+    H_ss = np.array([(C @ np.linalg.solve(zi * np.eye(2) - A, B) + D)[0, 0] for zi in z])
+    _, H_tf = scipy.signal.freqz(b, a, worN=freqs, fs=ft.rate)
+    np.testing.assert_allclose(H_ss, H_tf, rtol=1e-9)
+    gain_db = 20 * np.log10(np.abs(H_ss))
+    assert abs(gain_db[2] + 3.0103) < 0.1      # -3 dB at the 10 Hz cut-off
+    assert abs(gain_db[0]) < 0.01 and gain_db[4] < -25.0
+
+
+def test_butterworth_block_step_matches_lfilter_sample_for_sample():
+    ft = FtConfig()
+    system = make_butterworth(ft)
+    simulator = Simulator(system)
+    context = simulator.get_mutable_context()
+    u = np.array([1.0, -2.0, 0.5])
+    system.get_input_port().FixValue(context, u)
+    out = []
+    for k in range(300):
+        if k:
+            simulator.AdvanceTo(k / ft.rate)  # output at sample k (update k not yet applied)
+        out.append(system.get_output_port().Eval(context).copy())
+    out = np.array(out)
+    b, a = scipy.signal.butter(2, 10.0, fs=ft.rate)
+    for i in range(3):
+        expected = scipy.signal.lfilter(b, a, np.full(300, u[i]))
+        np.testing.assert_allclose(out[:, i], expected, atol=1e-12)
+
+
+def test_deadband_zero_inside_and_continuous_outside():
+    block = Deadband(0.2, size=1)
+    ctx = block.CreateDefaultContext()
+    xs = np.linspace(-1.0, 1.0, 2001)
+    ys = []
+    for x in xs:
+        block.get_input_port().FixValue(ctx, [x])
+        ys.append(block.get_output_port().Eval(ctx)[0])
+    ys = np.array(ys)
+    assert np.all(ys[np.abs(xs) <= 0.2] == 0.0)
+    np.testing.assert_allclose(ys[xs > 0.2], xs[xs > 0.2] - 0.2, atol=1e-12)
+    np.testing.assert_allclose(ys[xs < -0.2], xs[xs < -0.2] + 0.2, atol=1e-12)
+    assert np.max(np.abs(np.diff(ys))) <= np.max(np.diff(xs)) + 1e-12   # no jumps
+
+
+def test_manifold_operations(rng):
+    phi = rng.normal(size=(10, 3))
+    np.testing.assert_allclose(quat_log(quat_exp(phi * 0.5)), phi * 0.5, atol=1e-12)
+    x = np.zeros(16)
+    x[6:10] = quat_exp(rng.normal(size=3))
+    d = rng.normal(size=(5, 15)) * 0.1
+    np.testing.assert_allclose(local(x, retract(x, d)), d, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(retract(x, d)[:, 6:10], axis=1), 1.0)
+
+
+def _simulate_ukf(rng, seconds=6.0, dropout=None, nan_at=None):
+    """A standalone UKF on a synthetic rotating, accelerating trajectory."""
+    imu, mocap, ukf = ImuConfig(), MocapConfig(), UkfConfig()
+    dt = 1.0 / imu.rate
+    truth = np.zeros(16)
+    truth[6] = 1.0
+    truth[10:13] = rng.normal(0, imu.gyro_bias_initial, 3)
+    truth[13:16] = rng.normal(0, imu.accel_bias_initial, 3)
+    f = Ukf(ukf, imu, mocap, np.r_[truth[:10], np.zeros(6)])
+    errs, covs, times = [], [], []
+    nan_mocap_pending = nan_at is not None
+    steps = int(seconds * imu.rate)
+    mocap_every = int(round(imu.rate / mocap.rate * 3)) // 3 or 1
+    for k in range(steps):
+        t = k * dt
+        w = np.array([0.3 * np.sin(t), 0.2 * np.cos(0.7 * t), 0.1])
+        a_W = np.array([0.5 * np.sin(0.5 * t), 0.3 * np.cos(0.3 * t), 0.0])
+        R = quat_to_rotation(truth[6:10])
+        f_B = R.T @ (a_W - np.array([0, 0, -9.81]))
+        gyro = w + truth[10:13] + imu.gyro_noise_density * np.sqrt(imu.rate) * rng.normal(size=3)
+        acc = f_B + truth[13:16] + imu.accel_noise_density * np.sqrt(imu.rate) * rng.normal(size=3)
+        if nan_at is not None and abs(t - nan_at) < dt / 2:
+            gyro = gyro * np.nan
+        f.predict([(dt, gyro, acc)])
+        # exact truth propagation with the noiseless signals
+        nxt = imu_step(truth[None], w + truth[10:13], f_B + truth[13:16], dt)[0]
+        truth = nxt
+        in_drop = dropout is not None and dropout[0] <= t < dropout[1]
+        if k % mocap_every == 0 and not in_drop:
+            p_m = truth[0:3] + mocap.position_noise * rng.normal(size=3)
+            q_m = quat_multiply(truth[6:10], quat_exp(np.deg2rad(mocap.attitude_noise)
+                                                      * rng.normal(size=3)))
+            if nan_mocap_pending and t >= nan_at:
+                p_m = p_m * np.nan
+                nan_mocap_pending = False
+            f.update_mocap(p_m, q_m)
+        errs.append(local(f.x, truth))
+        covs.append(f.P.copy())
+        times.append(t + dt)
+    return np.array(times), np.array(errs), np.array(covs), f, truth
+
+
+def test_ukf_consistent_and_biases_converge(rng):
+    from scipy.stats import chi2
+
+    t, err, P, f, truth = _simulate_ukf(rng)
+    nees = np.einsum("ni,ni->n", err, np.linalg.solve(P, err[..., None])[..., 0])
+    sel = t > 1.0
+    lo, hi = chi2.ppf([0.025, 0.975], 15)
+    inside = np.mean((nees[sel] >= lo) & (nees[sel] <= hi))
+    assert inside > 0.8, inside
+    pos_rms = np.sqrt(np.mean(np.sum(err[sel, 0:3] ** 2, axis=1)))
+    att_rms = np.rad2deg(np.sqrt(np.mean(np.sum(err[sel, 6:9] ** 2, axis=1))))
+    assert pos_rms < 0.5e-3 * np.sqrt(3) / 2   # well below the mocap noise (norm)
+    assert att_rms < 0.2 / 2
+    # biases: the estimate error at the end is a small fraction of the initial bias
+    assert np.linalg.norm(err[-1, 9:12]) < 0.3 * np.linalg.norm(truth[10:13])
+    assert np.linalg.norm(err[-1, 12:15]) < 0.3 * np.linalg.norm(truth[13:16])
+
+
+def test_ukf_dropout_degrades_smoothly_and_recovers(rng):
+    t, err, P, f, _ = _simulate_ukf(rng, seconds=5.0, dropout=(2.0, 2.5))
+    pos = np.linalg.norm(err[:, 0:3], axis=1)
+    std = np.sqrt(P[:, 0, 0])
+    during = (t >= 2.0) & (t < 2.5)
+    before = (t >= 1.5) & (t < 2.0)
+    assert std[during][-1] > 3 * std[before].mean()      # the covariance grows
+    assert np.all(np.isfinite(err))
+    assert np.max(pos[during]) < 0.05                    # degrades, does not diverge
+    recovered = (t >= 3.5)
+    assert np.sqrt(np.mean(pos[recovered] ** 2)) < 2 * np.sqrt(np.mean(pos[before] ** 2))
+
+
+def test_ukf_rejects_nan_samples(rng):
+    t, err, P, f, _ = _simulate_ukf(rng, seconds=2.0, nan_at=1.0)
+    assert f.stats.imu_rejected == 1 and f.stats.mocap_rejected >= 1
+    assert np.all(np.isfinite(err)) and np.all(np.isfinite(P))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("pulse", [False, True], ids=["hover", "pulse"])
+def test_closed_loop_estimation_consistency(pulse):
+    overrides = ["{estimation: true, simulation: {duration: 6.0}, "
+                 f"external_force: {{enabled: {str(pulse).lower()}, start: 2.0, end: 4.5}}}}"]
+    result = run(load_scenario(FREE_FLIGHT, overrides=overrides), progress=False, plots=False)
+    m = result.metrics
+    assert m["ukf_nees_in_95"] > 0.8, m
+    assert m["ukf_position_rms"] < 0.5e-3
+    assert m["ukf_attitude_rms_deg"] < 0.1
+    assert m["qp_failures"] == 0
+    status = result.signals["estimator_status"].data[-1]
+    assert status[1] == 0 and status[3] == 0   # nothing rejected
+    if pulse:
+        # the filtered FT reading: the 4 N pulse minus the 0.2 N deadband
+        mf = result.signals["measured_force"]
+        sel = (mf.t > 3.0) & (mf.t < 4.4)
+        np.testing.assert_allclose(mf.data[sel, 0], -3.8, atol=0.1)
+
+
+@pytest.mark.slow
+def test_mocap_dropout_and_sensor_nan_in_closed_loop():
+    overrides = ["{estimation: true, simulation: {duration: 4.0}, "
+                 "sensors: {mocap: {dropouts: [[1.5, 2.0]], latency: 0.01}}}"]
+    result = run(load_scenario(FREE_FLIGHT, overrides=overrides), progress=False, plots=False)
+    assert not result.metrics["crashed"]
+    assert result.metrics["tracking_error_max"] < 0.02
+    assert result.metrics["ukf_position_rms"] < 2e-3
