@@ -86,16 +86,25 @@ def quat_multiply(a, b):
     """Hamilton product a ⊗ b of w-first quaternions (works on (...,4) arrays)."""
     a = np.asarray(a)
     b = np.asarray(b)
-    sa, ra = a[..., 0], a[..., 1:]
-    sb, rb = b[..., 0], b[..., 1:]
-    s = sa * sb - np.sum(ra * rb, axis=-1)
-    r = sa[..., None] * rb + sb[..., None] * ra + np.cross(ra, rb)
-    return np.concatenate([s[..., None], r], axis=-1)
+    a0, a1, a2, a3 = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    b0, b1, b2, b3 = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    return np.stack([a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3,
+                     a0 * b1 + a1 * b0 + a2 * b3 - a3 * b2,
+                     a0 * b2 - a1 * b3 + a2 * b0 + a3 * b1,
+                     a0 * b3 + a1 * b2 - a2 * b1 + a3 * b0], axis=-1)
 
 
 def quat_conjugate(q):
     q = np.asarray(q)
     return np.concatenate([q[..., :1], -q[..., 1:]], axis=-1)
+
+
+def rotation_matrix(q) -> np.ndarray:
+    """R_WB of one unit quaternion (w first), 3x3."""
+    w, x, y, z = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
 
 
 def quat_to_rotation(q):

@@ -279,14 +279,11 @@ def plant_state_to_model_state(plant_state, thrust, force, robot: RobotConfig) -
 
     ``plant_state`` = [q_WB (w first), p_WB, w_WB_W, v_WB_W]; ``force`` is f_c in W.
     """
-    from apc_drake.hexarotor.model import X
+    from apc_drake.hexarotor.model import X, rotation_matrix
 
     plant_state = np.asarray(plant_state, float)
     q = plant_state[0:4] / np.linalg.norm(plant_state[0:4])
-    w, x, y, z = q
-    R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                  [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                  [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    R = rotation_matrix(q)
     w_W = plant_state[7:10]
     o_W = R @ np.asarray(robot.tool_offset, float)
     out = np.empty(X.size)

@@ -1,12 +1,14 @@
 """Sensor models, the UKF block and the force/torque signal chain, as Drake systems.
 
 Every sampled block owns its rate (a periodic discrete update) and its discrete state.
-Noise is drawn from a generator seeded by ``(seed, stream, sample index)``, so a run is
-reproducible and a context fully determines the noise to come.
+Noise for sample k of a stream is a pure function of ``(seed, stream, k)`` (see
+:func:`standard_normal`), so a run is reproducible and a context, which holds k, fully
+determines the noise to come.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -15,7 +17,7 @@ from pydrake.systems.framework import LeafSystem
 from pydrake.systems.primitives import LinearSystem
 
 from apc_drake.config import GRAVITY, FtConfig, ImuConfig, MocapConfig, RobotConfig, UkfConfig
-from apc_drake.hexarotor.model import quat_multiply, quat_to_rotation
+from apc_drake.hexarotor.model import quat_multiply, rotation_matrix
 from apc_drake.sensing.ukf import NE, NX, Ukf, quat_exp
 
 ESTIMATOR_STATUS_FIELDS = ("imu_samples", "imu_rejected", "mocap_updates", "mocap_rejected")
@@ -23,6 +25,21 @@ ESTIMATOR_STATUS_FIELDS = ("imu_samples", "imu_rejected", "mocap_updates", "moca
 
 def _rng(seed: int, stream: int, index: int) -> np.random.Generator:
     return np.random.Generator(np.random.PCG64([int(seed), int(stream), int(index)]))
+
+
+_BLOCK = 1024
+
+
+@functools.lru_cache(maxsize=16)
+def _noise_block(seed: int, stream: int, block: int, width: int) -> np.ndarray:
+    return _rng(seed, stream, block).standard_normal((_BLOCK, width))
+
+
+def standard_normal(seed: int, stream: int, index: int, width: int) -> np.ndarray:
+    """Standard normal draws for sample ``index`` of a stream: a pure function of its
+    arguments (memoized in blocks of 1024 samples), so noise depends only on the seed
+    and the sample count kept in each block's discrete state."""
+    return _noise_block(int(seed), int(stream), int(index) // _BLOCK, width)[int(index) % _BLOCK]
 
 
 class ImuModel(LeafSystem):
@@ -66,16 +83,16 @@ class ImuModel(LeafSystem):
 
     def _update(self, context, state):
         k = int(context.get_discrete_state(self._count).get_value()[0])
-        rng = _rng(self.seed, self.STREAM, k)
+        n = standard_normal(self.seed, self.STREAM, k, 12)
         c = self.cfg
         bias = context.get_discrete_state(self._bias).get_value().copy()
         rate = c.rate
-        bias[:3] += c.gyro_bias_random_walk * math.sqrt(self.period) * rng.normal(size=3)
-        bias[3:] += c.accel_bias_random_walk * math.sqrt(self.period) * rng.normal(size=3)
+        bias[:3] += c.gyro_bias_random_walk * math.sqrt(self.period) * n[0:3]
+        bias[3:] += c.accel_bias_random_walk * math.sqrt(self.period) * n[3:6]
         gyro = (self.get_input_port(0).Eval(context) + bias[:3]
-                + c.gyro_noise_density * math.sqrt(rate) * rng.normal(size=3))
+                + c.gyro_noise_density * math.sqrt(rate) * n[6:9])
         accel = (self.get_input_port(1).Eval(context) + bias[3:]
-                 + c.accel_noise_density * math.sqrt(rate) * rng.normal(size=3))
+                 + c.accel_noise_density * math.sqrt(rate) * n[9:12])
         rows = context.get_discrete_state(self._samples).get_value().reshape(self.buffer, 7)
         rows = np.vstack([rows[1:], np.r_[context.get_time(), gyro, accel]])
         state.get_mutable_vector(self._samples).SetFromVector(rows.ravel())
@@ -124,11 +141,11 @@ class MocapModel(LeafSystem):
         k = int(context.get_discrete_state(self._count).get_value()[0])
         rows = context.get_discrete_state(self._buf).get_value().reshape(-1, 8).copy()
         if not self._in_dropout(t):
-            rng = _rng(self.seed, self.STREAM, k)
+            n = standard_normal(self.seed, self.STREAM, k, 6)
             x = self.get_input_port(0).Eval(context)
             q = np.asarray(x[0:4]) / np.linalg.norm(x[0:4])
-            p = np.asarray(x[4:7]) + self.cfg.position_noise * rng.normal(size=3)
-            dq = quat_exp(np.deg2rad(self.cfg.attitude_noise) * rng.normal(size=3))
+            p = np.asarray(x[4:7]) + self.cfg.position_noise * n[0:3]
+            dq = quat_exp(np.deg2rad(self.cfg.attitude_noise) * n[3:6])
             q = quat_multiply(q, dq)
             pend = rows[1:]
             rows[1:] = np.vstack([pend[1:], np.r_[t, p, q]])
@@ -224,9 +241,11 @@ class UkfEstimator(LeafSystem):
         m = np.asarray(self.get_input_port(1).Eval(context))
         if m[0] >= 0.0 and m[0] > t_mocap:
             events.append((m[0], 1, m[1:8]))
+        segments = []   # propagation pieces, pushed through the filter in one go
+
         for t_event, kind, data in sorted(events, key=lambda e: (e[0], e[1])):
-            if t_event > t_filter and np.all(np.isfinite(held)):
-                f.predict([(t_event - t_filter, held[0:3], held[3:6])])
+            if t_event > t_filter:
+                segments.append((t_event - t_filter, held[0:3].copy(), held[3:6].copy()))
                 t_filter = t_event
             if kind == 0:
                 t_imu = t_event
@@ -237,11 +256,14 @@ class UkfEstimator(LeafSystem):
                     f.stats.imu_rejected += 1       # keep the previous reading
             else:
                 t_mocap = t_event
+                f.predict(segments)
+                segments = []
                 f.update_mocap(data[0:3], data[3:7])
         t = context.get_time()
-        if t > t_filter and np.all(np.isfinite(held)):
-            f.predict([(t - t_filter, held[0:3], held[3:6])])
+        if t > t_filter:
+            segments.append((t - t_filter, held[0:3].copy(), held[3:6].copy()))
             t_filter = t
+        f.predict(segments)
         state.get_mutable_vector(self._x).SetFromVector(f.x)
         state.get_mutable_vector(self._P).SetFromVector(f.P.ravel())
         state.get_mutable_vector(self._aux).SetFromVector(np.r_[t_filter, t_imu, t_mocap, held])
@@ -253,7 +275,7 @@ class UkfEstimator(LeafSystem):
         x = context.get_discrete_state(self._x).get_value()
         aux = context.get_discrete_state(self._aux).get_value()
         q = x[6:10]
-        R = quat_to_rotation(q)
+        R = rotation_matrix(q)
         w_B = aux[3:6] - x[10:13]
         o_W = R @ self.o_BE
         out = np.empty(13)
@@ -302,12 +324,13 @@ class FtSensorModel(LeafSystem):
 
     def _update(self, context, state):
         n, rejected = context.get_discrete_state(self._status).get_value()
-        rng = _rng(self.seed, self.STREAM, int(n))
+        noise = standard_normal(self.seed, self.STREAM, int(n), 3)
         F = np.asarray(self.get_input_port(0).Eval(context))[3:6]
-        F = F + self.cfg.force_noise * rng.normal(size=3)
+        F = F + self.cfg.force_noise * noise
         q = np.asarray(self.get_input_port(1).Eval(context))[6:10]
-        if np.all(np.isfinite(F)) and np.all(np.isfinite(q)) and np.linalg.norm(q) > 0.5:
-            R = quat_to_rotation(q / np.linalg.norm(q))
+        norm = math.sqrt(float(q @ q)) if np.all(np.isfinite(q)) else 0.0
+        if np.all(np.isfinite(F)) and norm > 0.5:
+            R = rotation_matrix(q / norm)
             f = -R @ F + np.array([0.0, 0.0, self.m_tip * GRAVITY])
             state.get_mutable_vector(self._f).SetFromVector(f)
         else:

@@ -148,24 +148,31 @@ class Ukf:
         return np.vstack([np.zeros(NE), D, -D])
 
     def predict(self, samples) -> int:
-        """Propagate through IMU samples ``[(dt, gyro (3), accel (3)), ...]`` (in order).
+        """Propagate through IMU samples ``[(dt, gyro (3), accel (3)), ...]`` (in order):
+        one unscented transform of the whole sequence (sigma points drawn once, pushed
+        through every sample), process noise for the total time added after.
         Non-finite samples are skipped (counted in ``stats.imu_rejected``); returns the
         number used."""
-        used = 0
+        good = []
         for dt, gyro, accel in samples:
-            if not (np.isfinite(dt) and dt > 0 and np.all(np.isfinite(gyro))
-                    and np.all(np.isfinite(accel))):
+            if np.isfinite(dt) and dt > 0 and np.all(np.isfinite(gyro)) \
+                    and np.all(np.isfinite(accel)):
+                good.append((dt, gyro, accel))
+            else:
                 self.stats.imu_rejected += 1
-                continue
-            D = self._sigma_offsets()
-            Xs = imu_step(retract(self.x[None, :], D), gyro, accel, dt)
-            d = local(Xs[0:1], Xs)
-            mean = self.wm @ d
-            self.x = retract(Xs[0], mean)
-            dev = d - mean
-            self.P = (dev.T * self.wc) @ dev + np.diag(self._q_rates * dt)
-            used += 1
-        return used
+        if not good:
+            return 0
+        Xs = retract(self.x[None, :], self._sigma_offsets())
+        total = 0.0
+        for dt, gyro, accel in good:
+            Xs = imu_step(Xs, gyro, accel, dt)
+            total += dt
+        d = local(Xs[0:1], Xs)
+        mean = self.wm @ d
+        self.x = retract(Xs[0], mean)
+        dev = d - mean
+        self.P = (dev.T * self.wc) @ dev + np.diag(self._q_rates * total)
+        return len(good)
 
     def update_mocap(self, p_meas: np.ndarray, q_meas: np.ndarray) -> bool:
         """Fuse one motion-capture sample (p_WB, q_WB).  Rejects non-finite or outlying
