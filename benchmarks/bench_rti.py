@@ -59,10 +59,88 @@ def closed_loop(scenario: Scenario, use_impedance: bool, seconds: float, shift_m
     return 1e3 * np.array(rows), np.array(iters), ctl.failures
 
 
+def sparse_qp_times(scenario: Scenario, samples: int = 40):
+    """Solve the same RTI QPs in the sparse multiple-shooting form (states and inputs
+    as variables, dynamics as equality constraints) through MathematicalProgram + OSQP,
+    rebuilding the program's data each step as an RTI would; returns ms per solve."""
+    from pydrake.solvers import MathematicalProgram, OsqpSolver, SolverOptions
+
+    from apc_drake.nmpc.rti import initial_guess, shift
+
+    ocp = OcpModel(scenario.robot, scenario.nmpc, scenario.impedance, True)
+    N, nx, nu = ocp.N, ocp.nx, ocp.nu
+    ctl = NmpcController(ocp, 1.0 / scenario.nmpc.rate)
+    x = np.zeros(X.size)
+    x[X.p] = [0.45, 0.0, 1.0]
+    x[X.q] = [1.0, 0.0, 0.0, 0.0]
+    x[X.gamma] = hover_thrusts(scenario.robot)
+    x[X.f] = [-4.0, 0.0, 0.0]
+    refs = hover_reference([0.4, 0.0, 1.0], N + 1)
+    prog = MathematicalProgram()
+    dX = prog.NewContinuousVariables((N + 1) * nx, "dX")
+    dU = prog.NewContinuousVariables(N * nu, "dU")
+    z = np.r_[dX, dU]
+    nz = z.size
+    cost = prog.AddQuadraticCost(np.eye(nz), np.zeros(nz), z, is_convex=True)
+    nE = (N + 1) * nx
+    eq = prog.AddLinearEqualityConstraint(np.zeros((nE, nz)), np.zeros(nE), z)
+    box = prog.AddBoundingBoxConstraint(-np.inf, np.inf, z)
+    options = SolverOptions()
+    for k, v in (("eps_abs", 1e-3), ("eps_rel", 1e-3), ("max_iter", 4000), ("polishing", 0)):
+        options.SetOption(OsqpSolver.id(), k, v)
+    solver = OsqpSolver()
+    times = []
+    for i in range(samples):
+        ctl.control(x, refs)                     # move the warm start along
+        Xg, Ug = shift(ocp, ctl.X, ctl.U, ctl.period)
+        x0 = np.r_[x, ctl.chi]
+        Fx, A, B = ocp.step_and_jacobians(Xg[:-1], Ug)
+        r, C = ocp.residuals(Xg, refs, jacobian=True)
+        rows = ocp.active_rows
+        sw = np.sqrt(ocp.weights[rows])
+        r, C = r[:, rows] * sw, C[:, rows, :] * sw[:, None]
+        t0 = time.perf_counter()
+        H = np.zeros((nz, nz))
+        g = np.zeros(nz)
+        for k in range(N + 1):
+            sl = slice(k * nx, (k + 1) * nx)
+            H[sl, sl] += C[k].T @ C[k]
+            g[sl] += C[k].T @ r[k]
+        H[nE:, nE:] += scenario.nmpc.step_regularization * np.eye(N * nu)
+        Aeq = np.zeros((nE, nz))
+        beq = np.zeros(nE)
+        Aeq[:nx, :nx] = np.eye(nx)
+        beq[:nx] = x0 - Xg[0]
+        for k in range(N):
+            r0 = (k + 1) * nx
+            Aeq[r0:r0 + nx, k * nx:(k + 1) * nx] = -A[k]
+            Aeq[r0:r0 + nx, (k + 1) * nx:(k + 2) * nx] = np.eye(nx)
+            Aeq[r0:r0 + nx, nE + k * nu:nE + (k + 1) * nu] = -B[k]
+            beq[r0:r0 + nx] = Fx[k] - Xg[k + 1]
+        lo = np.full(nz, -np.inf)
+        hi = np.full(nz, np.inf)
+        for k in range(1, N + 1):
+            sl = slice(k * nx + X.gamma.start, k * nx + X.gamma.stop)
+            lo[sl] = scenario.robot.thrust_min - Xg[k, X.gamma]
+            hi[sl] = scenario.robot.thrust_max - Xg[k, X.gamma]
+        rlo, rhi = scenario.robot.thrust_rate_bounds(Xg[:-1, X.gamma])
+        lo[nE:] = (rlo - Ug).ravel()
+        hi[nE:] = (rhi - Ug).ravel()
+        cost.evaluator().UpdateCoefficients(H, g, 0.0, is_convex=True)
+        eq.evaluator().UpdateCoefficients(Aeq, beq)
+        box.evaluator().set_bounds(lo, hi)
+        result = solver.Solve(prog, None, options)
+        times.append(1e3 * (time.perf_counter() - t0))
+        assert result.is_success(), result.get_solution_result()
+    return np.array(times)
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=6.0)
     parser.add_argument("--solver", default="osqp", help="QP back-end (osqp, clarabel, scs)")
+    parser.add_argument("--sparse", action="store_true",
+                        help="also time the sparse (uncondensed) QP form for comparison")
     args = parser.parse_args()
     scenario = Scenario()
     scenario.nmpc = NmpcConfig(qp_solver=args.solver)
@@ -86,6 +164,12 @@ def main():
         print(f"{name:10s} {'QP iterations':22s} {np.median(iters):8.0f} "
               f"{np.percentile(iters, 90):8.0f} {np.percentile(iters, 99):8.0f} "
               f"{np.max(iters):8.0f}   failures {failures}")
+    if args.sparse:
+        sp = sparse_qp_times(scenario)
+        cond = results["PAC"][0]
+        print(f"sparse multiple-shooting QP (PAC, {len(sp)} steps, build + OSQP): median "
+              f"{np.median(sp):.3f} ms, p90 {np.percentile(sp, 90):.3f}, max {np.max(sp):.3f}; "
+              f"condensed (b)+(c) median {np.median(cond[:, 1] + cond[:, 2]):.3f} ms")
     pac, trk = results["PAC"][0], results["tracking"][0]
     print("ratio PAC / tracking of the median: " + ", ".join(
         f"{LABELS[f]} {np.median(pac[:, j]) / np.median(trk[:, j]):.2f}"

@@ -21,6 +21,6 @@ reference:
 wall:
   enabled: true
   face_x: 0.45
-estimation: perfect
+estimation: true
 simulation:
   duration: 22.0

@@ -219,3 +219,51 @@ def accelerations_batch(Xs, m, J, J_inv, G_f, G_tau, o, jac, a_out, wd_out, da_o
         if jac:
             da_out[k] = da
             dwd_out[k] = dwd
+
+
+@njit(cache=True)
+def condense(A, B, gaps, e0, C, r, nu):
+    """Condense the linearized multiple-shooting problem onto the input deviations.
+
+    With dX_0 = e0 and dX_{k+1} = A_k dX_k + B_k du_k + gaps_k, every state deviation
+    is dX_k = c_k + S_k du.  Returns (S (N+1, nx, N nu), c (N+1, nx), L, l) where the
+    stacked weighted residual is l + L du (L = C_k S_k row blocks, l = r_k + C_k c_k).
+    """
+    N = A.shape[0]
+    nx = A.shape[1]
+    nU = N * nu
+    m = C.shape[1]
+    S = np.zeros((N + 1, nx, nU))
+    c = np.empty((N + 1, nx))
+    c[0] = e0
+    for k in range(N):
+        cols = k * nu
+        Ak = A[k]
+        for i in range(nx):
+            for p in range(nx):
+                a = Ak[i, p]
+                if a != 0.0:
+                    for j in range(cols):
+                        S[k + 1, i, j] += a * S[k, p, j]
+        S[k + 1, :, cols:cols + nu] = B[k]
+        c[k + 1] = gaps[k]
+        for i in range(nx):
+            acc = 0.0
+            for p in range(nx):
+                acc += Ak[i, p] * c[k, p]
+            c[k + 1, i] += acc
+    L = np.zeros(((N + 1) * m, nU))
+    l = np.empty((N + 1) * m)
+    for k in range(N + 1):
+        cols = k * nu
+        for i in range(m):
+            row = k * m + i
+            acc = r[k, i]
+            for p in range(nx):
+                cp = C[k, i, p]
+                if cp != 0.0:
+                    acc += cp * c[k, p]
+                    for j in range(cols):
+                        L[row, j] += cp * S[k, p, j]
+            l[row] = acc
+    return S, c, L, l

@@ -33,6 +33,7 @@ import numpy as np
 from pydrake.solvers import (ClarabelSolver, MathematicalProgram, OsqpSolver, ScsSolver,
                              SolverOptions)
 
+from apc_drake.hexarotor import kernels
 from apc_drake.hexarotor.model import X
 from apc_drake.nmpc.ocp import OcpModel
 
@@ -116,19 +117,10 @@ class RtiSolver:
         r = r[:, rows] * sw
         C = C[:, rows, :] * sw[:, None]
         t1 = time.perf_counter()
-        # --- condensing: dX_k = c_k + S_k du
-        gaps = Fx - Xg[1:]
-        S = np.zeros((N + 1, nx, self.nU))
-        c = np.empty((N + 1, nx))
-        c[0] = x0 - Xg[0]
-        for k in range(N):
-            cols = k * nu
-            if cols:
-                S[k + 1, :, :cols] = A[k] @ S[k, :, :cols]
-            S[k + 1, :, cols:cols + nu] = B[k]
-            c[k + 1] = A[k] @ c[k] + gaps[k]
-        L = np.matmul(C, S).reshape(-1, self.nU)
-        l = (r + np.einsum("kij,kj->ki", C, c)).reshape(-1)
+        # --- condensing: dX_k = c_k + S_k du (compiled kernel)
+        S, c, L, l = kernels.condense(np.ascontiguousarray(A), np.ascontiguousarray(B),
+                                      np.ascontiguousarray(Fx - Xg[1:]), x0 - Xg[0],
+                                      np.ascontiguousarray(C), np.ascontiguousarray(r), nu)
         H = L.T @ L
         H[np.diag_indices_from(H)] += ocp.nmpc.step_regularization
         g = L.T @ l
