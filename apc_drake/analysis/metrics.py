@@ -195,7 +195,7 @@ def estimation_metrics(signals: dict, skip: float = 1.0) -> dict:
     from scipy.stats import chi2
 
     e = estimation_errors(signals)
-    sel = e["t"] >= skip
+    sel = e["t"] >= min(skip, 0.5 * e["t"][-1])   # short runs: skip the first half only
     err = e["errors"][sel]
     lo, hi = chi2.ppf([0.025, 0.975], 15)
     nees = e["nees"][sel]
