@@ -65,7 +65,7 @@ def sparse_qp_times(scenario: Scenario, samples: int = 40):
     rebuilding the program's data each step as an RTI would; returns ms per solve."""
     from pydrake.solvers import MathematicalProgram, OsqpSolver, SolverOptions
 
-    from apc_drake.nmpc.rti import initial_guess, shift
+    from apc_drake.nmpc.rti import shift
 
     ocp = OcpModel(scenario.robot, scenario.nmpc, scenario.impedance, True)
     N, nx, nu = ocp.N, ocp.nx, ocp.nu

@@ -9,7 +9,7 @@ from pydrake.solvers import IpoptSolver, MathematicalProgram, SnoptSolver, Solve
 
 from apc_drake.config import ImpedanceConfig, NmpcConfig, RobotConfig
 from apc_drake.hexarotor.allocation import hover_thrusts
-from apc_drake.hexarotor.model import CHI, X, ModelParams, impedance_matrices, rk4_step_generic
+from apc_drake.hexarotor.model import CHI, X, impedance_matrices, rk4_step_generic
 from apc_drake.nmpc.ocp import REF, OcpModel, hover_reference
 from apc_drake.nmpc.rti import (STATUS_INVALID_INPUT, STATUS_OK, STATUS_QP_FAILED,
                                 NmpcController, RtiSolver, initial_guess)

@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-from pydrake.math import RigidTransform
 from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
@@ -10,7 +9,7 @@ from pydrake.systems.framework import DiagramBuilder
 from apc_drake.config import GRAVITY, RobotConfig, Scenario, load_scenario
 from apc_drake.hexarotor import kernels
 from apc_drake.hexarotor.allocation import (allocation_condition_number, allocation_matrices,
-                                            hover_thrusts, propeller_infos, push_capacity)
+                                            hover_thrusts, push_capacity)
 from apc_drake.hexarotor.model import ModelParams, X, quat_to_rotation, robot_accelerations
 from apc_drake.hexarotor.plant import (HEXAROTOR_URL, RotorActuators, add_hexarotor_plant,
                                        make_parser, make_plant_diagram)

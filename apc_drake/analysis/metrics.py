@@ -15,7 +15,6 @@ import dataclasses as dc
 import numpy as np
 
 from apc_drake.config import Scenario
-from apc_drake.control.blocks import SOLVER_STATUS_FIELDS
 from apc_drake.nmpc.ocp import REF
 
 

@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.linalg
-from pydrake.systems.framework import BasicVector, DiagramBuilder, LeafSystem
+from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import Adder, Demultiplexer, LinearSystem, MatrixGain
 
 from apc_drake.config import Scenario

@@ -29,7 +29,7 @@ from pydrake.multibody.math import SpatialForce
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import (AddMultibodyPlant, ExternallyAppliedSpatialForce,
                                      ExternallyAppliedSpatialForceMultiplexer, Propeller)
-from pydrake.systems.framework import BasicVector, DiagramBuilder, LeafSystem
+from pydrake.systems.framework import DiagramBuilder, LeafSystem
 
 from apc_drake.config import RobotConfig, Scenario
 from apc_drake.hexarotor.allocation import NUM_ROTORS, hover_thrusts, propeller_infos

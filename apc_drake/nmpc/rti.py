@@ -107,7 +107,7 @@ class RtiSolver:
         """One RTI step from the guess (Xg, Ug) for initial state ``x0`` (nx) and
         references ``refs`` (N+1, 19).  Returns the updated trajectories."""
         ocp = self.ocp
-        N, nu, nx = ocp.N, ocp.nu, ocp.nx
+        N, nu = ocp.N, ocp.nu
         t0 = time.perf_counter()
         # --- linearization: all shooting nodes at once
         Fx, A, B = ocp.step_and_jacobians(Xg[:-1], Ug)

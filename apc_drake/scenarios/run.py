@@ -24,7 +24,6 @@ from apc_drake.analysis.metrics import (Signal, compute_metrics, contact_metrics
 from apc_drake.config import Scenario, dump_scenario, validate
 from apc_drake.control.blocks import SOLVER_STATUS_FIELDS
 from apc_drake.sensing.blocks import ESTIMATOR_STATUS_FIELDS
-from apc_drake.hexarotor.model import X
 from apc_drake.scenarios.build import build_closed_loop
 
 STATE_COLUMNS = ["p_WE_x", "p_WE_y", "p_WE_z", "v_WE_x", "v_WE_y", "v_WE_z",

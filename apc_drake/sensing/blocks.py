@@ -18,7 +18,7 @@ from pydrake.systems.primitives import LinearSystem
 
 from apc_drake.config import GRAVITY, FtConfig, ImuConfig, MocapConfig, RobotConfig, UkfConfig
 from apc_drake.hexarotor.model import quat_multiply, rotation_matrix
-from apc_drake.sensing.ukf import NE, NX, Ukf, quat_exp
+from apc_drake.sensing.ukf import NE, Ukf, quat_exp
 
 ESTIMATOR_STATUS_FIELDS = ("imu_samples", "imu_rejected", "mocap_updates", "mocap_rejected")
 
