@@ -180,3 +180,40 @@ def test_mocap_dropout_and_sensor_nan_in_closed_loop():
     assert not result.metrics["crashed"]
     assert result.metrics["tracking_error_max"] < 0.02
     assert result.metrics["ukf_position_rms"] < 2e-3
+
+
+def test_drake_blocks_reject_nan_and_say_so():
+    from apc_drake.config import RobotConfig
+    from apc_drake.sensing.blocks import FtSensorModel, UkfEstimator
+
+    imu, mocap, ukf = ImuConfig(), MocapConfig(), UkfConfig()
+    x0 = np.zeros(16)
+    x0[2], x0[6] = 1.0, 1.0
+    block = UkfEstimator(ukf, imu, mocap, RobotConfig(), x0, imu_buffer=4)
+    simulator = Simulator(block)
+    ctx = simulator.get_mutable_context()
+    rows = np.array([[0.000, 0, 0, 0, 0, 0, 9.81], [0.002, np.nan, 0, 0, 0, 0, 9.81],
+                     [-1, 0, 0, 0, 0, 0, 0], [-1, 0, 0, 0, 0, 0, 0]])
+    block.GetInputPort("imu_samples").FixValue(ctx, rows.ravel())
+    block.GetInputPort("mocap_sample").FixValue(ctx, [0.001, np.nan, 0, 1, 1, 0, 0, 0])
+    simulator.AdvanceTo(0.0041)
+    status = dict(zip(("imu_samples", "imu_rejected", "mocap_updates", "mocap_rejected"),
+                      block.GetOutputPort("estimator_status").Eval(ctx)))
+    assert status["imu_rejected"] == 1 and status["mocap_rejected"] == 1
+    assert status["imu_samples"] == 2 and status["mocap_updates"] == 0
+    est = block.GetOutputPort("estimated_state").Eval(ctx)
+    assert np.all(np.isfinite(est))
+    np.testing.assert_allclose(est[2], 1.0, atol=1e-3)
+
+    ft = FtSensorModel(FtConfig(), RobotConfig(), seed=1)
+    sim = Simulator(ft)
+    c = sim.get_mutable_context()
+    ft.GetInputPort("wrench").FixValue(c, [0, 0, 0, 1.0, 0, 0.2])
+    ft.GetInputPort("estimated_state").FixValue(c, np.r_[np.zeros(6), 1, 0, 0, 0, np.zeros(3)])
+    sim.AdvanceTo(0.0015)
+    good = ft.GetOutputPort("force").Eval(c).copy()
+    ft.GetInputPort("wrench").FixValue(c, [0, 0, 0, np.nan, 0, 0.2])
+    sim.AdvanceTo(0.0035)
+    np.testing.assert_array_equal(ft.GetOutputPort("force").Eval(c), good)   # held
+    n, rejected = ft.GetOutputPort("status").Eval(c)
+    assert n == 4 and rejected == 2
