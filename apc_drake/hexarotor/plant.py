@@ -19,6 +19,7 @@
 from __future__ import annotations
 
 import dataclasses as dc
+import os
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -34,8 +35,10 @@ from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from apc_drake.config import RobotConfig, Scenario
 from apc_drake.hexarotor.allocation import NUM_ROTORS, hover_thrusts, propeller_infos
 
-MODELS_DIR = Path(__file__).resolve().parents[2] / "models"
-"""The SDFormat models (``package://apc_drake/...`` through :func:`make_parser`)."""
+MODELS_DIR = Path(os.environ.get("APC_DRAKE_MODELS",
+                                 Path(__file__).resolve().parents[2] / "models"))
+"""The SDFormat models (``package://apc_drake/...`` through :func:`make_parser`): the
+repository's ``models/`` (install with ``pip install -e``), or ``$APC_DRAKE_MODELS``."""
 
 HEXAROTOR_URL = "package://apc_drake/hexarotor.sdf"
 ET.register_namespace("drake", "http://drake.mit.edu")
@@ -44,6 +47,10 @@ WALL_URL = "package://apc_drake/wall.sdf"
 
 def make_parser(plant) -> Parser:
     """A Parser whose PackageMap knows ``package://apc_drake`` (models/)."""
+    if not (MODELS_DIR / "package.xml").is_file():
+        raise FileNotFoundError(
+            f"apc_drake models not found in {MODELS_DIR}: install the package from its "
+            "repository with 'pip install -e .' or set APC_DRAKE_MODELS to its models/ folder")
     parser = Parser(plant)
     parser.package_map().AddPackageXml(str(MODELS_DIR / "package.xml"))
     return parser
