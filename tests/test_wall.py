@@ -74,7 +74,8 @@ def test_wall_scenario_metrics_and_report(tmp_path):
     assert not m["crashed"], m["crash_reason"]
     assert m["first_contact_time"] is not None and 1.0 < m["first_contact_time"] < 2.5
     for key in ("contact_losses", "contact_loss_duration", "peak_force", "max_pitch_deg",
-                "steady_windows", "thrust_saturated_fraction", "rate_saturated_fraction"):
+                "steady_windows", "thrust_saturated_fraction", "rate_saturated_fraction",
+                "any_limit_fraction"):
         assert key in m
     (window,) = m["steady_windows"]
     assert window["start"] == pytest.approx(3.0)

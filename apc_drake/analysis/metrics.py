@@ -93,9 +93,12 @@ def compute_metrics(scenario: Scenario, signals: dict, wall_time: float,
         lo, hi = r.thrust_rate_bounds(thrust_at)
         at_rate = np.any((cmd.data[:n] <= lo + 1e-3) | (cmd.data[:n] >= hi - 1e-3), axis=1)
         m["rate_saturated_fraction"] = float(np.mean(at_rate))
+        at_thrust = np.any((thrust_at <= r.thrust_min + 1e-3)
+                           | (thrust_at >= r.thrust_max - 1e-3), axis=1)
+        m["any_limit_fraction"] = float(np.mean(at_rate | at_thrust))
     else:
         m.update(solve_ms_median=float("nan"), solve_ms_p99=float("nan"), qp_failures=0,
-                 rate_saturated_fraction=0.0)
+                 rate_saturated_fraction=0.0, any_limit_fraction=float(np.mean(at_limit)))
     st = signals["state"]
     m["tracking_error_max"] = float(np.max(np.linalg.norm(
         st.data[:, 0:3] - signals["reference"].data[:len(st.t), REF.p], axis=1)))
