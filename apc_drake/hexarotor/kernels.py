@@ -66,25 +66,47 @@ def _cross(a, b):
 
 @njit(cache=True)
 def _rot(q):
-    s, r = q[0], q[1:4]
-    R = 2.0 * np.outer(r, r) + 2.0 * s * _skew(r)
-    d = s * s - (r[0] * r[0] + r[1] * r[1] + r[2] * r[2])
-    for i in range(3):
-        R[i, i] += d
+    s, x, y, z = q[0], q[1], q[2], q[3]
+    d = s * s - (x * x + y * y + z * z)
+    R = np.empty((3, 3))
+    R[0, 0] = d + 2.0 * x * x
+    R[0, 1] = 2.0 * (x * y - s * z)
+    R[0, 2] = 2.0 * (x * z + s * y)
+    R[1, 0] = 2.0 * (y * x + s * z)
+    R[1, 1] = d + 2.0 * y * y
+    R[1, 2] = 2.0 * (y * z - s * x)
+    R[2, 0] = 2.0 * (z * x - s * y)
+    R[2, 1] = 2.0 * (z * y + s * x)
+    R[2, 2] = d + 2.0 * z * z
     return R
 
 
 @njit(cache=True)
 def _d_rot_times(q, v, sign):
     """d(R(q) v)/dq (sign=+1) or d(R(q)^T v)/dq (sign=-1), 3x4."""
-    s, r = q[0], q[1:4]
+    s, r0, r1, r2 = q[0], q[1], q[2], q[3]
+    v0, v1, v2 = v[0], v[1], v[2]
     out = np.empty((3, 4))
-    out[:, 0] = 2.0 * s * v + sign * 2.0 * _cross(r, v)
-    rv = r[0] * v[0] + r[1] * v[1] + r[2] * v[2]
-    blk = -2.0 * np.outer(v, r) + 2.0 * np.outer(r, v) - sign * 2.0 * s * _skew(v)
+    # d/ds = 2 s v + sign 2 r x v
+    out[0, 0] = 2.0 * s * v0 + sign * 2.0 * (r1 * v2 - r2 * v1)
+    out[1, 0] = 2.0 * s * v1 + sign * 2.0 * (r2 * v0 - r0 * v2)
+    out[2, 0] = 2.0 * s * v2 + sign * 2.0 * (r0 * v1 - r1 * v0)
+    # d/dr = -2 v r^T + 2 (r.v) I + 2 r v^T - sign 2 s [v]x
+    rv = r0 * v0 + r1 * v1 + r2 * v2
+    r = (r0, r1, r2)
+    vv = (v0, v1, v2)
+    k = -sign * 2.0 * s
     for i in range(3):
-        blk[i, i] += 2.0 * rv
-    out[:, 1:4] = blk
+        for j in range(3):
+            out[i, 1 + j] = -2.0 * vv[i] * r[j] + 2.0 * r[i] * vv[j]
+        out[i, 1 + i] += 2.0 * rv
+    # [v]x entries
+    out[0, 2] += k * -v2
+    out[0, 3] += k * v1
+    out[1, 1] += k * v2
+    out[1, 3] += k * -v0
+    out[2, 1] += k * -v1
+    out[2, 2] += k * v0
     return out
 
 
@@ -96,7 +118,10 @@ def accelerations(x, m, J, J_inv, G_f, G_tau, o, jac, da, dwd):
     gamma = x[13:19]
     f = x[19:22]
     R = _rot(q)
-    RT = R.T.copy()
+    RT = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            RT[i, j] = R[j, i]
     RT_f = _mv(RT, f)
     Jw = _mv(J, w)
     tau = -_cross(w, Jw) + _mv(G_tau, gamma) + _cross(o, RT_f)
@@ -128,19 +153,20 @@ def accelerations(x, m, J, J_inv, G_f, G_tau, o, jac, da, dwd):
 
 
 @njit(cache=True)
-def dynamics(x, u, m, J, J_inv, G_f, G_tau, o, jac, A):
-    """xdot = f(x, u) (eq. 2-4); with ``jac`` fills A = df/dx (22x22)."""
-    da = np.empty((3, 22))
-    dwd = np.empty((3, 22))
+def dynamics(x, u, m, J, J_inv, G_f, G_tau, o, jac, A, da, dwd):
+    """xdot = f(x, u) (eq. 2-4); with ``jac`` fills A = df/dx (22x22).  ``da``, ``dwd``
+    (3x22) are scratch for the acceleration Jacobians."""
     a, w_dot = accelerations(x, m, J, J_inv, G_f, G_tau, o, jac, da, dwd)
-    s = x[6]
-    r = x[7:10]
-    w = x[10:13]
+    s, r0, r1, r2 = x[6], x[7], x[8], x[9]
+    w0, w1, w2 = x[10], x[11], x[12]
     xdot = np.zeros(22)
     xdot[0:3] = x[3:6]
     xdot[3:6] = a
-    xdot[6] = -0.5 * (r[0] * w[0] + r[1] * w[1] + r[2] * w[2])   # eq. 2c
-    xdot[7:10] = 0.5 * (s * w + _cross(r, w))
+    # eq. 2c: qdot = 1/2 q ⊗ [0, w]
+    xdot[6] = -0.5 * (r0 * w0 + r1 * w1 + r2 * w2)
+    xdot[7] = 0.5 * (s * w0 + r1 * w2 - r2 * w1)
+    xdot[8] = 0.5 * (s * w1 + r2 * w0 - r0 * w2)
+    xdot[9] = 0.5 * (s * w2 + r0 * w1 - r1 * w0)
     xdot[10:13] = w_dot
     xdot[13:19] = u                                               # eq. 3 (f_dot = 0, eq. 4)
     if jac:
@@ -149,14 +175,16 @@ def dynamics(x, u, m, J, J_inv, G_f, G_tau, o, jac, A):
             A[i, 3 + i] = 1.0
         A[3:6, :] = da
         A[10:13, :] = dwd
-        A[6, 7:10] = -0.5 * w
-        A[6, 10:13] = -0.5 * r
-        A[7:10, 6] = 0.5 * w
-        A[7:10, 7:10] = -0.5 * _skew(w)
-        blk = 0.5 * _skew(r)
-        for i in range(3):
-            blk[i, i] += 0.5 * s
-        A[7:10, 10:13] = blk
+        A[6, 7], A[6, 8], A[6, 9] = -0.5 * w0, -0.5 * w1, -0.5 * w2
+        A[6, 10], A[6, 11], A[6, 12] = -0.5 * r0, -0.5 * r1, -0.5 * r2
+        A[7, 6], A[8, 6], A[9, 6] = 0.5 * w0, 0.5 * w1, 0.5 * w2
+        # d(r x w)/dr = -[w]x, d(r x w)/dw = [r]x
+        A[7, 8], A[7, 9] = 0.5 * w2, -0.5 * w1
+        A[8, 7], A[8, 9] = -0.5 * w2, 0.5 * w0
+        A[9, 7], A[9, 8] = 0.5 * w1, -0.5 * w0
+        A[7, 10], A[7, 11], A[7, 12] = 0.5 * s, -0.5 * r2, 0.5 * r1
+        A[8, 10], A[8, 11], A[8, 12] = 0.5 * r2, 0.5 * s, -0.5 * r0
+        A[9, 10], A[9, 11], A[9, 12] = -0.5 * r1, 0.5 * r0, 0.5 * s
     return xdot
 
 
@@ -176,13 +204,15 @@ def rk4_steps(Xs, Us, h, m, J, J_inv, G_f, G_tau, o, jac, Xn, Ax, Bu):
     A2 = np.empty((22, 22))
     A3 = np.empty((22, 22))
     A4 = np.empty((22, 22))
+    da = np.empty((3, 22))
+    dwd = np.empty((3, 22))
     for k in range(n):
         x = Xs[k].copy()
         u = Us[k].copy()
-        k1 = dynamics(x, u, m, J, J_inv, G_f, G_tau, o, jac, A1)
-        k2 = dynamics(x + 0.5 * h * k1, u, m, J, J_inv, G_f, G_tau, o, jac, A2)
-        k3 = dynamics(x + 0.5 * h * k2, u, m, J, J_inv, G_f, G_tau, o, jac, A3)
-        k4 = dynamics(x + h * k3, u, m, J, J_inv, G_f, G_tau, o, jac, A4)
+        k1 = dynamics(x, u, m, J, J_inv, G_f, G_tau, o, jac, A1, da, dwd)
+        k2 = dynamics(x + 0.5 * h * k1, u, m, J, J_inv, G_f, G_tau, o, jac, A2, da, dwd)
+        k3 = dynamics(x + 0.5 * h * k2, u, m, J, J_inv, G_f, G_tau, o, jac, A3, da, dwd)
+        k4 = dynamics(x + h * k3, u, m, J, J_inv, G_f, G_tau, o, jac, A4, da, dwd)
         xn = x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
         q = xn[6:10].copy()
         nq = np.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])

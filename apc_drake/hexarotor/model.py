@@ -246,8 +246,9 @@ def robot_dynamics_and_jacobian(Xs: np.ndarray, Us: np.ndarray, P: ModelParams,
     xdot = np.empty((n, X.size))
     A = np.empty((n, X.size, X.size))
     Ak = np.empty((X.size, X.size))
+    da, dwd = np.empty((3, X.size)), np.empty((3, X.size))
     for k in range(n):
-        xdot[k] = kernels.dynamics(Xs[k], Us[k], *_params(P), jacobian, Ak)
+        xdot[k] = kernels.dynamics(Xs[k], Us[k], *_params(P), jacobian, Ak, da, dwd)
         A[k] = Ak
     return (xdot, A) if jacobian else xdot
 
