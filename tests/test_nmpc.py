@@ -242,3 +242,28 @@ def test_memory_round_trip():
     u1, _ = ctl.control(hover_state(force=(-2.0, 0.0, 0.0)), refs)
     u2, _ = other.control(hover_state(force=(-2.0, 0.0, 0.0)), refs)
     np.testing.assert_allclose(u1, u2, atol=1e-9)
+
+
+def test_thrust_dependent_rate_bounds_hold_at_every_node():
+    """With rotor acceleration limits the rate bounds depend on the node thrusts (eq. 6g)."""
+    robot = RobotConfig(rotor_acceleration_limits=[-30.0, 30.0])
+    ocp = OcpModel(robot, NmpcConfig(), ImpedanceConfig(), True)
+    ctl = NmpcController(ocp, 1 / 250)
+    refs = hover_reference(P_HOVER, ocp.N + 1)
+    x = hover_state(offset=(0.3, -0.2, 0.1))
+    x[X.gamma] = hover_thrusts(robot)
+    active = False
+    for _ in range(20):
+        u, info = ctl.control(x, refs)
+        assert info.status == STATUS_OK
+        lo, hi = robot.thrust_rate_bounds(ctl.X[:-1, X.gamma])
+        # bounds linearized at the warm start: they hold up to the step's thrust change
+        assert np.all(ctl.U >= lo - 0.2) and np.all(ctl.U <= hi + 0.2)
+        active |= bool(np.any(np.isclose(ctl.U, lo, atol=0.2) | np.isclose(ctl.U, hi, atol=0.2)))
+        lo0, hi0 = robot.thrust_rate_bounds(x[X.gamma])
+        assert np.all(u >= lo0 - 1e-9) and np.all(u <= hi0 + 1e-9)
+        x[X.gamma] += u / 250
+    assert active, "the offset should ask for more than the bounds allow"
+    # 30 Hz/s at the hover speed (64.4 Hz) is 2 c_t w dw/dt = 4.5 N/s
+    np.testing.assert_allclose(robot.thrust_rate_bounds(hover_thrusts(robot))[1],
+                               2 * 11.75e-4 * np.sqrt(hover_thrusts(robot) / 11.75e-4) * 30.0)

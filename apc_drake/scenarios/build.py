@@ -35,8 +35,12 @@ from apc_drake.sensing.blocks import (Deadband, FtSensorModel, ImuModel, MocapMo
                                       UkfEstimator, make_butterworth)
 from apc_drake.scenarios.sources import ReferenceSource, TrueState, make_force_source
 
-LOG_SIGNALS = ("state", "thrust", "force", "reference", "command", "impedance_state",
-               "ideal_impedance", "solver_status", "prediction")
+LOG_SIGNALS = ("state", "thrust", "force", "reference", "ideal_impedance",
+               # with a controller
+               "command", "impedance_state", "solver_status", "prediction",
+               # with estimation: true
+               "estimated_state", "body_estimate", "covariance", "estimate_time",
+               "estimator_status", "plant_state", "imu_bias", "measured_force")
 
 
 def _add_estimation(builder, scenario: Scenario, hx, log):
