@@ -132,3 +132,25 @@ def test_residual_jacobian_matches_finite_differences(rng):
         Xm[:, j] -= eps
         fd = (ocp.residuals(Xp, refs) - ocp.residuals(Xm, refs)) / (2 * eps)
         np.testing.assert_allclose(C[:, :, j], fd, atol=1e-6 * max(1.0, np.abs(fd).max()))
+
+
+@pytest.mark.parametrize("use_impedance", [False, True])
+@pytest.mark.parametrize("acc_weights", [0.0, 1.0])
+def test_compiled_residuals_match_numpy_reference(rng, use_impedance, acc_weights):
+    nmpc = NmpcConfig(weight_acceleration=acc_weights, weight_angular_acceleration=acc_weights)
+    ocp = OcpModel(RobotConfig(), nmpc, ImpedanceConfig(), use_impedance=use_impedance)
+    Xs = rng.normal(size=(6, ocp.nx))
+    Xs[:, X.q] /= np.linalg.norm(Xs[:, X.q], axis=1, keepdims=True)
+    refs = hover_reference([0.4, 0.0, 1.0], 6)
+    refs[:, 0:9] += rng.normal(size=(6, 9))
+    q_ref = rng.normal(size=(6, 4))
+    refs[:, 9:13] = q_ref / np.linalg.norm(q_ref, axis=1, keepdims=True)
+    refs[:, 13:19] = rng.normal(size=(6, 6))
+    r, C = ocp.residuals(Xs, refs, jacobian=True)
+    r_ref, C_ref = ocp.residuals_reference(Xs, refs, jacobian=True)
+    active = ocp.active_rows
+    np.testing.assert_allclose(r[:, active], r_ref[:, active], atol=1e-12)
+    np.testing.assert_allclose(C[:, active], C_ref[:, active], atol=1e-12)
+    if acc_weights:
+        np.testing.assert_allclose(r, r_ref, atol=1e-12)
+        np.testing.assert_allclose(C, C_ref, atol=1e-12)

@@ -297,3 +297,70 @@ def condense(A, B, gaps, e0, C, r, nu):
                         L[row, j] += cp * S[k, p, j]
             l[row] = acc
     return S, c, L, l
+
+
+@njit(cache=True)
+def residuals(Xs, refs, m, J, J_inv, G_f, G_tau, o, need_acc, use_imp, A_dd, B_dd, jac, r, C):
+    """Eq. 8 residual of every node into r (n,18) and, with ``jac``, its Jacobian into C
+    (n,18,nx).  Rows: position, velocity, acceleration, attitude, angular velocity,
+    angular acceleration errors.  With ``use_imp`` the impedance state chi sits at
+    columns 22..27 and delta_ddot = A_dd chi + B_dd f (eq. 5).  Reference rows (19):
+    [p, v, a, q, w, w_dot]."""
+    n = Xs.shape[0]
+    da = np.zeros((3, 22))
+    dwd = np.zeros((3, 22))
+    if jac:
+        C[:, :, :] = 0.0
+    for k in range(n):
+        x = Xs[k]
+        ref = refs[k]
+        if need_acc:
+            a, wd = accelerations(x[:22].copy(), m, J, J_inv, G_f, G_tau, o, jac, da, dwd)
+        else:
+            a = np.zeros(3)
+            wd = np.zeros(3)
+        for i in range(3):
+            r[k, i] = x[i] - ref[i]
+            r[k, 3 + i] = x[3 + i] - ref[3 + i]
+            r[k, 6 + i] = a[i] - ref[6 + i]
+            r[k, 12 + i] = x[10 + i] - ref[13 + i]
+            r[k, 15 + i] = wd[i] - ref[16 + i]
+        # attitude: e = 2 sign(w_e) vec(q_ref* ⊗ q), linear in q for a fixed sign
+        cs, cx, cy, cz = ref[9], -ref[10], -ref[11], -ref[12]
+        s, qx, qy, qz = x[6], x[7], x[8], x[9]
+        we = cs * s - cx * qx - cy * qy - cz * qz
+        sign = -2.0 if we < 0.0 else 2.0
+        r[k, 9] = sign * (cs * qx + cx * s + cy * qz - cz * qy)
+        r[k, 10] = sign * (cs * qy - cx * qz + cy * s + cz * qx)
+        r[k, 11] = sign * (cs * qz + cx * qy - cy * qx + cz * s)
+        if use_imp:
+            for i in range(3):
+                dd = 0.0
+                for j in range(6):
+                    dd += A_dd[i, j] * x[22 + j]
+                for j in range(3):
+                    dd += B_dd[i, j] * x[19 + j]
+                r[k, i] -= x[22 + i]
+                r[k, 3 + i] -= x[25 + i]
+                r[k, 6 + i] -= dd
+        if not jac:
+            continue
+        for i in range(3):
+            C[k, i, i] = 1.0
+            C[k, 3 + i, 3 + i] = 1.0
+            C[k, 12 + i, 10 + i] = 1.0
+        if need_acc:
+            C[k, 6:9, 0:22] = da
+            C[k, 15:18, 0:22] = dwd
+        # rows of the left-multiplication matrix L(q_ref*), times the sign
+        C[k, 9, 6], C[k, 9, 7], C[k, 9, 8], C[k, 9, 9] = sign * cx, sign * cs, -sign * cz, sign * cy
+        C[k, 10, 6], C[k, 10, 7], C[k, 10, 8], C[k, 10, 9] = sign * cy, sign * cz, sign * cs, -sign * cx
+        C[k, 11, 6], C[k, 11, 7], C[k, 11, 8], C[k, 11, 9] = sign * cz, -sign * cy, sign * cx, sign * cs
+        if use_imp:
+            for i in range(3):
+                C[k, i, 22 + i] = -1.0
+                C[k, 3 + i, 25 + i] = -1.0
+                for j in range(6):
+                    C[k, 6 + i, 22 + j] -= A_dd[i, j]
+                for j in range(3):
+                    C[k, 6 + i, 19 + j] -= B_dd[i, j]

@@ -21,6 +21,7 @@ import numpy as np
 import scipy.linalg
 
 from apc_drake.config import ImpedanceConfig, NmpcConfig, RobotConfig
+from apc_drake.hexarotor import kernels
 from apc_drake.hexarotor.model import (CHI, NU, X, ModelParams, attitude_error,
                                        attitude_error_jacobian, impedance_matrices,
                                        robot_accelerations, rk4_step)
@@ -79,6 +80,8 @@ class OcpModel:
         # exactly chi+ = Phi chi + Gamma f.
         A, B = impedance_matrices(self.P)
         self.A_chi, self.B_chi = A, B
+        self._A_dd = np.ascontiguousarray(A[3:6])   # delta_ddot = A_dd chi + B_dd f
+        self._B_dd = np.ascontiguousarray(B[3:6])
         hA = self.h * A
         I6 = np.eye(6)
         self.Phi = I6 + hA + hA @ hA / 2 + hA @ hA @ hA / 6 + hA @ hA @ hA @ hA / 24
@@ -115,7 +118,24 @@ class OcpModel:
 
     # ------------------------------------------------------------------ residuals
     def residuals(self, Xs: np.ndarray, refs: np.ndarray, jacobian: bool = False):
-        """Eq. 8 residual at each node: (n,nx),(n,19) -> (n,18) [and (n,18,nx)]."""
+        """Eq. 8 residual at each node: (n,nx),(n,19) -> (n,18) [and (n,18,nx)].
+
+        Computed by the compiled :func:`apc_drake.hexarotor.kernels.residuals`;
+        :meth:`residuals_reference` is the NumPy version the tests compare it with.
+        """
+        Xs = np.ascontiguousarray(Xs, dtype=float)
+        refs = np.ascontiguousarray(refs, dtype=float)
+        n = Xs.shape[0]
+        r = np.empty((n, RESIDUAL_SIZE))
+        C = np.empty((n, RESIDUAL_SIZE, self.nx) if jacobian else (1, 1, 1))
+        P = self.P
+        kernels.residuals(Xs, refs, P.mass, P.J, P.J_inv, P.G_f, P.G_tau, P.o_BE,
+                          self._need_acc or self._need_wdot, self.use_impedance,
+                          self._A_dd, self._B_dd, jacobian, r, C)
+        return (r, C) if jacobian else r
+
+    def residuals_reference(self, Xs: np.ndarray, refs: np.ndarray, jacobian: bool = False):
+        """NumPy implementation of :meth:`residuals` (same result, slower)."""
         n = Xs.shape[0]
         r = np.zeros((n, RESIDUAL_SIZE))
         need_acc = self._need_acc or self._need_wdot
