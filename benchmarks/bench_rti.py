@@ -2,7 +2,8 @@
 
 Hover, then the free-flight experiment's 4 N pulse along -x (from 1 s to 4 s here), with
 the plant integrated in NumPy (the prediction model, RK4 at 1 ms, thrust limits clamped).
-Both controllers are measured side by side in the same run.  Prints, per controller, the
+Both controllers are measured side by side in the same run, in lockstep (alternating
+steps), so machine noise affects both alike.  Prints, per controller, the
 median / p90 / p99 / max of (a) linearization, (b) condensing and QP update, (c) the QP
 solve, (d) the total RTI step, in ms, and OSQP iteration counts, then the PAC/tracking
 ratios.  Single-threaded: the BLAS thread variables are set before NumPy is imported.
@@ -31,32 +32,48 @@ LABELS = {"t_linearize": "(a) linearize", "t_condense": "(b) condense+update",
           "t_solve": "(c) QP solve", "t_total": "(d) total RTI step"}
 
 
-def closed_loop(scenario: Scenario, use_impedance: bool, seconds: float, shift_ms: list):
-    robot = scenario.robot
-    ocp = OcpModel(robot, scenario.nmpc, scenario.impedance, use_impedance)
-    period = 1.0 / scenario.nmpc.rate
-    ctl = NmpcController(ocp, period)
-    P = ModelParams.from_config(robot)
-    x = np.zeros(X.size)
-    x[X.p] = [0.4, 0.0, 1.0]
-    x[X.q] = [1.0, 0.0, 0.0, 0.0]
-    x[X.gamma] = hover_thrusts(robot)
-    refs = hover_reference(x[X.p], ocp.N + 1)
-    substeps = int(round(period / 1e-3))
-    rows, iters = [], []
-    for k in range(int(seconds * scenario.nmpc.rate)):
-        t = k * period
+class ClosedLoop:
+    """One controller and its NumPy plant; :meth:`step` runs one control period."""
+
+    def __init__(self, scenario: Scenario, use_impedance: bool):
+        self.robot = scenario.robot
+        self.ocp = OcpModel(self.robot, scenario.nmpc, scenario.impedance, use_impedance)
+        self.period = 1.0 / scenario.nmpc.rate
+        self.ctl = NmpcController(self.ocp, self.period)
+        self.P = ModelParams.from_config(self.robot)
+        self.x = np.zeros(X.size)
+        self.x[X.p] = [0.4, 0.0, 1.0]
+        self.x[X.q] = [1.0, 0.0, 0.0, 0.0]
+        self.x[X.gamma] = hover_thrusts(self.robot)
+        self.refs = hover_reference(self.x[X.p], self.ocp.N + 1)
+        self.substeps = int(round(self.period / 1e-3))
+        self.rows, self.iters, self.shift = [], [], []
+
+    def step(self, k: int):
+        t = k * self.period
+        x = self.x
         x[X.f] = [-4.0, 0.0, 0.0] if 1.0 <= t < 4.0 else [0.0, 0.0, 0.0]
         t0 = time.perf_counter()
-        u, info = ctl.control(x, refs)
+        u, info = self.ctl.control(x, self.refs)
         wall = time.perf_counter() - t0
-        shift_ms.append(1e3 * (wall - info.t_total))
-        rows.append([getattr(info, f) for f in FIELDS])
-        iters.append(info.qp_iterations)
-        for _ in range(substeps):
-            x = rk4_step(x[None], u[None], 1e-3, P)[0]
-            x[X.gamma] = np.clip(x[X.gamma], robot.thrust_min, robot.thrust_max)
-    return 1e3 * np.array(rows), np.array(iters), ctl.failures
+        self.shift.append(1e3 * (wall - info.t_total))
+        self.rows.append([1e3 * getattr(info, f) for f in FIELDS])
+        self.iters.append(info.qp_iterations)
+        for _ in range(self.substeps):
+            x = rk4_step(x[None], u[None], 1e-3, self.P)[0]
+            x[X.gamma] = np.clip(x[X.gamma], self.robot.thrust_min, self.robot.thrust_max)
+        self.x = x
+
+
+def side_by_side(scenario: Scenario, seconds: float) -> dict:
+    """PAC and tracking advanced in lockstep (alternating steps), so machine noise hits
+    both alike."""
+    loops = {"PAC": ClosedLoop(scenario, True), "tracking": ClosedLoop(scenario, False)}
+    for k in range(int(seconds * scenario.nmpc.rate)):
+        for loop in loops.values():
+            loop.step(k)
+    return {name: (np.array(l.rows), np.array(l.iters), l.ctl.failures, np.array(l.shift))
+            for name, l in loops.items()}
 
 
 def sparse_qp_times(scenario: Scenario, samples: int = 40):
@@ -144,12 +161,8 @@ def main():
     args = parser.parse_args()
     scenario = Scenario()
     scenario.nmpc = NmpcConfig(qp_solver=args.solver)
-    # warm-up: compile the numba kernels, build the OSQP path once
-    closed_loop(scenario, True, 0.1, [])
-    results = {}
-    for name, use_imp in (("PAC", True), ("tracking", False)):
-        shift = []
-        results[name] = closed_loop(scenario, use_imp, args.seconds, shift) + (np.array(shift),)
+    side_by_side(scenario, 0.1)   # warm-up: numba kernels, the OSQP path
+    results = side_by_side(scenario, args.seconds)
     print(f"RTI step timings over {args.seconds:g} s at {scenario.nmpc.rate:g} Hz "
           f"(N = {scenario.nmpc.num_intervals}, QP solver {args.solver}), ms")
     print(f"{'controller':10s} {'quantity':22s} {'median':>8s} {'p90':>8s} {'p99':>8s} {'max':>8s}")
