@@ -11,17 +11,18 @@ leaving the ``N * 6`` thrust-rate deviations ``du`` as the only QP variables.  T
                 u_min(gamma_k) <= u_k + du_k <= u_max(gamma_k)                 (eq. 6g)
 
 is one persistent ``MathematicalProgram`` (built once; every step updates the cost with
-``UpdateCoefficients`` and the bounds with ``set_bounds``
-) solved by Drake's ``OsqpSolver`` by default.  ``lm`` (``nmpc.step_regularization``)
-is a Levenberg-Marquardt term on the *step*: it vanishes at convergence, so it does not
-change the solution of the OCP, and it keeps the QP well enough conditioned for OSQP.
+``UpdateCoefficients`` and the bounds with ``set_bounds``) solved by Drake's
+``OsqpSolver`` by default.  ``lm`` (``nmpc.step_regularization``) is a
+Levenberg-Marquardt term on the *step*: it vanishes at convergence, so it does not change
+the solution of the OCP, and it keeps the QP well enough conditioned for OSQP.
 
-Failure handling: a QP that fails, hits its iteration cap or returns non-finite values
-(or whose linearization is not finite) is rejected; :class:`NmpcController` then applies the shifted previous solution,
-counts the failure and, after ``max_consecutive_failures`` in a row, resets the warm
-start to a hover-like guess; a warm start that has diverged (non-finite, or beyond
-:data:`DIVERGED`) is replaced by the cold-start guess at once.  Non-finite state, force or reference inputs are treated
-the same way (status ``invalid_input``) instead of raising inside the control loop.
+Failure handling: a QP that fails, hits its iteration cap, returns non-finite values or
+has a non-finite linearization is rejected; :class:`NmpcController` then applies the
+shifted previous solution, counts the failure and, after ``max_consecutive_failures`` in a
+row, resets the warm start to a hover-like guess.  A warm start that has diverged
+(non-finite, or beyond :data:`DIVERGED`) is replaced by the cold-start guess at once.
+Non-finite state, force or reference inputs are treated like a failed QP (status
+``invalid_input``) instead of raising inside the control loop.
 """
 
 from __future__ import annotations
