@@ -364,3 +364,28 @@ def residuals(Xs, refs, m, J, J_inv, G_f, G_tau, o, need_acc, use_imp, A_dd, B_d
                     C[k, 6 + i, 22 + j] -= A_dd[i, j]
                 for j in range(3):
                     C[k, 6 + i, 19 + j] -= B_dd[i, j]
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's on-disk cache) every kernel, so that the first
+    control step does not pay for it.  About 20 s the very first time, then milliseconds."""
+    J = np.eye(3)
+    G = np.ones((3, 6))
+    o = np.array([0.4, 0.0, 0.0])
+    Xs = np.zeros((2, 22))
+    Xs[:, 6] = 1.0
+    Us = np.zeros((2, 6))
+    Xn, Ax, Bu = np.empty((2, 22)), np.empty((2, 22, 22)), np.empty((2, 22, 6))
+    rk4_steps(Xs, Us, 0.1, 1.0, J, J, G, G, o, True, Xn, Ax, Bu)
+    a, wd, da, dwd = np.empty((2, 3)), np.empty((2, 3)), np.empty((2, 3, 22)), np.empty((2, 3, 22))
+    accelerations_batch(Xs, 1.0, J, J, G, G, o, True, a, wd, da, dwd)
+    for nx in (22, 28):
+        X = np.zeros((3, nx))
+        X[:, 6] = 1.0
+        refs = np.zeros((3, 19))
+        refs[:, 9] = 1.0
+        r, C = np.empty((3, 18)), np.empty((3, 18, nx))
+        residuals(X, refs, 1.0, J, J, G, G, o, True, nx == 28, np.zeros((3, 6)), np.zeros((3, 3)),
+                  True, r, C)
+        condense(np.zeros((2, nx, nx)), np.zeros((2, nx, 6)), np.zeros((2, nx)), np.zeros(nx),
+                 np.zeros((3, 12, nx)), np.zeros((3, 12)), 6)
