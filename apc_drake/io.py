@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import tempfile
 from pathlib import Path
@@ -35,5 +36,17 @@ def write_text(path, text: str) -> None:
         f.write(text)
 
 
+def _finite_or_none(value):
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _finite_or_none(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite_or_none(v) for v in value]
+    return value
+
+
 def write_json(path, data) -> None:
-    write_text(path, json.dumps(data, indent=2, sort_keys=True) + "\n")
+    """Strict JSON: NaN and infinities (e.g. a metric with no samples) become null."""
+    text = json.dumps(_finite_or_none(data), indent=2, sort_keys=True, allow_nan=False)
+    write_text(path, text + "\n")

@@ -61,3 +61,14 @@ def test_diagram_without_dot_still_writes_dot_text(tmp_path, monkeypatch, capsys
     assert code == 1
     assert (tmp_path / "loop.dot").read_text().startswith("digraph")
     assert "apt-get install graphviz" in capsys.readouterr().err
+
+
+def test_metrics_json_is_strict_json(tmp_path):
+    """A run without a force window has NaN window metrics: they are written as null."""
+    out = tmp_path / "hover"
+    assert main(["run", str(ROOT / "diagrams" / "hover.yaml"), "--quiet",
+                 "--set", "{simulation: {duration: 0.1}}", "--out", str(out)]) == 0
+    text = (out / "metrics.json").read_text()
+    assert "NaN" not in text and "Infinity" not in text
+    metrics = json.loads(text)
+    assert metrics["e_p_rms_window"] is None and metrics["solve_ms_median"] is None

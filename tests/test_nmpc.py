@@ -28,7 +28,7 @@ def hover_state(offset=(0.0, 0.0, 0.0), force=(0.0, 0.0, 0.0)):
 
 
 # ----------------------------------------------------------------------------- the NLP
-def _residual_generic(x, ref, chi, f):
+def _residual_generic(x, ref, chi):
     """eq. 8 (position, velocity, attitude, angular velocity rows), written independently."""
     s, r = x[6], x[7:10]
     sr, rr = ref[REF.q][0], -ref[REF.q][1:]           # q_ref conjugate
@@ -78,7 +78,7 @@ def solve_full_nlp(ocp: OcpModel, x0, refs, Xguess, Uguess, solver="snopt"):
     for k in range(N + 1):
         def cost(xk, ref=refs[k]):
             chi = xk[X.size:] if ocp.use_impedance else np.zeros(6)
-            r = _residual_generic(xk, ref, chi, xk[X.f])
+            r = _residual_generic(xk, ref, chi)
             return np.sum(w * r * r)
         prog.AddCost(cost, Xv[k])
     prog.SetInitialGuess(Xv, Xguess)

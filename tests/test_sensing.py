@@ -85,7 +85,7 @@ def _simulate_ukf(rng, seconds=6.0, dropout=None, nan_at=None):
     errs, covs, times = [], [], []
     nan_mocap_pending = nan_at is not None
     steps = int(seconds * imu.rate)
-    mocap_every = int(round(imu.rate / mocap.rate * 3)) // 3 or 1
+    mocap_every = max(1, int(round(imu.rate / mocap.rate)))   # 500 / 150 -> every 3rd
     for k in range(steps):
         t = k * dt
         w = np.array([0.3 * np.sin(t), 0.2 * np.cos(0.7 * t), 0.1])

@@ -100,18 +100,15 @@ class NmpcSystem(LeafSystem):
              1e3 * info.t_condense, 1e3 * info.t_solve, 1e3 * info.t_total])
 
     def _calc_prediction(self, context, output):
-        ctl = self.controller
-        ctl.set_memory(context.get_discrete_state(self._mem).value())
-        N = self.ocp.N
-        pred = np.zeros((N + 1, PREDICTION_WIDTH))
-        if ctl.X is not None:
-            pred[:, :self.ocp.nx] = ctl.X
+        X_pred = self.controller.memory_trajectory(context.get_discrete_state(self._mem).value())
+        pred = np.zeros((self.ocp.N + 1, PREDICTION_WIDTH))
+        if X_pred is not None:
+            pred[:, :self.ocp.nx] = X_pred
         output.SetFromVector(pred.ravel())
 
     def _calc_chi(self, context, output):
-        ctl = self.controller
-        ctl.set_memory(context.get_discrete_state(self._mem).value())
-        output.SetFromVector(ctl.chi)
+        output.SetFromVector(self.controller.memory_chi(
+            context.get_discrete_state(self._mem).value()))
 
 
 def admittance_matrices(scenario: Scenario):

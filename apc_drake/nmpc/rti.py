@@ -63,7 +63,6 @@ class QpResult:
     t_condense: float
     t_solve: float
     t_total: float
-    cost: float = float("nan")  # model cost of the linearization point (eq. 7)
 
 
 class RtiSolver:
@@ -103,10 +102,10 @@ class RtiSolver:
             self.options.SetOption(sid, "verbose", 0)
         self._zero_guess = np.zeros(self.nU)
 
-    def step(self, x0: np.ndarray, refs: np.ndarray, Xg: np.ndarray, Ug: np.ndarray,
-             du_guess: np.ndarray | None = None) -> QpResult:
+    def step(self, x0: np.ndarray, refs: np.ndarray, Xg: np.ndarray, Ug: np.ndarray) -> QpResult:
         """One RTI step from the guess (Xg, Ug) for initial state ``x0`` (nx) and
-        references ``refs`` (N+1, 19).  Returns the updated trajectories."""
+        references ``refs`` (N+1, 19).  Returns the updated trajectories.  The QP's primal
+        warm start is du = 0, i.e. the (shifted) guess itself."""
         ocp = self.ocp
         N, nu = ocp.N, ocp.nu
         t0 = time.perf_counter()
@@ -138,8 +137,7 @@ class RtiSolver:
             return QpResult(Xg, Ug, False, 0, t1 - t0, t2 - t1, 0.0, t2 - t0)
         self.cost.evaluator().UpdateCoefficients(H, g, 0.0, is_convex=True)
         # --- QP
-        result = self.solver.Solve(self.prog, self._zero_guess if du_guess is None else du_guess,
-                                   self.options)
+        result = self.solver.Solve(self.prog, self._zero_guess, self.options)
         t3 = time.perf_counter()
         du = result.GetSolution(self.du)
         iterations = _qp_iterations(result)
@@ -236,6 +234,19 @@ class NmpcController:
         return np.concatenate([[float(has_warm)], X_.ravel(), U_.ravel(), self.chi,
                                [float(has_cf)], chi_prev, f_prev,
                                [self.failures, self.consecutive_failures, self.steps]])
+
+    def memory_trajectory(self, m: np.ndarray) -> np.ndarray | None:
+        """The predicted state trajectory (N+1, nx) held in memory ``m`` (None if empty)."""
+        ocp = self.ocp
+        if m[0] <= 0.5:
+            return None
+        return np.asarray(m[1:1 + (ocp.N + 1) * ocp.nx]).reshape(ocp.N + 1, ocp.nx)
+
+    def memory_chi(self, m: np.ndarray) -> np.ndarray:
+        """The impedance state chi_0 held in memory ``m``."""
+        ocp = self.ocp
+        i = 1 + (ocp.N + 1) * ocp.nx + ocp.N * ocp.nu
+        return np.asarray(m[i:i + 6])
 
     def set_memory(self, m: np.ndarray) -> None:
         """Inverse of :meth:`get_memory`."""
