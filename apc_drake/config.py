@@ -148,22 +148,24 @@ class NmpcConfig:
     weight_attitude: float = 5.0e5
     weight_angular_velocity: float = 1.0
     weight_angular_acceleration: float = 0.0
+    input_weight: float = 1.0e-6
+    """R_u: an input cost R_u ||u_k||^2 on the thrust rates at every shooting node
+    ((N/s)^-2).  A small, explicit deviation from eq. 7 (which has no input cost): it
+    keeps the condensed Hessian positive definite.  0 is allowed (the Hessian is then
+    positive definite only through the dynamics; the solver reports a step whose
+    Hessian is not)."""
     qp_solver: str = "osqp"
-    """QP back-end: any Drake solver id name that handles QPs ("osqp", "clarabel", ...)."""
-    qp_max_iter: int = 200
-    """Iteration cap of the QP solver (OSQP ``max_iter``)."""
-    qp_eps_abs: float = 1e-3
-    """OSQP absolute tolerance (measured: 1e-4 doubles the QP time, see benchmarks/)."""
-    qp_eps_rel: float = 1e-3
-    qp_check_termination: int = 10
-    """OSQP checks its termination criteria every this many iterations."""
-    qp_polishing: bool = False
-    qp_adaptive_rho_interval: int = 25
-    step_regularization: float = 0.1
-    """Levenberg-Marquardt weight on the SQP step du (RTI damping).  It vanishes at
-    convergence, so it leaves the OCP's solution unchanged; it bounds the condition
-    number of the condensed QP (about 1e12 without it: the last thrusts barely move
-    the cost) so that OSQP converges in tens of iterations."""
+    """Back-end for the steps where a bound is active: "osqp" (Drake's OsqpSolver) or
+    "clarabel" (Drake's ClarabelSolver).  Steps with no active bound are solved exactly
+    by a Cholesky factorization either way (see apc_drake.nmpc.qp)."""
+    qp_max_iter: int = 100
+    """Iteration cap of OSQP on constrained steps.  OSQP's iterate is the starting point
+    of the exact polish (apc_drake.nmpc.qp), which decides whether the step is accurate;
+    hitting the cap is not by itself a failure."""
+    qp_eps_abs: float = 1e-4
+    """OSQP absolute tolerance on constrained steps."""
+    qp_eps_rel: float = 1e-4
+    """OSQP relative tolerance on constrained steps."""
     max_consecutive_failures: int = 5
     """After this many failed QPs in a row the warm start is reset."""
 
@@ -263,6 +265,14 @@ class FtConfig:
     """Butterworth order."""
     deadband: float = 0.2
     """Deadband half-width per axis after the filter (N)."""
+    deadband_mode: str = "hard"
+    """``hard``: zero inside the band, the filtered value unchanged outside it, so a force
+    above the threshold reaches the controller unbiased.  ``shifted``:
+    ``sign(f) max(|f| - deadband, 0)``, continuous but 0.2 N short of every force above
+    the threshold; the NMPC holds that bias over its horizon and, having no integral
+    action, turns it into a steady position offset (measured: 46 mm against 1.2 mm with
+    ``hard`` on the free-flight pulse).  The paper says only that "a deadband of 0.2 N is
+    applied to the filtered measurements"."""
 
 
 @dc.dataclass
@@ -418,9 +428,14 @@ def validate(s: Scenario) -> Scenario:
         w = getattr(n, name)
         if not (np.isfinite(w) and w >= 0):
             raise ConfigError(f"nmpc.{name}: must be finite and >= 0, got {w}")
-    if not (np.isfinite(n.step_regularization) and n.step_regularization >= 0):
-        raise ConfigError(f"nmpc.step_regularization: must be finite and >= 0, "
-                          f"got {n.step_regularization}")
+    if not (np.isfinite(n.input_weight) and n.input_weight >= 0):
+        raise ConfigError(f"nmpc.input_weight: must be finite and >= 0, got {n.input_weight}")
+    for name in ("qp_eps_abs", "qp_eps_rel"):
+        v = getattr(n, name)
+        if not (np.isfinite(v) and v > 0):
+            raise ConfigError(f"nmpc.{name}: must be finite and > 0, got {v}")
+    if n.qp_solver not in ("osqp", "clarabel"):
+        raise ConfigError(f"nmpc.qp_solver: must be osqp or clarabel, got {n.qp_solver!r}")
     if n.qp_max_iter < 1:
         raise ConfigError(f"nmpc.qp_max_iter: must be >= 1, got {n.qp_max_iter}")
 
@@ -453,6 +468,9 @@ def validate(s: Scenario) -> Scenario:
     if se.ft.cutoff >= 0.5 * se.ft.rate:
         raise ConfigError(f"sensors.ft.cutoff: must be below the Nyquist frequency "
                           f"{0.5 * se.ft.rate:g} Hz, got {se.ft.cutoff}")
+    if se.ft.deadband_mode not in ("hard", "shifted"):
+        raise ConfigError(f"sensors.ft.deadband_mode: must be hard or shifted, got "
+                          f"{se.ft.deadband_mode!r}")
     if se.ft.order < 1:
         raise ConfigError(f"sensors.ft.order: must be >= 1, got {se.ft.order}")
     for i, w in enumerate(se.mocap.dropouts):

@@ -72,7 +72,8 @@ def side_by_side(scenario: Scenario, seconds: float) -> dict:
     for k in range(int(seconds * scenario.nmpc.rate)):
         for loop in loops.values():
             loop.step(k)
-    return {name: (np.array(l.rows), np.array(l.iters), l.ctl.failures, np.array(l.shift))
+    return {name: (np.array(l.rows), np.array(l.iters), l.ctl.failures, np.array(l.shift),
+                   dict(l.ctl.solver.qp.stats), l.ctl.inaccurate)
             for name, l in loops.items()}
 
 
@@ -123,7 +124,8 @@ def sparse_qp_times(scenario: Scenario, samples: int = 40):
             sl = slice(k * nx, (k + 1) * nx)
             H[sl, sl] += C[k].T @ C[k]
             g[sl] += C[k].T @ r[k]
-        H[nE:, nE:] += scenario.nmpc.step_regularization * np.eye(N * nu)
+        H[nE:, nE:] += scenario.nmpc.input_weight * np.eye(N * nu)
+        g[nE:] += scenario.nmpc.input_weight * Ug.ravel()
         Aeq = np.zeros((nE, nz))
         beq = np.zeros(nE)
         Aeq[:nx, :nx] = np.eye(nx)
@@ -155,7 +157,7 @@ def sparse_qp_times(scenario: Scenario, samples: int = 40):
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=6.0)
-    parser.add_argument("--solver", default="osqp", help="QP back-end (osqp, clarabel, scs)")
+    parser.add_argument("--solver", default="osqp", help="back-end of the constrained steps (osqp, clarabel)")
     parser.add_argument("--sparse", action="store_true",
                         help="also time the sparse (uncondensed) QP form for comparison")
     args = parser.parse_args()
@@ -166,7 +168,7 @@ def main():
     print(f"RTI step timings over {args.seconds:g} s at {scenario.nmpc.rate:g} Hz "
           f"(N = {scenario.nmpc.num_intervals}, QP solver {args.solver}), ms")
     print(f"{'controller':10s} {'quantity':22s} {'median':>8s} {'p90':>8s} {'p99':>8s} {'max':>8s}")
-    for name, (rows, iters, failures, shift) in results.items():
+    for name, (rows, iters, failures, shift, paths, inaccurate) in results.items():
         for j, f in enumerate(FIELDS):
             v = rows[:, j]
             print(f"{name:10s} {LABELS[f]:22s} {np.median(v):8.3f} {np.percentile(v, 90):8.3f} "
@@ -174,9 +176,8 @@ def main():
         print(f"{name:10s} {'shift + bookkeeping':22s} {np.median(shift):8.3f} "
               f"{np.percentile(shift, 90):8.3f} {np.percentile(shift, 99):8.3f} "
               f"{np.max(shift):8.3f}")
-        print(f"{name:10s} {'QP iterations':22s} {np.median(iters):8.0f} "
-              f"{np.percentile(iters, 90):8.0f} {np.percentile(iters, 99):8.0f} "
-              f"{np.max(iters):8.0f}   failures {failures}")
+        print(f"{name:10s} {'QP path counts':22s} {paths}; failed {failures}, "
+              f"inaccurate {inaccurate}")
     if args.sparse:
         sp = sparse_qp_times(scenario)
         cond = results["PAC"][0]

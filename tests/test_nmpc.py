@@ -11,6 +11,7 @@ from apc_drake.config import ImpedanceConfig, NmpcConfig, RobotConfig
 from apc_drake.hexarotor.allocation import hover_thrusts
 from apc_drake.hexarotor.model import CHI, X, impedance_matrices, rk4_step_generic
 from apc_drake.nmpc.ocp import REF, OcpModel, hover_reference
+from apc_drake.nmpc.qp import QpStatus
 from apc_drake.nmpc.rti import (STATUS_INVALID_INPUT, STATUS_OK, STATUS_QP_FAILED,
                                 NmpcController, RtiSolver, initial_guess)
 
@@ -75,6 +76,9 @@ def solve_full_nlp(ocp: OcpModel, x0, refs, Xguess, Uguess, solver="snopt"):
         prog.AddBoundingBoxConstraint(lo, hi, Uv[k])
     w = np.r_[np.full(3, ocp.nmpc.weight_position), np.full(3, ocp.nmpc.weight_velocity),
               np.full(3, ocp.nmpc.weight_attitude), np.full(3, ocp.nmpc.weight_angular_velocity)]
+    R_u = ocp.nmpc.input_weight
+    for k in range(N):
+        prog.AddQuadraticCost(2.0 * R_u * np.eye(6), np.zeros(6), Uv[k], is_convex=True)
     for k in range(N + 1):
         def cost(xk, ref=refs[k]):
             chi = xk[X.size:] if ocp.use_impedance else np.zeros(6)
@@ -108,9 +112,7 @@ def _details(result):
 
 @pytest.mark.parametrize("use_impedance", [False, True], ids=["tracking", "pac"])
 def test_converged_sqp_equals_full_nlp(use_impedance):
-    nmpc = NmpcConfig(horizon=0.5, num_intervals=5, step_regularization=1e-9, qp_eps_abs=1e-9,
-                      qp_eps_rel=1e-9, qp_max_iter=200000, qp_polishing=True,
-                      qp_check_termination=25)
+    nmpc = NmpcConfig(horizon=0.5, num_intervals=5)
     ocp = OcpModel(ROBOT, nmpc, ImpedanceConfig(), use_impedance=use_impedance)
     solver = RtiSolver(ocp)
     x0 = hover_state(offset=(0.15, -0.1, 0.05), force=(-3.0, 0.0, 0.0))
@@ -137,7 +139,7 @@ def test_converged_sqp_equals_full_nlp(use_impedance):
     assert np.all(Us >= -20.0 - 1e-6) and np.all(Us <= 25.0 + 1e-6)
     # some rate bound is active, so the comparison exercises the inequality constraints
     assert np.any(np.isclose(Us, -20.0, atol=1e-4) | np.isclose(Us, 25.0, atol=1e-4))
-    assert ocp.cost(Xs, refs) == pytest.approx(cost_nlp, rel=1e-6)
+    assert ocp.cost(Xs, refs, Us) == pytest.approx(cost_nlp, rel=1e-6)
     # The cost is nearly flat along the last thrust rates (Hessian eigenvalues ~1e-5
     # against ~1e6), so two solvers agree on those to ~1e-3 N/s while the applied first
     # input, the states and the cost agree tightly.
@@ -191,19 +193,26 @@ def test_pac_predicted_delta_matches_analytic_impedance_response():
 
 
 def test_qp_failure_falls_back_to_shifted_solution():
-    ocp = OcpModel(ROBOT, NmpcConfig(qp_max_iter=1, max_consecutive_failures=3),
-                   ImpedanceConfig(), True)
+    """Thrusts above the maximum that the rate bounds cannot bring back within one
+    interval make every QP infeasible: each step fails, falls back to the shifted
+    previous solution (a command within the rate bounds) and is counted."""
+    ocp = OcpModel(ROBOT, NmpcConfig(max_consecutive_failures=3), ImpedanceConfig(), True)
     ctl = NmpcController(ocp, 1 / 250)
     refs = hover_reference(P_HOVER, ocp.N + 1)
     x = hover_state(offset=(0.2, 0.0, 0.0))
-    statuses = []
+    u, info = ctl.control(x, refs)
+    assert info.status == STATUS_OK
+    x[X.gamma] = ROBOT.thrust_max + 5.0      # 0.1 s at -20 N/s removes only 2 N
+    statuses, qp = [], []
     for _ in range(7):
         u, info = ctl.control(x, refs)
         statuses.append(info.status)
+        qp.append(info.qp_status)
         assert np.all(np.isfinite(u))
         lo, hi = ROBOT.thrust_rate_bounds(x[X.gamma])
         assert np.all(u >= lo) and np.all(u <= hi)
     assert all(s == STATUS_QP_FAILED for s in statuses)
+    assert all(q == QpStatus.INFEASIBLE for q in qp)
     assert ctl.failures == 7
     # the warm start was reset after 3 failures in a row, twice
     assert ctl.consecutive_failures == 1
@@ -256,13 +265,22 @@ def test_thrust_dependent_rate_bounds_hold_at_every_node():
     for _ in range(20):
         u, info = ctl.control(x, refs)
         assert info.status == STATUS_OK
-        lo, hi = robot.thrust_rate_bounds(ctl.X[:-1, X.gamma])
-        # bounds linearized at the warm start: they hold up to the step's thrust change
-        assert np.all(ctl.U >= lo - 0.2) and np.all(ctl.U <= hi + 0.2)
-        active |= bool(np.any(np.isclose(ctl.U, lo, atol=0.2) | np.isclose(ctl.U, hi, atol=0.2)))
+        # the applied command respects the bounds at the current thrust exactly
         lo0, hi0 = robot.thrust_rate_bounds(x[X.gamma])
         assert np.all(u >= lo0 - 1e-9) and np.all(u <= hi0 + 1e-9)
         x[X.gamma] += u / 250
+    # RTI linearizes the bounds at the warm start; iterated at one state, the SQP
+    # converges and then they hold at every node of its own trajectory
+    x0 = np.r_[x, ctl.chi]
+    Xs, Us = ctl.X.copy(), ctl.U.copy()
+    Xs[0] = x0
+    for _ in range(40):
+        res = ctl.solver.step(x0, refs, Xs, Us)
+        assert res.ok
+        Xs, Us = res.X, res.U
+    lo, hi = robot.thrust_rate_bounds(Xs[:-1, X.gamma])
+    assert np.all(Us >= lo - 1e-6) and np.all(Us <= hi + 1e-6)
+    active = bool(np.any(np.isclose(Us, lo, atol=1e-6) | np.isclose(Us, hi, atol=1e-6)))
     assert active, "the offset should ask for more than the bounds allow"
     # 30 Hz/s at the hover speed (64.4 Hz) is 2 c_t w dw/dt = 4.5 N/s
     np.testing.assert_allclose(robot.thrust_rate_bounds(hover_thrusts(robot))[1],

@@ -48,19 +48,32 @@ def test_butterworth_block_step_matches_lfilter_sample_for_sample():
         np.testing.assert_allclose(out[:, i], expected, atol=1e-12)
 
 
-def test_deadband_zero_inside_and_continuous_outside():
-    block = Deadband(0.2, size=1)
+def _deadband_curve(mode):
+    block = Deadband(0.2, size=1, mode=mode)
     ctx = block.CreateDefaultContext()
     xs = np.linspace(-1.0, 1.0, 2001)
     ys = []
     for x in xs:
         block.get_input_port().FixValue(ctx, [x])
         ys.append(block.get_output_port().Eval(ctx)[0])
-    ys = np.array(ys)
+    return xs, np.array(ys)
+
+
+def test_hard_deadband_zero_inside_and_unbiased_outside():
+    xs, ys = _deadband_curve("hard")
+    assert np.all(ys[np.abs(xs) <= 0.2] == 0.0)
+    outside = np.abs(xs) > 0.2 + 1e-12
+    np.testing.assert_array_equal(ys[outside], xs[outside])
+
+
+def test_shifted_deadband_zero_inside_and_continuous_outside():
+    xs, ys = _deadband_curve("shifted")
     assert np.all(ys[np.abs(xs) <= 0.2] == 0.0)
     np.testing.assert_allclose(ys[xs > 0.2], xs[xs > 0.2] - 0.2, atol=1e-12)
     np.testing.assert_allclose(ys[xs < -0.2], xs[xs < -0.2] + 0.2, atol=1e-12)
     assert np.max(np.abs(np.diff(ys))) <= np.max(np.diff(xs)) + 1e-12   # no jumps
+    with pytest.raises(ValueError, match="mode"):
+        Deadband(0.2, mode="soft")
 
 
 def test_manifold_operations(rng):
@@ -166,10 +179,10 @@ def test_closed_loop_estimation_consistency(pulse):
     status = result.signals["estimator_status"].data[-1]
     assert status[1] == 0 and status[3] == 0   # nothing rejected
     if pulse:
-        # the filtered FT reading: the 4 N pulse minus the 0.2 N deadband
+        # the filtered FT reading: the 4 N pulse, unbiased by the (hard) deadband
         mf = result.signals["measured_force"]
         sel = (mf.t > 3.0) & (mf.t < 4.4)
-        np.testing.assert_allclose(mf.data[sel, 0], -3.8, atol=0.1)
+        np.testing.assert_allclose(mf.data[sel, 0], -4.0, atol=0.1)
 
 
 @pytest.mark.slow

@@ -81,11 +81,12 @@ def test_wall_scenario_metrics_and_report(tmp_path):
     assert window["start"] == pytest.approx(3.0)
     assert window["normal_force_mean"] > 1.0
     # the FT chain (estimation: true in wall_push.yaml) against the contact results: in
-    # steady contact they differ by the 0.2 N deadband, within noise and filter lag
+    # steady contact the hard deadband passes the force unbiased, within noise and lag
+    assert scenario.sensors.ft.deadband_mode == "hard"
     true_f, measured = result.signals["force"], result.signals["measured_force"]
     sel = true_f.t >= window["start"]
     gap = measured.data[sel, 0] - true_f.data[sel, 0]
-    assert np.mean(gap) == pytest.approx(scenario.sensors.ft.deadband, abs=0.05)
+    assert np.mean(gap) == pytest.approx(0.0, abs=0.05)
     assert np.max(np.abs(gap - np.mean(gap))) < 0.3
     for name in ("fig8_wall.png", "fig9_prediction.png", "run.png"):
         assert (tmp_path / "wall" / name).is_file()

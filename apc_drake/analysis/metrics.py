@@ -5,7 +5,11 @@ Signals are a dict ``name -> Signal`` (see :mod:`apc_drake.scenarios.run`).  Def
 
 * ``e_p = (p_x - p_r,x) - delta_x`` and ``e_v = (v_x - v_r,x) - delta_dot_x``: the robot's
   deviation from its unmodified reference, minus the *ideal* impedance response to the
-  same true force (a continuous LinearSystem driven by the true force).
+  same true force (a LinearSystem driven by the true force).
+* ``e_p_own``, ``e_v_own``: the same with the impedance state the controller itself uses
+  (PAC: its chi_0, eq. 6e; SoTA: its admittance filter), i.e. how well each controller
+  tracks its own modified reference.  With the sensor chain the two differ by what the
+  estimator and the force path do to the force.
 """
 
 from __future__ import annotations
@@ -47,6 +51,23 @@ def impedance_errors(signals: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     return st.t[:n], e_p, e_v
 
 
+def own_impedance_errors(signals: dict):
+    """(t, e_p_own, e_v_own) along world x, against the controller's own impedance state
+    (interpolated to the state's sample times; the controller's ``impedance_state``
+    port is time-consistent, see :mod:`apc_drake.control.blocks`).  None without a
+    controller."""
+    if "impedance_state" not in signals:
+        return None
+    st, ref, imp = signals["state"], signals["reference"], signals["impedance_state"]
+    n = min(len(st.t), len(ref.t))
+    t = st.t[:n]
+    delta = np.interp(t, imp.t, imp.col("delta_x"))
+    delta_dot = np.interp(t, imp.t, imp.col("delta_dot_x"))
+    e_p = (st.col("p_WE_x")[:n] - ref.data[:n, REF.p.start]) - delta
+    e_v = (st.col("v_WE_x")[:n] - ref.data[:n, REF.v.start]) - delta_dot
+    return t, e_p, e_v
+
+
 def solve_time_table(signals: dict) -> dict:
     """min / median / p90 / p99 / max of each timing field of ``solver_status`` (ms)."""
     if "solver_status" not in signals:
@@ -74,6 +95,14 @@ def compute_metrics(scenario: Scenario, signals: dict, wall_time: float,
     m.update(e_p_rms=_rms(e_p), e_p_max=_max_abs(e_p), e_v_rms=_rms(e_v), e_v_max=_max_abs(e_v),
              e_p_rms_window=_rms(e_p[window]), e_p_max_window=_max_abs(e_p[window]),
              e_v_rms_window=_rms(e_v[window]), e_v_max_window=_max_abs(e_v[window]))
+    own = own_impedance_errors(signals)
+    if own is not None:
+        _, e_p_own, e_v_own = own
+        w = window[:e_p_own.size]
+        m.update(e_p_own_rms=_rms(e_p_own), e_p_own_max=_max_abs(e_p_own),
+                 e_v_own_rms=_rms(e_v_own), e_v_own_max=_max_abs(e_v_own),
+                 e_p_own_rms_window=_rms(e_p_own[w]), e_p_own_max_window=_max_abs(e_p_own[w]),
+                 e_v_own_rms_window=_rms(e_v_own[w]), e_v_own_max_window=_max_abs(e_v_own[w]))
     r = scenario.robot
     thrust = signals["thrust"].data
     at_limit = np.any((thrust <= r.thrust_min + 1e-3) | (thrust >= r.thrust_max - 1e-3), axis=1)
@@ -84,7 +113,10 @@ def compute_metrics(scenario: Scenario, signals: dict, wall_time: float,
         m["solve_ms_median"] = float(np.median(total)) if total.size else float("nan")
         m["solve_ms_p99"] = float(np.percentile(total, 99)) if total.size else float("nan")
         m["qp_failures"] = int(s.col("failures")[-1])
+        m["qp_inaccurate"] = int(s.col("inaccurate")[-1])
         m["controller_steps"] = int(total.size)
+        steps = max(int(total.size), 1)
+        m["qp_failed_or_inaccurate_fraction"] = (m["qp_failures"] + m["qp_inaccurate"]) / steps
         cmd = signals["command"]
         n = min(len(cmd.t), len(s.t))
         # thrusts at the controller samples, for the (possibly thrust-dependent) rate bounds
@@ -98,6 +130,7 @@ def compute_metrics(scenario: Scenario, signals: dict, wall_time: float,
         m["any_limit_fraction"] = float(np.mean(at_rate | at_thrust))
     else:
         m.update(solve_ms_median=float("nan"), solve_ms_p99=float("nan"), qp_failures=0,
+                 qp_inaccurate=0, qp_failed_or_inaccurate_fraction=0.0,
                  rate_saturated_fraction=0.0, any_limit_fraction=float(np.mean(at_limit)))
     st = signals["state"]
     m["tracking_error_max"] = float(np.max(np.linalg.norm(

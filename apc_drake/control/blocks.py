@@ -25,7 +25,9 @@ Both present, from the outside:
 * ``prediction`` ((N+1) x nx): the NMPC's predicted state trajectory (PAC: nx = 28 with
   chi; SoTA: nx = 22 plus the held filter offset appended so both are 28 wide).
 * ``solver_status`` (see :data:`SOLVER_STATUS_FIELDS`).
-* ``impedance_state`` (6): [delta, delta_dot] the controller uses now.
+* ``impedance_state`` (6): [delta, delta_dot] the controller uses at the current time
+  (PAC: its last chi_0 propagated to now with the held force, which is exactly the chi_0
+  of its next update; SoTA: the admittance filter's state).
 
 PAC (:class:`NmpcSystem` with the impedance model) is one LeafSystem.  SoTA
 (:func:`make_controller` with ``"sota"``) is a Diagram: the admittance filter (a Drake
@@ -47,9 +49,14 @@ from apc_drake.nmpc.ocp import REF, OcpModel
 from apc_drake.nmpc.rti import NmpcController
 
 ESTIMATED_STATE_SIZE = 13
-SOLVER_STATUS_FIELDS = ("status", "qp_iterations", "failures", "linearize_ms", "condense_ms",
-                        "qp_ms", "total_ms")
-"""Entries of the ``solver_status`` port; status 0 ok, 1 QP failed, 2 invalid input."""
+SOLVER_STATUS_FIELDS = ("status", "qp_status", "qp_iterations", "failures", "inaccurate",
+                        "linearize_ms", "condense_ms", "qp_ms", "total_ms")
+"""Entries of the ``solver_status`` port.  ``status``: 0 ok, 1 QP failed (fallback to the
+shifted previous solution), 2 invalid input, 3 inaccurate QP (applied, counted);
+``qp_status``: the :class:`apc_drake.nmpc.qp.QpStatus` of the step's QP (0 exact
+unconstrained, 1 constrained and KKT-verified, 2 inaccurate, 3 iteration limit,
+4 infeasible, 5 not convex, 6 non-finite; -1 no QP); ``failures`` and ``inaccurate`` are
+running counts."""
 PREDICTION_WIDTH = X.size + CHI.size
 
 
@@ -64,6 +71,7 @@ class NmpcSystem(LeafSystem):
         super().__init__()
         self.ocp = OcpModel(scenario.robot, scenario.nmpc, scenario.impedance, use_impedance)
         self.period = 1.0 / scenario.nmpc.rate
+        self.offset = float(offset)
         self.controller = NmpcController(self.ocp, self.period)
         N = self.ocp.N
         self._ref_size = (N + 1) * REF.size
@@ -96,8 +104,9 @@ class NmpcSystem(LeafSystem):
         discrete_state.get_mutable_vector(self._cmd).SetFromVector(u)
         discrete_state.get_mutable_vector(self._mem).SetFromVector(ctl.get_memory())
         discrete_state.get_mutable_vector(self._status).SetFromVector(
-            [info.status, info.qp_iterations, info.failures, 1e3 * info.t_linearize,
-             1e3 * info.t_condense, 1e3 * info.t_solve, 1e3 * info.t_total])
+            [info.status, info.qp_status, info.qp_iterations, info.failures, info.inaccurate,
+             1e3 * info.t_linearize, 1e3 * info.t_condense, 1e3 * info.t_solve,
+             1e3 * info.t_total])
 
     def _calc_prediction(self, context, output):
         X_pred = self.controller.memory_trajectory(context.get_discrete_state(self._mem).value())
@@ -107,8 +116,12 @@ class NmpcSystem(LeafSystem):
         output.SetFromVector(pred.ravel())
 
     def _calc_chi(self, context, output):
-        output.SetFromVector(self.controller.memory_chi(
-            context.get_discrete_state(self._mem).value()))
+        m = context.get_discrete_state(self._mem).value()
+        if self.ocp.use_impedance:
+            output.SetFromVector(self.controller.memory_impedance_at(m, context.get_time(),
+                                                                     self.offset))
+        else:
+            output.SetFromVector(self.controller.memory_chi(m))
 
 
 def admittance_matrices(scenario: Scenario):

@@ -176,10 +176,14 @@ class OcpModel:
             C[:, 6:9, X.f] -= self.B_chi[3:6]
         return r, C
 
-    def cost(self, Xs: np.ndarray, refs: np.ndarray) -> float:
-        """Eq. 7: sum over all nodes of ||residual||^2_Q."""
+    def cost(self, Xs: np.ndarray, refs: np.ndarray, Us: np.ndarray | None = None) -> float:
+        """Eq. 7, sum over all nodes of ||residual||^2_Q, plus the input cost
+        ``nmpc.input_weight * sum_k ||u_k||^2`` when the inputs ``Us`` are given."""
         r = self.residuals(Xs, refs)
-        return float(np.sum(self.weights * r * r))
+        cost = float(np.sum(self.weights * r * r))
+        if Us is not None:
+            cost += float(self.nmpc.input_weight * np.sum(np.square(Us)))
+        return cost
 
     # ------------------------------------------------------------------ bounds
     def thrust_bounds(self) -> tuple[float, float]:

@@ -6,23 +6,27 @@ shifted by the control period.  Formulation (chosen by measurement, see
 *condensed*: the state deviations are eliminated through the linearized dynamics,
 leaving the ``N * 6`` thrust-rate deviations ``du`` as the only QP variables.  The QP
 
-    minimize    || l + L du ||^2 + lm ||du||^2
+    minimize    || l + L du ||^2 + R_u || U + du ||^2
     subject to  gamma_min <= gamma_k + c_k + h sum_{j<k} du_j <= gamma_max   (eq. 6f)
                 u_min(gamma_k) <= u_k + du_k <= u_max(gamma_k)                 (eq. 6g)
 
-is one persistent ``MathematicalProgram`` (built once; every step updates the cost with
-``UpdateCoefficients`` and the bounds with ``set_bounds``) solved by Drake's
-``OsqpSolver`` by default.  ``lm`` (``nmpc.step_regularization``) is a
-Levenberg-Marquardt term on the *step*: it vanishes at convergence, so it does not change
-the solution of the OCP, and it keeps the QP well enough conditioned for OSQP.
+is solved by :class:`apc_drake.nmpc.qp.CondensedQpSolver`: exactly (dense Cholesky)
+when no bound is active, otherwise by OSQP on a persistent ``MathematicalProgram``
+preconditioned by the Cholesky factor, with the result verified (and if needed
+corrected) by the exact KKT conditions of its active set.  ``R_u``
+(``nmpc.input_weight``) is an explicit input cost, a small documented deviation from
+eq. 7.  There is no damping of the SQP *step*: RTI takes one QP per control step and
+never converges within a step, so a step penalty would lag every applied input.
 
-Failure handling: a QP that fails, hits its iteration cap, returns non-finite values or
-has a non-finite linearization is rejected; :class:`NmpcController` then applies the
-shifted previous solution, counts the failure and, after ``max_consecutive_failures`` in a
-row, resets the warm start to a hover-like guess.  A warm start that has diverged
-(non-finite, or beyond :data:`DIVERGED`) is replaced by the cold-start guess at once.
-Non-finite state, force or reference inputs are treated like a failed QP (status
-``invalid_input``) instead of raising inside the control loop.
+Failure handling: a QP that fails (iteration limit, infeasible, a Hessian that is not
+numerically positive definite, non-finite values) or has a non-finite linearization is
+rejected; :class:`NmpcController` then applies the shifted previous solution, counts the
+failure and, after ``max_consecutive_failures`` in a row, resets the warm start to a
+hover-like guess.  A constrained step whose result fails the KKT verification is
+*inaccurate*: its result is applied (it is the best available) but counted separately.
+A warm start that has diverged (non-finite, or beyond :data:`DIVERGED`) is replaced by
+the cold-start guess at once.  Non-finite state, force or reference inputs are treated
+like a failed QP (status ``invalid_input``) instead of raising inside the control loop.
 """
 
 from __future__ import annotations
@@ -31,15 +35,11 @@ import dataclasses as dc
 import time
 
 import numpy as np
-from pydrake.solvers import (ClarabelSolver, MathematicalProgram, OsqpSolver, ScsSolver,
-                             SolverOptions)
 
 from apc_drake.hexarotor import kernels
 from apc_drake.hexarotor.model import X
 from apc_drake.nmpc.ocp import OcpModel
-
-QP_SOLVERS = {"osqp": OsqpSolver, "clarabel": ClarabelSolver, "scs": ScsSolver}
-"""QP back-ends by name (any Drake solver that accepts a convex QP)."""
+from apc_drake.nmpc.qp import CondensedQpSolver, QpStatus
 
 DIVERGED = 1e6
 """A warm start with any entry beyond this magnitude is discarded (cold start)."""
@@ -47,8 +47,9 @@ DIVERGED = 1e6
 STATUS_OK = 0
 STATUS_QP_FAILED = 1
 STATUS_INVALID_INPUT = 2
+STATUS_QP_INACCURATE = 3
 STATUS_NAMES = {STATUS_OK: "ok", STATUS_QP_FAILED: "qp_failed",
-                STATUS_INVALID_INPUT: "invalid_input"}
+                STATUS_INVALID_INPUT: "invalid_input", STATUS_QP_INACCURATE: "qp_inaccurate"}
 
 
 @dc.dataclass
@@ -57,55 +58,56 @@ class QpResult:
 
     X: np.ndarray              # (N+1, nx) state trajectory after the step
     U: np.ndarray              # (N, 6) thrust-rate trajectory after the step
-    ok: bool
+    qp_status: QpStatus
     qp_iterations: int
     t_linearize: float         # seconds
     t_condense: float
     t_solve: float
     t_total: float
 
+    @property
+    def ok(self) -> bool:
+        return self.qp_status.ok
+
 
 class RtiSolver:
-    """The persistent condensed QP and one Gauss-Newton RTI step on it."""
+    """The condensed QP of one Gauss-Newton RTI step, and the step itself."""
 
     def __init__(self, ocp: OcpModel):
         self.ocp = ocp
         cfg = ocp.nmpc
         N, nu, h = ocp.N, ocp.nu, ocp.h
         self.nU = N * nu
-        if cfg.qp_solver not in QP_SOLVERS:
-            raise ValueError(f"nmpc.qp_solver: unknown QP solver {cfg.qp_solver!r}; "
-                             f"choose one of {sorted(QP_SOLVERS)}")
-        self.solver = QP_SOLVERS[cfg.qp_solver]()
-        if not self.solver.available() or not self.solver.enabled():
-            raise ValueError(f"nmpc.qp_solver: {cfg.qp_solver!r} is not available in this Drake")
-        self.prog = MathematicalProgram()
-        self.du = self.prog.NewContinuousVariables(self.nU, "du")
-        self.cost = self.prog.AddQuadraticCost(np.eye(self.nU), np.zeros(self.nU), self.du,
-                                               is_convex=True)
-        # thrust at node k = 1..N: gamma_k^guess + c_k + h * sum_{j<k} du_j  (exact: eq. 3)
-        self.A_thrust = h * np.kron(np.tril(np.ones((N, N))), np.eye(nu))
-        self.thrust_con = self.prog.AddLinearConstraint(
-            self.A_thrust, -np.inf * np.ones(self.nU), np.inf * np.ones(self.nU), self.du)
-        self.rate_con = self.prog.AddBoundingBoxConstraint(
-            -np.inf * np.ones(self.nU), np.inf * np.ones(self.nU), self.du)
-        self.options = SolverOptions()
-        sid = self.solver.solver_id()
         if cfg.qp_solver == "osqp":
-            self.options.SetOption(sid, "max_iter", int(cfg.qp_max_iter))
-            self.options.SetOption(sid, "eps_abs", float(cfg.qp_eps_abs))
-            self.options.SetOption(sid, "eps_rel", float(cfg.qp_eps_rel))
-            self.options.SetOption(sid, "polishing", int(cfg.qp_polishing))
-            self.options.SetOption(sid, "adaptive_rho_interval", int(cfg.qp_adaptive_rho_interval))
-            self.options.SetOption(sid, "check_termination", int(cfg.qp_check_termination))
-            self.options.SetOption(sid, "warm_starting", 1)
-            self.options.SetOption(sid, "verbose", 0)
-        self._zero_guess = np.zeros(self.nU)
+            settings = {"max_iter": int(cfg.qp_max_iter), "eps_abs": float(cfg.qp_eps_abs),
+                        "eps_rel": float(cfg.qp_eps_rel)}
+        else:
+            settings = {"max_iter": int(cfg.qp_max_iter)}
+        self.qp = CondensedQpSolver(N, nu, h, cfg.qp_solver, settings)
+        self.input_weight = float(cfg.input_weight)
+        self.qp_observer = None
+        """When set, a callable that receives every QP of this solver as a dict (``M``,
+        ``c``, the bounds, the solution ``du`` and its ``status``) - for tests and
+        studies of the QP path; None in normal runs."""
+
+    def _condense(self, x0, Xg, Ug, Fx, A, B, C, r):
+        ocp = self.ocp
+        S, c, L, l = kernels.condense(np.ascontiguousarray(A), np.ascontiguousarray(B),
+                                      np.ascontiguousarray(Fx - Xg[1:]), x0 - Xg[0],
+                                      np.ascontiguousarray(C), np.ascontiguousarray(r), ocp.nu)
+        # objective || M du + c ||^2: the weighted residuals and the input cost
+        s = np.sqrt(self.input_weight)
+        M = np.vstack([L, s * np.eye(L.shape[1])])
+        c_ls = np.r_[l, s * Ug.reshape(-1)]
+        tmin, tmax = ocp.thrust_bounds()
+        gam = Xg[1:, X.gamma] + c[1:, X.gamma]
+        lo, hi = ocp.rate_bounds(Xg[:-1, X.gamma])
+        return (M, c_ls, (tmin - gam).reshape(-1), (tmax - gam).reshape(-1),
+                (lo - Ug).reshape(-1), (hi - Ug).reshape(-1), S, c)
 
     def step(self, x0: np.ndarray, refs: np.ndarray, Xg: np.ndarray, Ug: np.ndarray) -> QpResult:
         """One RTI step from the guess (Xg, Ug) for initial state ``x0`` (nx) and
-        references ``refs`` (N+1, 19).  Returns the updated trajectories.  The QP's primal
-        warm start is du = 0, i.e. the (shifted) guess itself."""
+        references ``refs`` (N+1, 19).  Returns the updated trajectories."""
         ocp = self.ocp
         N, nu = ocp.N, ocp.nu
         t0 = time.perf_counter()
@@ -117,32 +119,19 @@ class RtiSolver:
         r = r[:, rows] * sw
         C = C[:, rows, :] * sw[:, None]
         t1 = time.perf_counter()
-        # --- condensing: dX_k = c_k + S_k du (compiled kernel)
-        S, c, L, l = kernels.condense(np.ascontiguousarray(A), np.ascontiguousarray(B),
-                                      np.ascontiguousarray(Fx - Xg[1:]), x0 - Xg[0],
-                                      np.ascontiguousarray(C), np.ascontiguousarray(r), nu)
-        H = L.T @ L
-        H[np.diag_indices_from(H)] += ocp.nmpc.step_regularization
-        g = L.T @ l
-        tmin, tmax = ocp.thrust_bounds()
-        gam = Xg[1:, X.gamma] + c[1:, X.gamma]
-        self.thrust_con.evaluator().set_bounds(
-            (tmin - gam).reshape(-1), (tmax - gam).reshape(-1))
-        lo, hi = ocp.rate_bounds(Xg[:-1, X.gamma])
-        self.rate_con.evaluator().set_bounds((lo - Ug).reshape(-1), (hi - Ug).reshape(-1))
+        # --- condensing: dX_k = c_k + S_k du (compiled kernel), QP data
+        M, c_ls, lo_t, hi_t, lo_u, hi_u, S, c = self._condense(x0, Xg, Ug, Fx, A, B, C, r)
         t2 = time.perf_counter()
-        if not (np.all(np.isfinite(H)) and np.all(np.isfinite(g))):
-            # a diverged linearization point (e.g. RK4 unstable at a huge angular rate):
-            # report a failure without handing garbage to the QP solver
-            return QpResult(Xg, Ug, False, 0, t1 - t0, t2 - t1, 0.0, t2 - t0)
-        self.cost.evaluator().UpdateCoefficients(H, g, 0.0, is_convex=True)
         # --- QP
-        result = self.solver.Solve(self.prog, self._zero_guess, self.options)
+        sol = self.qp.solve(M, c_ls, lo_t, hi_t, lo_u, hi_u)
         t3 = time.perf_counter()
-        du = result.GetSolution(self.du)
-        iterations = _qp_iterations(result)
-        ok = bool(result.is_success()) and bool(np.all(np.isfinite(du)))
-        if ok:
+        if self.qp_observer is not None:
+            self.qp_observer(dict(M=M, c=c_ls, lo_t=lo_t, hi_t=hi_t, lo_u=lo_u, hi_u=hi_u,
+                                  du=None if sol.du is None else sol.du.copy(),
+                                  status=int(sol.status), U=Ug.copy()))
+        usable = sol.du is not None and np.all(np.isfinite(sol.du))
+        if usable and (sol.status.ok or sol.status == QpStatus.INACCURATE):
+            du = sol.du
             Xn = Xg + c + S @ du
             q = Xn[:, X.q]
             Xn[:, X.q] = q / np.linalg.norm(q, axis=1, keepdims=True)
@@ -150,14 +139,7 @@ class RtiSolver:
         else:
             Xn, Un = Xg, Ug
         t4 = time.perf_counter()
-        return QpResult(Xn, Un, ok, iterations, t1 - t0, t2 - t1, t3 - t2, t4 - t0)
-
-
-def _qp_iterations(result) -> int:
-    try:
-        return int(result.get_solver_details().iter)
-    except AttributeError:
-        return -1
+        return QpResult(Xn, Un, sol.status, sol.iterations, t1 - t0, t2 - t1, t3 - t2, t4 - t0)
 
 
 def shift(ocp: OcpModel, Xs: np.ndarray, Us: np.ndarray, dt: float):
@@ -183,9 +165,11 @@ def initial_guess(ocp: OcpModel, x0: np.ndarray):
 class ControlInfo:
     """What one control step reports."""
 
-    status: int
+    status: int              # STATUS_* of this step
+    qp_status: int           # apc_drake.nmpc.qp.QpStatus of this step's QP (-1: none)
     qp_iterations: int
-    failures: int            # total QP failures so far
+    failures: int            # total failed steps so far (QP failures and invalid inputs)
+    inaccurate: int          # total inaccurate QP solutions so far (applied, but counted)
     consecutive_failures: int
     t_linearize: float
     t_condense: float
@@ -215,13 +199,14 @@ class NmpcController:
         self.chi = np.zeros(6)
         self._chi_force = None   # (chi_0, f) of the previous step, for eq. 6e
         self.failures = 0
+        self.inaccurate = 0
         self.consecutive_failures = 0
         self.steps = 0
 
     # --- the controller's memory as one flat vector (Drake discrete state) -------------
     def memory_size(self) -> int:
         ocp = self.ocp
-        return 1 + (ocp.N + 1) * ocp.nx + ocp.N * ocp.nu + 6 + 1 + 6 + 3 + 3
+        return 1 + (ocp.N + 1) * ocp.nx + ocp.N * ocp.nu + 6 + 1 + 6 + 3 + 4
 
     def get_memory(self) -> np.ndarray:
         """Warm start, chi, eq. 6e data and counters packed into one vector."""
@@ -233,7 +218,8 @@ class NmpcController:
         chi_prev, f_prev = self._chi_force if has_cf else (np.zeros(6), np.zeros(3))
         return np.concatenate([[float(has_warm)], X_.ravel(), U_.ravel(), self.chi,
                                [float(has_cf)], chi_prev, f_prev,
-                               [self.failures, self.consecutive_failures, self.steps]])
+                               [self.failures, self.inaccurate, self.consecutive_failures,
+                                self.steps]])
 
     def memory_trajectory(self, m: np.ndarray) -> np.ndarray | None:
         """The predicted state trajectory (N+1, nx) held in memory ``m`` (None if empty)."""
@@ -247,6 +233,28 @@ class NmpcController:
         ocp = self.ocp
         i = 1 + (ocp.N + 1) * ocp.nx + ocp.N * ocp.nu
         return np.asarray(m[i:i + 6])
+
+    def memory_impedance_at(self, m: np.ndarray, t: float, offset: float) -> np.ndarray:
+        """The impedance state the controller predicts for time ``t`` from memory ``m``:
+        the chi_0 of its last update, propagated with that update's force held (eq. 5,
+        eq. 6e).  At the next update time this is exactly the chi_0 that update will use,
+        so a log of it lines up with the plant state (no one-period lag).  ``offset`` is
+        the time of the controller's first update."""
+        ocp = self.ocp
+        i = 1 + (ocp.N + 1) * ocp.nx + ocp.N * ocp.nu + 6
+        m = np.asarray(m)
+        if m[i] <= 0.5:
+            return np.zeros(6)
+        chi, f = m[i + 1:i + 7], m[i + 7:i + 10]
+        steps = m[i + 10 + 3]
+        dt = t - (offset + (steps - 1) * self.period)
+        if abs(dt - self.period) <= 1e-9:
+            Phi, Gamma = self.Phi_Ts, self.Gamma_Ts
+        elif abs(dt) <= 1e-12:
+            return np.array(chi)
+        else:
+            Phi, Gamma = self.ocp.impedance_transition(max(dt, 0.0))
+        return Phi @ chi + Gamma @ f
 
     def set_memory(self, m: np.ndarray) -> None:
         """Inverse of :meth:`get_memory`."""
@@ -266,7 +274,8 @@ class NmpcController:
         i += 6
         self._chi_force = (m[i + 1:i + 7].copy(), m[i + 7:i + 10].copy()) if m[i] > 0.5 else None
         i += 10
-        self.failures, self.consecutive_failures, self.steps = (int(v) for v in m[i:i + 3])
+        (self.failures, self.inaccurate, self.consecutive_failures,
+         self.steps) = (int(v) for v in m[i:i + 4])
 
     def control(self, x_robot: np.ndarray, refs: np.ndarray):
         """One control step.  ``x_robot`` (22) already holds the measured contact force
@@ -281,7 +290,7 @@ class NmpcController:
             if self.X is not None:
                 self.X, self.U = shift(ocp, self.X, self.U, self.period)
             self._chi_force = (self.chi, np.zeros(3)) if ocp.use_impedance else None
-            return self._fallback(STATUS_INVALID_INPUT, 0, None)
+            return self._fallback(STATUS_INVALID_INPUT, None)
         x0 = np.asarray(x_robot, float).copy()
         x0[X.q] /= np.linalg.norm(x0[X.q])
         if ocp.use_impedance:
@@ -296,21 +305,25 @@ class NmpcController:
                 Xg, Ug = initial_guess(ocp, x0)   # the warm start diverged: cold start now
         with np.errstate(all="ignore"):
             res = self.solver.step(x0, refs, Xg, Ug)
-        if not res.ok:
+        if not (res.ok or res.qp_status == QpStatus.INACCURATE):
             Xg[0] = x0
             self.X, self.U = Xg, Ug
-            return self._fallback(STATUS_QP_FAILED, res.qp_iterations, res)
+            return self._fallback(STATUS_QP_FAILED, res)
         self.X, self.U = res.X, res.U
         self.consecutive_failures = 0
+        status = STATUS_OK
+        if not res.ok:
+            self.inaccurate += 1
+            status = STATUS_QP_INACCURATE
         return self._command(self.U[0]), ControlInfo(
-            STATUS_OK, res.qp_iterations, self.failures, 0, res.t_linearize,
-            res.t_condense, res.t_solve, res.t_total)
+            status, int(res.qp_status), res.qp_iterations, self.failures, self.inaccurate, 0,
+            res.t_linearize, res.t_condense, res.t_solve, res.t_total)
 
     def _command(self, u):
         lo, hi = self.ocp.rate_bounds(self.X[0, X.gamma])
         return np.clip(u, lo, hi)
 
-    def _fallback(self, status, iterations, res):
+    def _fallback(self, status, res):
         self.failures += 1
         self.consecutive_failures += 1
         u = np.zeros(self.ocp.nu) if self.X is None else self._command(self.U[0])
@@ -319,5 +332,6 @@ class NmpcController:
             self.consecutive_failures = 0
         timing = ((res.t_linearize, res.t_condense, res.t_solve, res.t_total) if res
                   else (0.0, 0.0, 0.0, 0.0))
-        return u, ControlInfo(status, iterations, self.failures, self.consecutive_failures,
-                              *timing)
+        return u, ControlInfo(status, int(res.qp_status) if res else -1,
+                              res.qp_iterations if res else 0, self.failures, self.inaccurate,
+                              self.consecutive_failures, *timing)

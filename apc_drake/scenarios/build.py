@@ -78,7 +78,7 @@ def _add_estimation(builder, scenario: Scenario, hx, log):
     builder.Connect(ukf.GetOutputPort("estimated_state"), ft.GetInputPort("estimated_state"))
     butter = builder.AddNamedSystem("ft_butterworth", make_butterworth(se.ft))
     builder.Connect(ft.GetOutputPort("force"), butter.get_input_port())
-    deadband = builder.AddNamedSystem("ft_deadband", Deadband(se.ft.deadband))
+    deadband = builder.AddNamedSystem("ft_deadband", Deadband(se.ft.deadband, mode=se.ft.deadband_mode))
     builder.Connect(butter.get_output_port(), deadband.get_input_port())
     period = 1.0 / scenario.nmpc.rate
     log("estimated_state", ukf.GetOutputPort("estimated_state"), period)

@@ -24,6 +24,7 @@ from apc_drake.analysis.metrics import (Signal, compute_metrics, contact_metrics
 from apc_drake.config import Scenario, dump_scenario, validate
 from apc_drake.control.blocks import SOLVER_STATUS_FIELDS
 from apc_drake.hexarotor import kernels
+from apc_drake.nmpc import active_set
 from apc_drake.sensing.blocks import ESTIMATOR_STATUS_FIELDS
 from apc_drake.scenarios.build import build_closed_loop
 
@@ -108,6 +109,7 @@ def run(scenario: Scenario, out_dir: str | Path | None = None, progress: bool = 
     validate(scenario)
     t_compile = time.perf_counter()
     kernels.warm_up()
+    active_set.warm_up()
     if progress and time.perf_counter() - t_compile > 1.0:
         print(f"[{scenario.name}] compiled the model kernels in "
               f"{time.perf_counter() - t_compile:.0f} s (cached for later runs)",

@@ -355,7 +355,7 @@ def make_butterworth(ft: FtConfig, channels: int = 3) -> LinearSystem:
 
 
 class Deadband(LeafSystem):
-    """Per-axis deadband: ``y = sign(u) max(|u| - width, 0)`` (zero inside, continuous).
+    """Per-axis deadband of half-width ``width`` (N).
 
     .. pydrake_system::
 
@@ -364,14 +364,27 @@ class Deadband(LeafSystem):
         - u
         output_ports:
         - y
+
+    ``mode="hard"`` (default): ``y = u`` where ``|u| > width``, else 0 (unbiased above
+    the threshold, a jump of ``width`` at it).  ``mode="shifted"``:
+    ``y = sign(u) max(|u| - width, 0)`` (continuous, biased by ``width``).  See
+    :class:`apc_drake.config.FtConfig`.
     """
 
-    def __init__(self, width: float, size: int = 3):
+    MODES = ("hard", "shifted")
+
+    def __init__(self, width: float, size: int = 3, mode: str = "hard"):
         super().__init__()
+        if mode not in self.MODES:
+            raise ValueError(f"deadband mode must be one of {self.MODES}, got {mode!r}")
         self.width = float(width)
+        self.mode = mode
         self.DeclareVectorInputPort("u", size)
         self.DeclareVectorOutputPort("y", size, self._calc)
 
     def _calc(self, context, output):
         u = np.asarray(self.get_input_port(0).Eval(context))
-        output.SetFromVector(np.sign(u) * np.maximum(np.abs(u) - self.width, 0.0))
+        if self.mode == "hard":
+            output.SetFromVector(np.where(np.abs(u) > self.width, u, 0.0))
+        else:
+            output.SetFromVector(np.sign(u) * np.maximum(np.abs(u) - self.width, 0.0))

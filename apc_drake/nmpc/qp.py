@@ -1,0 +1,386 @@
+"""The condensed RTI QP and how it is solved exactly enough on every control step.
+
+The QP of one RTI step (see :mod:`apc_drake.nmpc.rti`) has the form
+
+    minimize    1/2 du' H du + g' du
+    subject to  lo_t <= A_t du <= hi_t      (thrust bounds at the nodes, eq. 6f)
+                lo_u <=     du <= hi_u      (thrust-rate bounds, eq. 6g)
+
+with ``H`` dense, symmetric positive definite and badly conditioned (eigenvalues from
+about 1e-4 to 3e7: the last thrust rates of the horizon barely move the cost, while the
+attitude weight makes others very stiff).  A first-order method's relative stopping
+test does not resolve the weak directions, and the applied first input ``du_0`` lies
+almost entirely in them, so "solved" is not the same as "accurate" here.
+
+How a step is solved (measured in ``benchmarks/bench_rti.py`` and
+``tests/test_qp_accuracy.py``):
+
+1. **Unconstrained path.**  The Cholesky factor ``H = R' R``, computed stably as the
+   QR factorization of the least-squares matrix (see :meth:`CondensedQpSolver.solve`),
+   gives the exact unconstrained minimizer.  If it satisfies every bound, it *is* the solution of the QP
+   (the KKT conditions hold with zero multipliers).  This is the common case in free
+   flight.
+2. **Constrained path.**  Otherwise OSQP solves the QP on a persistent Drake
+   ``MathematicalProgram`` (``UpdateCoefficients`` / ``set_bounds`` every step).  On
+   these QPs OSQP's iterate identifies most of the active set but not the applied
+   ``du_0`` (measured: about 100 % relative error in ``du_0`` even when OSQP reports
+   "solved"), so its result is *polished*: the equality-constrained QP on OSQP's
+   active set is solved exactly with the Cholesky factor and accepted when the KKT
+   conditions hold (every bound satisfied, every multiplier of the right sign).  When
+   OSQP's active set is not exactly right, a primal active-set refinement (Nocedal &
+   Wright, Alg. 16.3) starts from OSQP's point made feasible and corrects the working
+   set one constraint at a time until the KKT conditions hold.
+
+Every solve reports a :class:`QpStatus`; "inaccurate" (OSQP's own "solved inaccurate",
+or a result that fails the KKT verification), "iteration limit", "infeasible" and
+"non-finite" are never reported as success.
+"""
+
+from __future__ import annotations
+
+import dataclasses as dc
+import enum
+
+import numpy as np
+import scipy.linalg
+from pydrake.solvers import (ClarabelSolver, MathematicalProgram, OsqpSolver, SolutionResult,
+                             SolverOptions)
+
+from apc_drake.nmpc import active_set
+
+MAX_ACTIVE_SET_ITERATIONS = 1000
+"""Iterations of the compiled active-set method per round."""
+
+PRIMAL_TOL = 1e-8
+"""Allowed bound violation of an accepted solution (N or N/s)."""
+DUAL_TOL = 1e-9
+"""Allowed wrong-sign multiplier, relative to the largest multiplier (or 1)."""
+
+
+class QpStatus(enum.IntEnum):
+    """Outcome of one QP solve (the values appear on the ``solver_status`` port)."""
+
+    OK_UNCONSTRAINED = 0
+    """No bound active: the exact Cholesky solution."""
+    OK_CONSTRAINED = 1
+    """Bounds active: OSQP's solution, verified (and if needed corrected) by the KKT
+    conditions of its active set."""
+    INACCURATE = 2
+    """A solution came back but it does not satisfy the KKT conditions to tolerance."""
+    ITERATION_LIMIT = 3
+    INFEASIBLE = 4
+    NOT_CONVEX = 5
+    """H is numerically singular (only possible with ``nmpc.input_weight: 0``)."""
+    NON_FINITE = 6
+
+    @property
+    def ok(self) -> bool:
+        return self in (QpStatus.OK_UNCONSTRAINED, QpStatus.OK_CONSTRAINED)
+
+
+@dc.dataclass
+class QpSolution:
+    du: np.ndarray | None
+    status: QpStatus
+    iterations: int = 0
+    """OSQP iterations (0 on the unconstrained path)."""
+    corrections: int = 0
+    """Iterations of the active-set refinement after OSQP (0: OSQP's active set was right)."""
+
+
+BACKENDS = {"osqp": OsqpSolver, "clarabel": ClarabelSolver}
+"""Drake solvers for the constrained steps, by ``nmpc.qp_solver`` name."""
+
+_OSQP_DEFAULTS = {"eps_abs": 1e-4, "eps_rel": 1e-4, "max_iter": 100, "polishing": 0,
+                  "verbose": 0, "check_termination": 5}
+_CLARABEL_DEFAULTS = {"max_iter": 200, "tol_gap_abs": 1e-9, "tol_gap_rel": 1e-9,
+                      "tol_feas": 1e-9}
+
+
+class CondensedQpSolver:
+    """Solves the condensed QP of one RTI step; built once, updated every step.
+
+    The thrust rows are ``A_t = h kron(tril(ones(N, N)), I_nu)`` for ``N`` shooting
+    intervals of length ``h`` and ``nu`` inputs; ``backend`` names the
+    Drake solver of the constrained steps (:data:`BACKENDS`); ``settings`` are its
+    options (for OSQP ``eps_abs``, ``eps_rel``, ``max_iter``, ``polishing``, ...).
+    """
+
+    def __init__(self, num_intervals: int, num_inputs: int, interval: float,
+                 backend: str = "osqp", settings: dict | None = None):
+        N, nu, h = int(num_intervals), int(num_inputs), float(interval)
+        self.nu, self.h = nu, h
+        # thrust at node k = 1..N: h * sum_{j<k} du_j per rotor (eq. 3, exact)
+        self.A_t = h * np.kron(np.tril(np.ones((N, N))), np.eye(nu))
+        m, n = self.A_t.shape
+        self.n, self.m_t = n, m
+        # all inequality rows stacked: [A_t; I]
+        self.A = np.vstack([self.A_t, np.eye(n)])
+        self.prog = MathematicalProgram()
+        self.du = self.prog.NewContinuousVariables(n, "du")
+        self._cost = self.prog.AddQuadraticCost(np.eye(n), np.zeros(n), self.du, is_convex=True)
+        self._thrust = self.prog.AddLinearConstraint(self.A_t, -np.inf * np.ones(m),
+                                                     np.inf * np.ones(m), self.du)
+        self._rate = self.prog.AddBoundingBoxConstraint(-np.inf * np.ones(n),
+                                                        np.inf * np.ones(n), self.du)
+        self._guess = np.zeros(n)
+        if backend not in BACKENDS:
+            raise ValueError(f"nmpc.qp_solver: unknown QP back-end {backend!r}; choose one "
+                             f"of {sorted(BACKENDS)}")
+        self.backend = backend
+        self.solver = BACKENDS[backend]()
+        if not self.solver.available() or not self.solver.enabled():
+            raise RuntimeError(f"nmpc.qp_solver: {backend!r} is not available in this Drake")
+        self.options = SolverOptions()
+        values = dict(_OSQP_DEFAULTS if backend == "osqp" else _CLARABEL_DEFAULTS)
+        values.update(settings or {})
+        sid = self.solver.solver_id()
+        for key, value in values.items():
+            self.options.SetOption(sid, key, value)
+        self.working = {}
+        """The verified working set of the last constrained step (row -> +1 upper,
+        -1 lower): the hot start of the next one."""
+        self.stats = {"unconstrained": 0, "hot_start": 0, "active_set": 0, "failed": 0,
+                      "backend_not_solved": 0, "stable_refinement": 0}
+        """Counts of solves by path: ``unconstrained`` (exact Cholesky), ``hot_start``
+        (the previous working set verified), ``active_set`` (OSQP, then the verified
+        active-set refinement), ``failed`` (any status that is not ok);
+        ``backend_not_solved``: constrained steps where OSQP (or the chosen back-end) did not report
+        "solved" (iteration cap, "solved inaccurate", ...) before the refinement."""
+
+    # ------------------------------------------------------------------ public
+    def solve(self, M, c, lo_t, hi_t, lo_u, hi_u) -> QpSolution:
+        """Solve the QP with objective ``||M du + c||^2`` (so ``H = M'M``, ``g = M'c``)
+        and the bounds ``lo_t <= A_t du <= hi_t``, ``lo_u <= du <= hi_u``.
+
+        The Hessian is never formed for the exact paths: a QR factorization of
+        ``[M | c]`` gives the Cholesky factor ``R`` of ``H`` and ``R^-T g`` directly,
+        with the condition number of ``M`` (the square root of that of ``H``), so the
+        solve stays accurate where ``M'M`` would lose half the digits (measured: at a
+        wall impact ``cond(H)`` exceeds 1e20 and ``M'M`` is not numerically positive
+        definite).  Never raises on numerical trouble: the status says what happened."""
+        if not (np.all(np.isfinite(M)) and np.all(np.isfinite(c))):
+            self.stats["failed"] += 1
+            return QpSolution(None, QpStatus.NON_FINITE)
+        lo = np.r_[lo_t, lo_u]
+        hi = np.r_[hi_t, hi_u]
+        if np.any(lo > hi + PRIMAL_TOL) or np.any(np.isnan(lo)) or np.any(np.isnan(hi)):
+            self.stats["failed"] += 1
+            return QpSolution(None, QpStatus.INFEASIBLE)
+        Raug = scipy.linalg.qr(np.column_stack([M, c]), mode="r", check_finite=False)[0]
+        n = self.n
+        R = np.ascontiguousarray(Raug[:n, :n])
+        gt = np.ascontiguousarray(Raug[:n, n])
+        diag = np.abs(np.diag(R))
+        if diag.min() <= 1e-13 * diag.max():
+            self.stats["failed"] += 1
+            return QpSolution(None, QpStatus.NOT_CONVEX)
+        # 1. the exact unconstrained minimizer
+        du = -scipy.linalg.solve_triangular(R, gt, check_finite=False)
+        self._unconstrained = du
+        Adu = self.A @ du
+        if np.all(Adu >= lo - PRIMAL_TOL) and np.all(Adu <= hi + PRIMAL_TOL):
+            self.stats["unconstrained"] += 1
+            self.working = {}
+            return QpSolution(du, QpStatus.OK_UNCONSTRAINED)
+        # 2. hot start: the working set of the previous constrained step, solved exactly
+        self._M, self._c, self._lo, self._hi = M, c, lo, hi
+        if self.working:
+            du, _, verdict = self._verified_eqp(self.working)
+            if verdict == _VERIFIED:
+                self.stats["hot_start"] += 1
+                return QpSolution(du, QpStatus.OK_CONSTRAINED, 0, 0)
+        # 3. OSQP on the persistent program
+        self._cost.evaluator().UpdateCoefficients(R.T @ R, R.T @ gt, 0.0, is_convex=True)
+        self._thrust.evaluator().set_bounds(lo_t, hi_t)
+        self._rate.evaluator().set_bounds(lo_u, hi_u)
+        result = self.solver.Solve(self.prog, self._guess, self.options)
+        iterations = _iterations(result)
+        outcome = result.get_solution_result()
+        if outcome in (SolutionResult.kInfeasibleConstraints, SolutionResult.kUnbounded,
+                       SolutionResult.kInfeasibleOrUnbounded, SolutionResult.kDualInfeasible):
+            self.stats["failed"] += 1
+            self.working = {}
+            return QpSolution(None, QpStatus.INFEASIBLE, iterations)
+        if outcome != SolutionResult.kSolutionFound or _inaccurate(result):
+            # an iteration cap or "solved inaccurate": the iterate is only a starting
+            # point for the refinement below, which decides whether the step is accurate
+            self.stats["backend_not_solved"] += 1
+        du_osqp = result.GetSolution(self.du)
+        # OSQP's sign convention (y > 0 on an active upper bound) is minus Drake's
+        y = -np.r_[result.GetDualSolution(self._thrust), result.GetDualSolution(self._rate)]
+        if not (np.all(np.isfinite(du_osqp)) and np.all(np.isfinite(y))):
+            self.stats["failed"] += 1
+            self.working = {}
+            return QpSolution(None, QpStatus.NON_FINITE, iterations)
+        # 4. the exact refinement of OSQP's point
+        sol, self.working = self._refine(R, gt, du_osqp, y, iterations)
+        self.stats["active_set" if sol.status.ok else "failed"] += 1
+        return sol
+
+    def _refine(self, R, gt, du_osqp, y, iterations):
+        """OSQP's active set verified exactly, else the compiled primal active-set method
+        from OSQP's point made feasible; every candidate is verified by
+        :meth:`_verified_eqp`.  Returns (solution, working set)."""
+        A, lo, hi = self.A, self._lo, self._hi
+        guess = _active_set(A @ du_osqp, y, lo, hi)
+        du, _, verdict = self._verified_eqp(guess)
+        if verdict == _VERIFIED:
+            return QpSolution(du, QpStatus.OK_CONSTRAINED, iterations, 0), guess
+        N = self.n // self.nu
+        x0, feasible = active_set.feasible_point(np.ascontiguousarray(du_osqp), lo, hi, N,
+                                                 self.nu, self.h)
+        if not feasible:
+            return QpSolution(None, QpStatus.INFEASIBLE, iterations), {}
+        for i, side in self.working.items():
+            guess.setdefault(i, side)
+        g = np.ascontiguousarray(R.T @ gt)
+        Ax0 = A @ x0
+        seed = sorted(i for i, side in guess.items()
+                      if abs(Ax0[i] - (hi[i] if side > 0 else lo[i]))
+                      <= PRIMAL_TOL * max(1.0, abs(hi[i] if side > 0 else lo[i])))
+        x, rows, sides, _, its, status = active_set.primal_active_set(
+            R, g, lo, hi, N, self.nu, self.h, x0, np.array(seed, np.int64),
+            np.array([guess[i] for i in seed], np.int64), MAX_ACTIVE_SET_ITERATIONS,
+            PRIMAL_TOL, DUAL_TOL)
+        working = dict(zip(rows.tolist(), sides.tolist()))
+        if status != active_set.STATUS_ITERATION_LIMIT:
+            du, _, verdict = self._verified_eqp(working)
+            if verdict == _VERIFIED:
+                return QpSolution(du, QpStatus.OK_CONSTRAINED, iterations, its), working
+        # The compiled iteration works in z = R du, whose accuracy follows cond(H); on a
+        # QP near the limit of double precision (measured at a wall impact: cond(M) up to
+        # 4e11) its working set can be wrong.  Continue with the same method on the
+        # orthogonal-factorization subproblem of _verified_eqp (slower, rarely needed).
+        if not self._feasible(x):
+            x, working = x0, {i: guess[i] for i in seed}
+        du, working, more, ok = self._stable_active_set(x, working)
+        self.stats["stable_refinement"] += 1
+        if ok:
+            return QpSolution(du, QpStatus.OK_CONSTRAINED, iterations, its + more), working
+        return QpSolution(x0, QpStatus.INACCURATE, iterations, its + more), {}
+
+    def _stable_active_set(self, x, working: dict, max_iter: int = 100):
+        """The primal active-set method of :mod:`apc_drake.nmpc.active_set` with every
+        subproblem solved by :meth:`_verified_eqp` (numpy).  ``x`` feasible, ``working``
+        tight at ``x``.  Returns (du, working, iterations, verified)."""
+        A, lo, hi = self.A, self._lo, self._hi
+        working = dict(working)
+        leaving = None
+        for it in range(1, max_iter + 1):
+            if working:
+                du, worst, verdict = self._verified_eqp(working, check_feasible=False)
+                if verdict == _DEPENDENT:
+                    return x, working, it, False
+            else:
+                du = self._unconstrained
+                worst, verdict = None, _VERIFIED
+            p = du - x
+            if np.max(np.abs(p)) <= 1e-11 * max(1.0, float(np.max(np.abs(x)))):
+                if verdict == _WRONG_SIGN:
+                    del working[worst]
+                    x = du
+                    leaving = worst
+                    continue
+                _, _, final = self._verified_eqp(working) if working else (None, None,
+                                                                              _VERIFIED)
+                return du, working, it, final == _VERIFIED
+            Ax, Ap = A @ x, A @ p
+            free = np.ones(A.shape[0], bool)
+            free[list(working)] = False
+            if leaving is not None:
+                # the row just dropped cannot block the first step away from it (in exact
+                # arithmetic the step leaves its bound; rounding must not say otherwise)
+                free[leaving] = False
+                leaving = None
+            with np.errstate(divide="ignore", invalid="ignore"):
+                up = free & (Ap > 1e-14) & np.isfinite(hi)
+                dn = free & (Ap < -1e-14) & np.isfinite(lo)
+                ratio = np.full(A.shape[0], np.inf)
+                ratio[up] = (hi[up] - Ax[up]) / Ap[up]
+                ratio[dn] = (lo[dn] - Ax[dn]) / Ap[dn]
+            i = int(np.argmin(ratio))
+            alpha = min(1.0, max(0.0, float(ratio[i])))
+            x = x + alpha * p
+            if ratio[i] < 1.0:
+                working[i] = 1 if Ap[i] > 0 else -1
+        return x, working, max_iter, False
+
+    def _feasible(self, x) -> bool:
+        Ax = self.A @ x
+        tol = PRIMAL_TOL * np.maximum(1.0, np.maximum(np.abs(self._lo), np.abs(self._hi)))
+        return bool(np.all(Ax >= self._lo - tol) and np.all(Ax <= self._hi + tol))
+
+    def _verified_eqp(self, working: dict, check_feasible: bool = True):
+        """Solve the QP with the ``working`` rows held at their bounds by a null-space
+        least-squares method on ``M`` (orthogonal factorizations only, so its accuracy
+        follows cond(M), not cond(H)), then check the KKT conditions: every bound holds,
+        every multiplier pushes the right way and stationarity holds.
+
+        Returns (du, row of the worst wrong-sign multiplier, verdict)."""
+        M, c, A, lo, hi = self._M, self._c, self.A, self._lo, self._hi
+        rows = sorted(i for i in working if np.isfinite(hi[i] if working[i] > 0 else lo[i]))
+        n = self.n
+        if not rows:
+            return None, None, _DEPENDENT
+        side = np.array([working[i] for i in rows], float)
+        b = np.where(side > 0, hi[rows], lo[rows])
+        Aa = A[rows]
+        m = len(rows)
+        if m > n:
+            return None, None, _DEPENDENT
+        Q, Rr = scipy.linalg.qr(Aa.T, check_finite=False)          # Aa' = Q1 R1
+        R1 = Rr[:m, :m]
+        d = np.abs(np.diag(R1))
+        if d.min() <= 1e-10 * d.max():
+            return None, None, _DEPENDENT
+        Q1, Q2 = Q[:, :m], Q[:, m:]
+        x_p = Q1 @ scipy.linalg.solve_triangular(R1, b, trans="T", check_finite=False)
+        if m < n:
+            MZ = M @ Q2
+            y = np.linalg.lstsq(MZ, -(M @ x_p + c), rcond=None)[0]
+            du = x_p + Q2 @ y
+        else:
+            du = x_p
+        grad = M.T @ (M @ du + c)                                   # H du + g
+        lam = -scipy.linalg.solve_triangular(R1, Q1.T @ grad, check_finite=False)
+        if not (np.all(np.isfinite(du)) and np.all(np.isfinite(lam))):
+            return None, None, _DEPENDENT
+        if check_feasible and not self._feasible(du):
+            return du, None, _INFEASIBLE_POINT
+        signed = lam * side
+        k = int(np.argmin(signed))
+        if signed[k] < -DUAL_TOL * max(1.0, float(np.max(np.abs(lam)))):
+            return du, rows[k], _WRONG_SIGN
+        residual = np.linalg.norm(grad + Aa.T @ lam)
+        scale = np.linalg.norm(M.T @ c) + np.linalg.norm(M.T @ (M @ du))
+        if residual > 1e-8 * max(scale, 1e-300):
+            return du, None, _NOT_STATIONARY
+        return du, None, _VERIFIED
+
+
+_VERIFIED, _WRONG_SIGN, _INFEASIBLE_POINT, _NOT_STATIONARY, _DEPENDENT = range(5)
+
+
+def _inaccurate(result) -> bool:
+    """OSQP's "solved inaccurate" (status 2), which Drake reports as success."""
+    return int(getattr(result.get_solver_details(), "status_val", 1)) == 2
+
+
+def _iterations(result) -> int:
+    details = result.get_solver_details()
+    return int(getattr(details, "iter", getattr(details, "iterations", -1)))
+
+
+def _active_set(Ax, y, lo, hi) -> dict:
+    """OSQP's active set: {row: +1 upper, -1 lower} from its multipliers (y > 0 at an
+    upper bound, y < 0 at a lower bound) and the constraint values."""
+    scale = max(1.0, float(np.max(np.abs(y)))) if y.size else 1.0
+    active = {}
+    for i in np.flatnonzero(np.abs(y) > 1e-7 * scale):
+        active[int(i)] = 1 if y[i] > 0 else -1
+    for i in np.flatnonzero(Ax <= lo + 1e-7 * np.maximum(1.0, np.abs(lo))):
+        active.setdefault(int(i), -1)
+    for i in np.flatnonzero(Ax >= hi - 1e-7 * np.maximum(1.0, np.abs(hi))):
+        active.setdefault(int(i), 1)
+    return active

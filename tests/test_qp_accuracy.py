@@ -1,0 +1,165 @@
+"""Every applied RTI step is the exact solution of its QP.
+
+QPs are recorded from closed-loop runs (the free-flight pulse, the saturated cell
+mbar = 0.1 m with zeta = 1.5, the wall impact) through ``RtiSolver.qp_observer`` and
+each solution is checked against an independent computation: the active set of the
+applied solution is taken as a guess, the equality-constrained least-squares problem
+on it is solved by a null-space method (SVD, scipy), its KKT multipliers are found by
+non-negative least squares, and the applied du_0 must agree with that verified exact
+solution to 1e-3 relative plus 1e-6 N/s.  A wrong active set shows up as a stationarity
+residual that NNLS cannot remove, a wrong point on the right face as a du_0 mismatch.
+"""
+
+import numpy as np
+import pytest
+import scipy.linalg
+import scipy.optimize
+
+from apc_drake.config import load_scenario
+from apc_drake.nmpc.qp import CondensedQpSolver, QpStatus
+from apc_drake.scenarios import build
+from apc_drake.scenarios.run import run
+from conftest import ROOT
+
+N, NU, H_INT = 15, 6, 0.1
+A_T = H_INT * np.kron(np.tril(np.ones((N, N))), np.eye(NU))
+A_ALL = np.vstack([A_T, np.eye(N * NU)])
+
+
+def independent_solution(M, c, lo, hi, du):
+    """(exact solution on the active set of ``du``, its KKT residual, scale)."""
+    Ax = A_ALL @ du
+    tol = 1e-7 * np.maximum(1.0, np.maximum(np.abs(lo), np.abs(hi)))
+    assert np.all(Ax >= lo - tol) and np.all(Ax <= hi + tol), "the solution violates a bound"
+    upper = np.abs(Ax - hi) <= tol
+    lower = np.abs(Ax - lo) <= tol
+    rows = np.flatnonzero(upper | lower)
+    if rows.size == 0:
+        x = np.linalg.lstsq(M, -c, rcond=None)[0]
+        return x, 0.0, 1.0
+    side = np.where(upper[rows], 1.0, -1.0)
+    Aa = A_ALL[rows]
+    b = np.where(upper[rows], hi[rows], lo[rows])
+    x_p = np.linalg.lstsq(Aa, b, rcond=None)[0]
+    Z = scipy.linalg.null_space(Aa)
+    y = np.linalg.lstsq(M @ Z, -(M @ x_p + c), rcond=None)[0]
+    x = x_p + Z @ y
+    grad = M.T @ (M @ x + c)               # H x + g
+    # stationarity grad + sum_i side_i mu_i a_i = 0 with mu >= 0
+    mu, residual = scipy.optimize.nnls((side[:, None] * Aa).T, -grad)
+    scale = np.linalg.norm(M.T @ c) + np.linalg.norm(M.T @ (M @ x))
+    return x, residual, scale
+
+
+def _check(q):
+    lo = np.r_[q["lo_t"], q["lo_u"]]
+    hi = np.r_[q["hi_t"], q["hi_u"]]
+    x, residual, scale = independent_solution(q["M"], q["c"], lo, hi, q["du"])
+    assert residual <= 1e-6 * scale, f"KKT residual {residual:.3g} (scale {scale:.3g})"
+    err = np.linalg.norm(q["du"][:NU] - x[:NU])
+    assert err <= 1e-3 * np.linalg.norm(x[:NU]) + 1e-6, (err, np.linalg.norm(x[:NU]))
+    return bool(np.any(np.abs(A_ALL @ q["du"] - hi) <= 1e-7)
+                or np.any(np.abs(A_ALL @ q["du"] - lo) <= 1e-7))
+
+
+RUNS = {
+    "free_flight_pulse": ("free_flight_pulse.yaml",
+                          "{estimation: perfect, simulation: {duration: 2.0}, "
+                          "external_force: {start: 0.5, end: 2.0}}"),
+    "saturated_cell": ("free_flight_pulse.yaml",
+                       "{estimation: perfect, simulation: {duration: 2.5}, "
+                       "external_force: {start: 0.5, end: 2.5}, impedance: {mass: [], "
+                       "damping: [], stiffness: [], apparent_mass: 0.28, damping_ratio: 1.5}}"),
+    # the shipped wall scenario (sensor chain): the first contact and its impact
+    "wall_impact": ("wall_push.yaml", "{simulation: {duration: 2.2}}"),
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", list(RUNS))
+def test_every_applied_step_is_the_exact_qp_solution(name, monkeypatch):
+    path, override = RUNS[name]
+    scenario = load_scenario(ROOT / "diagrams" / path, overrides=[override])
+    seen = {"qps": 0, "checked": 0, "constrained": 0, "errors": []}
+
+    def observe(q):
+        seen["qps"] += 1
+        try:
+            assert q["du"] is not None and QpStatus(q["status"]).ok, QpStatus(q["status"])
+            # every constrained QP, and every 5th unconstrained one
+            if q["status"] != QpStatus.OK_UNCONSTRAINED or seen["qps"] % 5 == 0:
+                seen["constrained"] += _check(q)
+                seen["checked"] += 1
+        except AssertionError as exc:   # collected: raising inside Drake's loop hides it
+            seen["errors"].append((seen["qps"], str(exc)))
+
+    make = build.make_controller
+
+    def make_observed(*args, **kwargs):
+        controller = make(*args, **kwargs)
+        controller.controller.solver.qp_observer = observe
+        return controller
+
+    monkeypatch.setattr(build, "make_controller", make_observed)
+    result = run(scenario, progress=False, plots=False)
+    assert not seen["errors"], seen["errors"][:5]
+    assert result.metrics["qp_failures"] == 0 and result.metrics["qp_inaccurate"] == 0
+    assert seen["qps"] >= result.metrics["controller_steps"] > 400
+    if name != "free_flight_pulse":
+        # the point of these runs: bounds are active on many steps
+        assert seen["constrained"] > 20, seen["constrained"]
+
+
+def _random_qp(rng, n_active_target):
+    """A condensed-QP-shaped problem with an ill-conditioned M (singular values
+    spanning 1e-3 .. 1e4) whose unconstrained minimizer violates some bounds."""
+    n = N * NU
+    U, _ = np.linalg.qr(rng.normal(size=(2 * n, n)))
+    V, _ = np.linalg.qr(rng.normal(size=(n, n)))
+    M = U @ np.diag(np.logspace(-3, 4, n)) @ V.T
+    c = rng.normal(size=2 * n) * 10.0
+    x_free = np.linalg.lstsq(M, -c, rcond=None)[0]
+    width = np.quantile(np.abs(x_free), 1.0 - n_active_target / n)
+    lo_u, hi_u = -np.full(n, width), np.full(n, width)
+    thrust = A_T @ x_free
+    lo_t = np.minimum(thrust, 0.0) - 0.5
+    hi_t = np.maximum(thrust, 0.0) * 0.8 + 0.5
+    return M, c, lo_t, hi_t, lo_u, hi_u
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_condensed_qp_solver_is_exact_on_random_ill_conditioned_qps(seed):
+    rng = np.random.default_rng(seed)
+    solver = CondensedQpSolver(N, NU, H_INT)
+    for n_active in (5, 20, 45):
+        M, c, lo_t, hi_t, lo_u, hi_u = _random_qp(rng, n_active)
+        sol = solver.solve(M, c, lo_t, hi_t, lo_u, hi_u)
+        assert sol.status == QpStatus.OK_CONSTRAINED, sol.status
+        active = _check(dict(M=M, c=c, lo_t=lo_t, hi_t=hi_t, lo_u=lo_u, hi_u=hi_u,
+                             du=sol.du))
+        assert active
+        # a second solve of the same QP uses the hot start and gives the same point
+        again = solver.solve(M, c, lo_t, hi_t, lo_u, hi_u)
+        np.testing.assert_allclose(again.du, sol.du, rtol=1e-9, atol=1e-12)
+    assert solver.stats["hot_start"] >= 3
+
+
+def test_condensed_qp_solver_statuses():
+    rng = np.random.default_rng(7)
+    solver = CondensedQpSolver(N, NU, H_INT)
+    M, c, lo_t, hi_t, lo_u, hi_u = _random_qp(rng, 10)
+    # unconstrained: bounds far away
+    big = np.full(N * NU, 1e9)
+    sol = solver.solve(M, c, -big, big, -big, big)
+    assert sol.status == QpStatus.OK_UNCONSTRAINED
+    np.testing.assert_allclose(sol.du, np.linalg.lstsq(M, -c, rcond=None)[0], rtol=1e-6)
+    # infeasible: crossed bounds
+    assert solver.solve(M, c, lo_t, hi_t, hi_u + 1.0, hi_u).status == QpStatus.INFEASIBLE
+    # non-finite data
+    bad = M.copy()
+    bad[3, 4] = np.nan
+    assert solver.solve(bad, c, lo_t, hi_t, lo_u, hi_u).status == QpStatus.NON_FINITE
+    # singular Hessian (a zero column: that input does not enter the cost)
+    sing = M.copy()
+    sing[:, 7] = 0.0
+    assert solver.solve(sing, c, lo_t, hi_t, lo_u, hi_u).status == QpStatus.NOT_CONVEX
