@@ -43,9 +43,13 @@ def cmd_run(args) -> int:
         print(f"Meshcat recording in {args.record}")
     m = result.metrics
     print(f"results in {out}")
-    keys = ("e_p_rms", "e_p_max", "e_v_rms", "e_v_max", "solve_ms_median", "solve_ms_p99",
-            "qp_failures", "thrust_saturated_fraction", "realtime_factor", "crashed")
+    keys = ("e_p_rms_window", "e_p_own_rms_window", "e_v_rms_window", "e_p_rms", "e_v_rms",
+            "solve_ms_median", "solve_ms_p99", "qp_failures", "qp_inaccurate",
+            "thrust_saturated_fraction", "first_contact_time", "contact_losses", "peak_force",
+            "max_pitch_deg", "realtime_factor", "crashed")
     for k in keys:
+        if k not in m:
+            continue
         v = m.get(k)
         print(f"  {k:28s} {v:.6g}" if isinstance(v, float) else f"  {k:28s} {v}")
     return 0

@@ -120,3 +120,21 @@ def test_diagram_renders_with_named_blocks():
     for block in ("controller", "rotor_actuators", "propellers", "plant", "scene_graph",
                   "reference", "ideal_impedance", "external_force", "true_state"):
         assert block in dot, block
+
+
+def test_pac_impedance_state_is_aligned_with_the_ideal_impedance():
+    """With perfect information PAC's own chi (logged from its impedance_state port) is
+    the ideal impedance of the true force, up to the held-force discretization: no
+    one-period lag (which showed as a 0.3 mm offset)."""
+    scenario = load_scenario(DIAGRAMS[0].parent / "free_flight_pulse.yaml", overrides=[
+        "{estimation: perfect, simulation: {duration: 2.0}, "
+        "external_force: {start: 0.5, end: 2.0}}"])
+    result = run(scenario, progress=False, plots=False)
+    imp, ideal = result.signals["impedance_state"], result.signals["ideal_impedance"]
+    own = np.interp(ideal.t, imp.t, imp.col("delta_x"))
+    gap = np.max(np.abs(own - ideal.col("delta_x")))
+    assert gap < 2e-5, gap
+    lagged = np.interp(ideal.t - 0.004, imp.t, imp.col("delta_x"))
+    assert np.max(np.abs(lagged - ideal.col("delta_x"))) > 5 * gap   # the test can see a lag
+    m = result.metrics
+    assert abs(m["e_p_own_rms_window"] - m["e_p_rms_window"]) < 2e-5

@@ -25,7 +25,8 @@ MASS_FACTORS = (0.1, 1.0, 10.0)
 DAMPING_RATIOS = (0.5, 1.0, 1.5)
 NATURAL_FREQUENCY = 2.0
 CONTROLLERS = ("pac", "sota")
-METRIC_KEYS = ("e_p_rms_window", "e_p_max_window", "e_v_rms_window", "e_v_max_window")
+METRIC_KEYS = ("e_p_rms_window", "e_p_max_window", "e_v_rms_window", "e_v_max_window",
+               "e_p_own_rms_window", "e_v_own_rms_window")
 
 
 @dc.dataclass(frozen=True)
@@ -106,6 +107,11 @@ def summary_rows(results: dict) -> list[dict]:
             row["sota_thrust_saturated_fraction"] = sota["thrust_saturated_fraction"]
             row["pac_rate_saturated_fraction"] = pac["rate_saturated_fraction"]
             row["sota_rate_saturated_fraction"] = sota["rate_saturated_fraction"]
+            for who, m_ in (("pac", pac), ("sota", sota)):
+                row[f"{who}_qp_failures"] = m_["qp_failures"]
+                row[f"{who}_qp_inaccurate"] = m_["qp_inaccurate"]
+                row[f"{who}_qp_failed_or_inaccurate_fraction"] = m_[
+                    "qp_failed_or_inaccurate_fraction"]
             row["pac_crashed"] = pac["crashed"]
             row["sota_crashed"] = sota["crashed"]
             rows.append(row)
@@ -123,8 +129,9 @@ def write_summary(results: dict, out_dir: Path, wall_time: float) -> None:
           f"SI units; wall time {wall_time:.0f} s.", "",
           "| mbar/m | zeta | e_p RMS PAC | e_p RMS SoTA | red. % | e_p max PAC | e_p max SoTA "
           "| e_v RMS PAC | e_v RMS SoTA | red. % | e_v max PAC | e_v max SoTA "
-          "| rate-sat. PAC / SoTA |",
-          "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+          "| e_p own RMS PAC / SoTA | rate-sat. PAC / SoTA | failed+inaccurate QPs PAC / SoTA "
+          "| crashed PAC / SoTA |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         md.append(
             f"| {r['mass_factor']:g} | {r['damping_ratio']:g} "
@@ -134,5 +141,9 @@ def write_summary(results: dict, out_dir: Path, wall_time: float) -> None:
             f"| {r['pac_e_v_rms_window']:.4f} | {r['sota_e_v_rms_window']:.4f} "
             f"| {r['reduction_e_v_rms_window_pct']:.0f} "
             f"| {r['pac_e_v_max_window']:.4f} | {r['sota_e_v_max_window']:.4f} "
-            f"| {r['pac_rate_saturated_fraction']:.2f} / {r['sota_rate_saturated_fraction']:.2f} |")
+            f"| {r['pac_e_p_own_rms_window']:.4f} / {r['sota_e_p_own_rms_window']:.4f} "
+            f"| {r['pac_rate_saturated_fraction']:.2f} / {r['sota_rate_saturated_fraction']:.2f} "
+            f"| {100 * r['pac_qp_failed_or_inaccurate_fraction']:.2f} % / "
+            f"{100 * r['sota_qp_failed_or_inaccurate_fraction']:.2f} % "
+            f"| {'yes' if r['pac_crashed'] else 'no'} / {'yes' if r['sota_crashed'] else 'no'} |")
     aio.write_text(out_dir / "summary.md", "\n".join(md) + "\n")
