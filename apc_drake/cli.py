@@ -12,6 +12,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from apc_drake.config import ConfigError, load_scenario
 
 
@@ -56,7 +58,7 @@ def cmd_run(args) -> int:
 
 
 def cmd_sweep(args) -> int:
-    from apc_drake.analysis.sweep import run_sweep
+    from apc_drake.studies.sweep import run_sweep
 
     scenario = _load(args)
     out = args.out or Path("results") / f"sweep_{scenario.name}"
@@ -67,10 +69,12 @@ def cmd_sweep(args) -> int:
 
 def cmd_diagram(args) -> int:
     from apc_drake.scenarios.build import build_closed_loop
+    from apc_drake.scenarios.station import make_hexarotor_station
 
     scenario = _load(args)
-    loop = build_closed_loop(scenario)
-    dot = loop.diagram.GetGraphvizString(max_depth=args.depth)
+    system = (make_hexarotor_station(scenario) if args.station
+              else build_closed_loop(scenario).diagram)
+    dot = system.GetGraphvizString(max_depth=args.depth)
     out = Path(args.output)
     out.parent.mkdir(parents=True, exist_ok=True)
     from apc_drake import io as aio
@@ -106,12 +110,15 @@ def cmd_report(args) -> int:
 
 
 def cmd_capacity(args) -> int:
-    from apc_drake.hexarotor.allocation import allocation_condition_number, push_capacity
+    from apc_drake.hexarotor.allocation import (RobotModel, allocation_condition_number,
+                                                push_capacity)
 
     scenario = _load(args)
     r = scenario.robot
+    model = RobotModel.from_config(r)
     print(f"allocation condition number: {allocation_condition_number(r):.4f}")
-    print(f"thrust range per rotor: [{r.thrust_min:.4f}, {r.thrust_max:.4f}] N")
+    print(f"thrust range per rotor: [{model.thrust_min:.4f}, {model.thrust_max:.4f}] N")
+    print(f"hover thrust per rotor: {np.round(model.hover_thrust, 4).tolist()} N")
     for pitch in (-2.0, -1.0, 0.0, 1.0, 2.0, 5.0):
         print(f"push capacity along +x_W at pitch {pitch:+.0f} deg: "
               f"{push_capacity(r, pitch_deg=pitch):.3f} N")
@@ -143,7 +150,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("diagram", help="render the closed-loop diagram (Graphviz)")
     _add_scenario_args(p)
     p.add_argument("-o", "--output", required=True, help="output file: .svg, .png or .dot")
-    p.add_argument("--depth", type=int, default=1, help="subsystem depth to expand")
+    p.add_argument("--depth", type=int, default=2,
+                   help="subsystem depth to expand (1: station and controller as boxes)")
+    p.add_argument("--station", action="store_true",
+                   help="render the hexarotor station alone instead of the closed loop")
     p.set_defaults(func=cmd_diagram)
 
     p = sub.add_parser("report", help="write report.md for run or sweep folders")

@@ -20,6 +20,8 @@ from pathlib import Path
 import numpy as np
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 from pydrake.multibody.plant import MultibodyPlantConfig
+from pydrake.systems.analysis import SimulatorConfig
+from pydrake.visualization import VisualizationConfig
 
 GRAVITY = 9.81
 """Gravitational acceleration used everywhere (m/s^2); matches MultibodyPlant's default."""
@@ -31,12 +33,19 @@ class ConfigError(ValueError):
 
 @dc.dataclass
 class RobotConfig:
-    """The fully actuated hexarotor with its rigid tool (paper Table I).
+    """The fully actuated hexarotor with its rigid tool (paper Table I), as the
+    controllers model it.
 
     ``mass`` and ``inertia`` are those of the whole robot (body + tool tip) about
     the body origin, which is the centre of mass.  Rotor ``i`` (i = 0..5) sits at
     azimuth ``i * 60 deg`` on an arm of ``arm_length``, tilted by
     ``(-1)^i * tilt_deg`` about its own arm axis.
+
+    The simulated plant takes its mass properties and tool geometry from its SDFormat
+    model (``simulation.robot_model``); building the station checks that they agree
+    with ``mass``, ``inertia`` and ``tool_offset`` here.  Derived physics (allocation,
+    thrust limits, hover thrusts, rate bounds) is in
+    :class:`apc_drake.hexarotor.allocation.RobotModel`.
     """
 
     mass: float = 2.8
@@ -63,31 +72,6 @@ class RobotConfig:
     thrust-rate bounds depend on the thrust: d(gamma)/dt = 2 sqrt(c_t gamma) dw/dt."""
     tool_offset: list[float] = dc.field(default_factory=lambda: [0.4, 0.0, 0.0])
     """o_BE: end-effector (tool tip, FT sensor frame E) position in body frame B (m)."""
-    tool_tip_mass: float = 0.02
-    """Mass of the tool tip beyond the FT sensor (kg); part of ``mass``."""
-    tool_tip_radius: float = 0.015
-    """Radius of the spherical contact tip (m); its outermost point is E."""
-
-    @property
-    def thrust_min(self) -> float:
-        """Minimum thrust per rotor (N), c_t * rotor_speed_min^2."""
-        return self.thrust_coefficient * self.rotor_speed_min**2
-
-    @property
-    def thrust_max(self) -> float:
-        """Maximum thrust per rotor (N), c_t * rotor_speed_max^2."""
-        return self.thrust_coefficient * self.rotor_speed_max**2
-
-    def thrust_rate_bounds(self, thrust) -> tuple[np.ndarray, np.ndarray]:
-        """Thrust-rate bounds (N/s) at the given thrust(s) (N); array in, arrays out."""
-        thrust = np.asarray(thrust, dtype=float)
-        if self.rotor_acceleration_limits:
-            lo, hi = self.rotor_acceleration_limits
-            w = np.sqrt(np.maximum(thrust, 0.0) * self.thrust_coefficient)
-            # gamma = c_t w^2  =>  d gamma/dt = 2 c_t w dw/dt = 2 sqrt(c_t gamma) dw/dt
-            return 2.0 * w * lo, 2.0 * w * hi
-        lo, hi = self.thrust_rate_limits
-        return np.full(thrust.shape, float(lo)), np.full(thrust.shape, float(hi))
 
 
 @dc.dataclass
@@ -96,7 +80,8 @@ class ImpedanceConfig:
 
     Either give ``mass``, ``damping``, ``stiffness`` directly (3 entries each), or
     leave them empty and give ``apparent_mass``, ``natural_frequency`` and
-    ``damping_ratio`` (eq. 11: k = mbar w_n^2, d = 2 zeta sqrt(k mbar)).
+    ``damping_ratio`` (eq. 11: k = mbar w_n^2, d = 2 zeta sqrt(k mbar); see
+    :func:`apc_drake.hexarotor.model.impedance_diagonals`).
     """
 
     mass: list[float] = dc.field(default_factory=lambda: [2.8, 2.8, 2.8])
@@ -111,16 +96,6 @@ class ImpedanceConfig:
     """w_n (rad/s) for eq. 11."""
     damping_ratio: float = 1.0
     """zeta (-) for eq. 11."""
-
-    def matrices(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Return the diagonals (M, D, K) as arrays of length 3."""
-        if self.mass:
-            return (np.array(self.mass, float), np.array(self.damping, float),
-                    np.array(self.stiffness, float))
-        mbar, wn, zeta = self.apparent_mass, self.natural_frequency, self.damping_ratio
-        k = mbar * wn**2  # eq. 11
-        d = 2.0 * zeta * math.sqrt(k * mbar)
-        return np.full(3, mbar), np.full(3, d), np.full(3, k)
 
     @staticmethod
     def from_design(apparent_mass: float, natural_frequency: float,
@@ -265,6 +240,9 @@ class FtConfig:
     """Butterworth order."""
     deadband: float = 0.2
     """Deadband half-width per axis after the filter (N)."""
+    tool_mass: float = 0.02
+    """Mass of the tool tip beyond the sensor (kg), whose weight the force path removes
+    with the estimated attitude (a calibration value; the SDF's ``tool_tip`` link)."""
     deadband_mode: str = "hard"
     """``hard``: zero inside the band, the filtered value unchanged outside it, so a force
     above the threshold reaches the controller unbiased.  ``shifted``:
@@ -295,10 +273,8 @@ class UkfConfig:
 
 @dc.dataclass
 class SensorsConfig:
-    """Sensor models and the estimator (used with ``estimation: true``)."""
-
-    seed: int = 1
-    """Seed of every noise generator."""
+    """Sensor models and the estimator (used with ``estimation: true``).  Their noise
+    comes from Drake ``RandomSource`` blocks seeded by ``Scenario.random_seed``."""
     imu: ImuConfig = dc.field(default_factory=ImuConfig)
     mocap: MocapConfig = dc.field(default_factory=MocapConfig)
     ft: FtConfig = dc.field(default_factory=FtConfig)
@@ -319,6 +295,9 @@ class SimulationConfig:
     initial_yaw_deg: float = 0.0
     publish_period: float = 0.01
     """Logging period (s)."""
+    robot_model: str = "package://apc_drake/hexarotor.sdf"
+    """SDFormat model of the hexarotor (links ``body`` and ``tool_tip``, fixed joint
+    ``ft_sensor``); ``package://apc_drake/`` is this package's ``models/`` folder."""
 
 
 @dc.dataclass
@@ -339,6 +318,17 @@ class Scenario:
     ``true``: the UKF estimate and the filtered force/torque-sensor reading."""
     sensors: SensorsConfig = dc.field(default_factory=SensorsConfig)
     simulation: SimulationConfig = dc.field(default_factory=SimulationConfig)
+    random_seed: int = 1
+    """Seed of the Context's random state (sensor noise, initial IMU biases): ``run()``
+    calls ``diagram.SetRandomContext(context, RandomGenerator(random_seed))``."""
+    simulator: SimulatorConfig = dc.field(default_factory=SimulatorConfig)
+    """Drake's SimulatorConfig, applied with ``ApplySimulatorConfig`` (the loop is
+    discrete; ``target_realtime_rate`` matters: 0 runs as fast as possible, and the live
+    view (``apc run --meshcat``) uses 1 unless set)."""
+    visualization: VisualizationConfig = dc.field(
+        default_factory=lambda: VisualizationConfig(publish_period=1.0 / 30.0))
+    """Drake's VisualizationConfig, applied with ``ApplyVisualizationConfig`` when a
+    Meshcat is given (live view or recording)."""
 
 
 CONTROLLERS = ("none", "pac", "sota")
@@ -366,11 +356,9 @@ def validate(s: Scenario) -> Scenario:
 
     Returns the scenario so calls can be chained.
     """
-    from apc_drake.hexarotor.allocation import hover_thrusts  # late: avoids a cycle
-
     r = s.robot
     for name in ("mass", "arm_length", "thrust_coefficient", "drag_coefficient",
-                 "rotor_speed_min", "rotor_speed_max", "tool_tip_mass", "tool_tip_radius"):
+                 "rotor_speed_min", "rotor_speed_max"):
         _positive(f"robot.{name}", getattr(r, name))
     _length("robot.inertia", r.inertia, 3)
     _positive("robot.inertia", r.inertia)
@@ -382,8 +370,6 @@ def validate(s: Scenario) -> Scenario:
     if r.rotor_speed_max <= r.rotor_speed_min:
         raise ConfigError("robot.rotor_speed_max: must exceed robot.rotor_speed_min "
                           f"({r.rotor_speed_max} <= {r.rotor_speed_min})")
-    if r.tool_tip_mass >= r.mass:
-        raise ConfigError("robot.tool_tip_mass: must be smaller than robot.mass")
     Ix, Iy, Iz = r.inertia
     if Ix + Iy < Iz or Iy + Iz < Ix or Ix + Iz < Iy:
         raise ConfigError(f"robot.inertia: violates the triangle inequality: {r.inertia}")
@@ -397,13 +383,6 @@ def validate(s: Scenario) -> Scenario:
         if not (lo < 0.0 < hi):
             raise ConfigError("robot.rotor_acceleration_limits: need min < 0 < max, "
                               f"got {r.rotor_acceleration_limits}")
-    gamma = hover_thrusts(r)
-    if np.any(gamma < r.thrust_min) or np.any(gamma > r.thrust_max):
-        raise ConfigError(
-            f"robot: the thrust limits [{r.thrust_min:.4g}, {r.thrust_max:.4g}] N cannot hover "
-            f"the robot (hover needs {np.round(gamma, 4).tolist()} N); check robot.mass, "
-            "robot.rotor_speed_min/max and robot.thrust_coefficient")
-
     imp = s.impedance
     if imp.mass or imp.damping or imp.stiffness:
         for name in ("mass", "damping", "stiffness"):
@@ -484,6 +463,10 @@ def validate(s: Scenario) -> Scenario:
     if ef.enabled and ef.end < ef.start:
         raise ConfigError(f"external_force.end: must be >= start ({ef.end} < {ef.start})")
 
+    if not (isinstance(s.random_seed, int) and 0 <= s.random_seed < 2**32):
+        raise ConfigError(f"random_seed: must be an integer in [0, 2^32), got {s.random_seed!r}")
+    if not (np.isfinite(se.ft.tool_mass) and se.ft.tool_mass >= 0):
+        raise ConfigError(f"sensors.ft.tool_mass: must be finite and >= 0, got {se.ft.tool_mass}")
     sim = s.simulation
     _positive("simulation.duration", sim.duration)
     _positive("simulation.plant.time_step", sim.plant.time_step)

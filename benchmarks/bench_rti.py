@@ -22,7 +22,7 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 
 from apc_drake.config import NmpcConfig, Scenario  # noqa: E402
-from apc_drake.hexarotor.allocation import hover_thrusts  # noqa: E402
+from apc_drake.hexarotor.allocation import RobotModel, hover_thrusts  # noqa: E402
 from apc_drake.hexarotor.model import ModelParams, X, rk4_step  # noqa: E402
 from apc_drake.nmpc.ocp import OcpModel, hover_reference  # noqa: E402
 from apc_drake.nmpc.rti import NmpcController  # noqa: E402
@@ -36,15 +36,16 @@ class ClosedLoop:
     """One controller and its NumPy plant; :meth:`step` runs one control period."""
 
     def __init__(self, scenario: Scenario, use_impedance: bool):
-        self.robot = scenario.robot
-        self.ocp = OcpModel(self.robot, scenario.nmpc, scenario.impedance, use_impedance)
+        self.robot = RobotModel.from_config(scenario.robot)
+        self.ocp = OcpModel(scenario.robot, scenario.nmpc, scenario.impedance, use_impedance)
         self.period = 1.0 / scenario.nmpc.rate
         self.ctl = NmpcController(self.ocp, self.period)
+        self.memory = self.ctl.initial_memory()
         self.P = ModelParams.from_config(self.robot)
         self.x = np.zeros(X.size)
         self.x[X.p] = [0.4, 0.0, 1.0]
         self.x[X.q] = [1.0, 0.0, 0.0, 0.0]
-        self.x[X.gamma] = hover_thrusts(self.robot)
+        self.x[X.gamma] = self.robot.hover_thrust
         self.refs = hover_reference(self.x[X.p], self.ocp.N + 1)
         self.substeps = int(round(self.period / 1e-3))
         self.rows, self.iters, self.shift = [], [], []
@@ -54,11 +55,11 @@ class ClosedLoop:
         x = self.x
         x[X.f] = [-4.0, 0.0, 0.0] if 1.0 <= t < 4.0 else [0.0, 0.0, 0.0]
         t0 = time.perf_counter()
-        u, info = self.ctl.control(x, self.refs)
+        u, self.memory, info = self.ctl.control(self.memory, x, self.refs)
         wall = time.perf_counter() - t0
         self.shift.append(1e3 * (wall - info.t_total))
         self.rows.append([1e3 * getattr(info, f) for f in FIELDS])
-        self.iters.append(info.qp_iterations)
+        self.iters.append(self.memory.qp_iterations)
         for _ in range(self.substeps):
             x = rk4_step(x[None], u[None], 1e-3, self.P)[0]
             x[X.gamma] = np.clip(x[X.gamma], self.robot.thrust_min, self.robot.thrust_max)
@@ -72,8 +73,8 @@ def side_by_side(scenario: Scenario, seconds: float) -> dict:
     for k in range(int(seconds * scenario.nmpc.rate)):
         for loop in loops.values():
             loop.step(k)
-    return {name: (np.array(l.rows), np.array(l.iters), l.ctl.failures, np.array(l.shift),
-                   dict(l.ctl.solver.qp.stats), l.ctl.inaccurate)
+    return {name: (np.array(l.rows), np.array(l.iters), l.memory.failures, np.array(l.shift),
+                   dict(l.ctl.solver.qp.stats), l.memory.inaccurate)
             for name, l in loops.items()}
 
 
@@ -86,8 +87,10 @@ def sparse_qp_times(scenario: Scenario, samples: int = 40):
     from apc_drake.nmpc.rti import shift
 
     ocp = OcpModel(scenario.robot, scenario.nmpc, scenario.impedance, True)
+    robot = RobotModel.from_config(scenario.robot)
     N, nx, nu = ocp.N, ocp.nx, ocp.nu
     ctl = NmpcController(ocp, 1.0 / scenario.nmpc.rate)
+    memory = ctl.initial_memory()
     x = np.zeros(X.size)
     x[X.p] = [0.45, 0.0, 1.0]
     x[X.q] = [1.0, 0.0, 0.0, 0.0]
@@ -109,9 +112,9 @@ def sparse_qp_times(scenario: Scenario, samples: int = 40):
     solver = OsqpSolver()
     times = []
     for i in range(samples):
-        ctl.control(x, refs)                     # move the warm start along
-        Xg, Ug = shift(ocp, ctl.X, ctl.U, ctl.period)
-        x0 = np.r_[x, ctl.chi]
+        _, memory, _ = ctl.control(memory, x, refs)     # move the warm start along
+        Xg, Ug = shift(ocp, memory.X, memory.U, ctl.period)
+        x0 = np.r_[x, memory.chi]
         Fx, A, B = ocp.step_and_jacobians(Xg[:-1], Ug)
         r, C = ocp.residuals(Xg, refs, jacobian=True)
         rows = ocp.active_rows
@@ -140,9 +143,9 @@ def sparse_qp_times(scenario: Scenario, samples: int = 40):
         hi = np.full(nz, np.inf)
         for k in range(1, N + 1):
             sl = slice(k * nx + X.gamma.start, k * nx + X.gamma.stop)
-            lo[sl] = scenario.robot.thrust_min - Xg[k, X.gamma]
-            hi[sl] = scenario.robot.thrust_max - Xg[k, X.gamma]
-        rlo, rhi = scenario.robot.thrust_rate_bounds(Xg[:-1, X.gamma])
+            lo[sl] = robot.thrust_min - Xg[k, X.gamma]
+            hi[sl] = robot.thrust_max - Xg[k, X.gamma]
+        rlo, rhi = robot.thrust_rate_bounds(Xg[:-1, X.gamma])
         lo[nE:] = (rlo - Ug).ravel()
         hi[nE:] = (rhi - Ug).ravel()
         cost.evaluator().UpdateCoefficients(H, g, 0.0, is_convex=True)

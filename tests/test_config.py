@@ -5,6 +5,9 @@ import pytest
 
 from apc_drake.config import (ConfigError, ImpedanceConfig, Scenario, dump_scenario,
                               load_scenario, validate)
+from apc_drake.hexarotor.allocation import RobotModel
+from apc_drake.hexarotor.model import impedance_diagonals
+from apc_drake.scenarios.run import check_scenario
 from conftest import DIAGRAMS
 
 
@@ -13,8 +16,9 @@ def test_defaults_validate_and_round_trip():
     text = dump_scenario(s)
     again = load_scenario(data=text)
     assert dump_scenario(again) == text
-    assert s.robot.thrust_min == pytest.approx(0.3008)
-    assert s.robot.thrust_max == pytest.approx(14.2175)
+    model = RobotModel.from_config(s.robot)
+    assert model.thrust_min == pytest.approx(0.3008)
+    assert model.thrust_max == pytest.approx(14.2175)
 
 
 @pytest.mark.parametrize("override, field", [
@@ -56,9 +60,9 @@ def test_validation_names_the_field(override, field):
 def test_thrust_limits_that_cannot_hover():
     # hover needs 4.87 N per rotor; cap the rotor speed so that thrust_max is 3.4 N
     with pytest.raises(ConfigError, match="cannot hover"):
-        load_scenario(overrides=["{robot: {rotor_speed_max: 54.0}}"])
+        check_scenario(load_scenario(overrides=["{robot: {rotor_speed_max: 54.0}}"]))
     with pytest.raises(ConfigError, match="cannot hover"):
-        load_scenario(overrides=["{robot: {mass: 9.0}}"])
+        check_scenario(load_scenario(overrides=["{robot: {mass: 9.0}}"]))
 
 
 def test_unknown_key_is_an_error():
@@ -78,7 +82,7 @@ def test_overrides_apply_in_order(tmp_path):
 def test_impedance_design_eq11():
     imp = ImpedanceConfig.from_design(apparent_mass=2.8, natural_frequency=2.0,
                                       damping_ratio=1.0)
-    M, D, K = imp.matrices()
+    M, D, K = impedance_diagonals(imp)
     np.testing.assert_allclose(K, 2.8 * 4.0)
     np.testing.assert_allclose(D, 2.0 * 1.0 * np.sqrt(11.2 * 2.8))
     # the paper's base case: M = 2.8, D = K = 11.2 at w_n = 2, zeta = 1

@@ -6,6 +6,7 @@ from pydrake.systems.analysis import Simulator
 
 from apc_drake.config import load_scenario
 from apc_drake.control.blocks import make_admittance_filter, make_controller
+from apc_drake.hexarotor.model import impedance_diagonals
 from apc_drake.scenarios.build import build_closed_loop
 from apc_drake.scenarios.run import run
 from conftest import DIAGRAMS
@@ -21,24 +22,24 @@ def _ports(system):
 
 def test_pac_and_sota_have_the_same_ports():
     scenario = load_scenario()
-    pac = make_controller(scenario, "pac")
-    sota = make_controller(scenario, "sota")
+    pac = make_controller("pac", scenario.robot, scenario.nmpc, scenario.impedance)
+    sota = make_controller("sota", scenario.robot, scenario.nmpc, scenario.impedance)
     assert _ports(pac) == _ports(sota)
     names = [n for n, _ in _ports(pac)[0]] + [n for n, _ in _ports(pac)[1]]
     assert names == ["estimated_state", "thrust", "contact_force", "reference",
                      "thrust_rate_command", "prediction", "solver_status", "impedance_state"]
     with pytest.raises(ValueError, match="mpc"):
-        make_controller(scenario, "mpc")
+        make_controller("mpc", scenario.robot, scenario.nmpc, scenario.impedance)
 
 
 def test_admittance_filter_matches_analytic_step_response():
     scenario = load_scenario(overrides=[
         "{impedance: {mass: [2.0, 2.8, 1.0], damping: [2.0, 11.2, 30.0], "
         "stiffness: [8.0, 11.2, 50.0]}}"])
-    M, D, K = scenario.impedance.matrices()
+    M, D, K = impedance_diagonals(scenario.impedance)
     f = np.array([-4.0, 2.0, 1.5])
     period = 0.004
-    system = make_admittance_filter(scenario, period)
+    system = make_admittance_filter(scenario.impedance, period)
     simulator = Simulator(system)
     context = simulator.get_mutable_context()
     system.get_input_port().FixValue(context, f)
@@ -117,8 +118,7 @@ def test_free_flight_pac_follows_ideal_impedance_better_than_sota():
 def test_diagram_renders_with_named_blocks():
     scenario = load_scenario(DIAGRAMS[0].parent / "free_flight_pulse.yaml")
     dot = build_closed_loop(scenario).diagram.GetGraphvizString(max_depth=1)
-    for block in ("controller", "rotor_actuators", "propellers", "plant", "scene_graph",
-                  "reference", "ideal_impedance", "external_force", "true_state"):
+    for block in ("controller", "station", "reference", "ideal_impedance", "external_force"):
         assert block in dot, block
 
 

@@ -6,10 +6,12 @@ import scipy.linalg
 from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
 
 from apc_drake.config import ImpedanceConfig, NmpcConfig, RobotConfig
-from apc_drake.hexarotor.model import (ModelParams, X, attitude_error, attitude_error_jacobian,
-                                       impedance_matrices, quat_multiply, rk4_step,
+from apc_drake.hexarotor import kernels
+from apc_drake.hexarotor.model import (ModelParams, X, impedance_matrices, rk4_step,
                                        rk4_step_generic, robot_dynamics_and_jacobian,
                                        robot_dynamics_generic)
+from apc_drake.hexarotor.rotation import (attitude_error, attitude_error_jacobian, quat_exp,
+                                          quat_log, quat_multiply, quat_to_rotation)
 from apc_drake.nmpc.ocp import OcpModel, hover_reference
 
 
@@ -154,3 +156,17 @@ def test_compiled_residuals_match_numpy_reference(rng, use_impedance, acc_weight
     if acc_weights:
         np.testing.assert_allclose(r, r_ref, atol=1e-12)
         np.testing.assert_allclose(C, C_ref, atol=1e-12)
+
+
+def test_one_rotation_convention_everywhere(rng):
+    """The compiled kernels' R(q) and the NumPy helpers agree, and R(q) matches the
+    exponential map: exp(angle * axis) rotates by angle about axis."""
+    for _ in range(5):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        np.testing.assert_allclose(kernels._rot(q), quat_to_rotation(q), atol=1e-15)
+    axis = np.array([0.0, 0.0, 1.0])
+    R = quat_to_rotation(quat_exp(0.5 * np.pi * axis))
+    np.testing.assert_allclose(R @ [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], atol=1e-15)
+    phi = rng.normal(size=(4, 3))
+    np.testing.assert_allclose(quat_log(quat_exp(phi * 0.3)), phi * 0.3, atol=1e-12)

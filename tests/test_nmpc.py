@@ -1,6 +1,9 @@
 """The RTI solver: converged SQP against an independent NLP solve, PAC vs tracking,
 predicted impedance against the analytic response, failure fallbacks."""
 
+import copy
+import dataclasses as dc
+
 import numpy as np
 import pytest
 import scipy.linalg
@@ -8,14 +11,16 @@ from pydrake.autodiffutils import AutoDiffXd
 from pydrake.solvers import IpoptSolver, MathematicalProgram, SnoptSolver, SolverOptions
 
 from apc_drake.config import ImpedanceConfig, NmpcConfig, RobotConfig
-from apc_drake.hexarotor.allocation import hover_thrusts
-from apc_drake.hexarotor.model import CHI, X, impedance_matrices, rk4_step_generic
+from apc_drake.hexarotor.allocation import RobotModel, hover_thrusts
+from apc_drake.hexarotor.model import (CHI, X, impedance_diagonals, impedance_matrices,
+                                       rk4_step_generic)
 from apc_drake.nmpc.ocp import REF, OcpModel, hover_reference
 from apc_drake.nmpc.qp import QpStatus
 from apc_drake.nmpc.rti import (STATUS_INVALID_INPUT, STATUS_OK, STATUS_QP_FAILED,
                                 NmpcController, RtiSolver, initial_guess)
 
 ROBOT = RobotConfig()
+MODEL = RobotModel.from_config(ROBOT)
 P_HOVER = np.array([0.4, 0.0, 1.0])
 
 
@@ -71,7 +76,7 @@ def solve_full_nlp(ocp: OcpModel, x0, refs, Xguess, Uguess, solver="snopt"):
 
     for k in range(N):
         prog.AddConstraint(defect, np.zeros(nx), np.zeros(nx), np.r_[Xv[k], Uv[k], Xv[k + 1]])
-        prog.AddBoundingBoxConstraint(ROBOT.thrust_min, ROBOT.thrust_max, Xv[k + 1][X.gamma])
+        prog.AddBoundingBoxConstraint(MODEL.thrust_min, MODEL.thrust_max, Xv[k + 1][X.gamma])
         lo, hi = ROBOT.thrust_rate_limits
         prog.AddBoundingBoxConstraint(lo, hi, Uv[k])
     w = np.r_[np.full(3, ocp.nmpc.weight_position), np.full(3, ocp.nmpc.weight_velocity),
@@ -134,8 +139,8 @@ def test_converged_sqp_equals_full_nlp(use_impedance):
     # the constraints hold at the SQP solution: dynamics, thrust and rate bounds
     defects = ocp.step(Xs[:-1], Us) - Xs[1:]
     assert np.max(np.abs(defects)) < 1e-8
-    assert np.all(Xs[1:, X.gamma] >= ROBOT.thrust_min - 1e-6)
-    assert np.all(Xs[1:, X.gamma] <= ROBOT.thrust_max + 1e-6)
+    assert np.all(Xs[1:, X.gamma] >= MODEL.thrust_min - 1e-6)
+    assert np.all(Xs[1:, X.gamma] <= MODEL.thrust_max + 1e-6)
     assert np.all(Us >= -20.0 - 1e-6) and np.all(Us <= 25.0 + 1e-6)
     # some rate bound is active, so the comparison exercises the inequality constraints
     assert np.any(np.isclose(Us, -20.0, atol=1e-4) | np.isclose(Us, 25.0, atol=1e-4))
@@ -149,20 +154,33 @@ def test_converged_sqp_equals_full_nlp(use_impedance):
     np.testing.assert_allclose(Xs, X_nlp, atol=5e-4)
 
 
+class Stepper:
+    """Drives the pure controller: keeps the memory between calls, as the Drake block
+    does with its Context."""
+
+    def __init__(self, ocp, period=1 / 250):
+        self.ctl = NmpcController(ocp, period)
+        self.m = self.ctl.initial_memory()
+
+    def __call__(self, x, refs):
+        u, self.m, _ = self.ctl.control(self.m, x, refs)
+        return u, self.m
+
+
 def test_free_flight_pac_equals_tracking():
     """With f_c = 0 and chi = 0 the impedance stays at zero: PAC is a plain tracker."""
     nmpc = NmpcConfig()
-    pac = NmpcController(OcpModel(ROBOT, nmpc, ImpedanceConfig(), True), 1 / 250)
-    trk = NmpcController(OcpModel(ROBOT, nmpc, ImpedanceConfig(), False), 1 / 250)
+    pac = Stepper(OcpModel(ROBOT, nmpc, ImpedanceConfig(), True))
+    trk = Stepper(OcpModel(ROBOT, nmpc, ImpedanceConfig(), False))
     refs = hover_reference(P_HOVER, nmpc.num_intervals + 1)
     x = hover_state(offset=(0.05, -0.03, 0.02))
     for _ in range(10):
-        u_pac, i_pac = pac.control(x, refs)
-        u_trk, i_trk = trk.control(x, refs)
-        assert i_pac.status == i_trk.status == STATUS_OK
+        u_pac, m_pac = pac(x, refs)
+        u_trk, m_trk = trk(x, refs)
+        assert m_pac.status == m_trk.status == STATUS_OK
         np.testing.assert_allclose(u_pac, u_trk, atol=1e-6)
-        np.testing.assert_allclose(pac.X[:, :X.size], trk.X, atol=1e-7)
-        np.testing.assert_array_equal(pac.X[:, X.size:], 0.0)
+        np.testing.assert_allclose(m_pac.X[:, :X.size], m_trk.X, atol=1e-7)
+        np.testing.assert_array_equal(m_pac.X[:, X.size:], 0.0)
         x[X.gamma] += u_pac / 250
 
 
@@ -170,26 +188,26 @@ def test_pac_predicted_delta_matches_analytic_impedance_response():
     imp = ImpedanceConfig(mass=[2.8] * 3, damping=[5.0] * 3, stiffness=[11.2] * 3)
     nmpc = NmpcConfig()
     ocp = OcpModel(ROBOT, nmpc, imp, True)
-    ctl = NmpcController(ocp, 1 / 250)
+    step = Stepper(ocp)
     f = np.array([-4.0, 2.0, 0.0])
     x = hover_state(force=f)
     refs = hover_reference(P_HOVER, nmpc.num_intervals + 1)
-    ctl.control(x, refs)
+    _, m = step(x, refs)
     # chi_0 = 0 at the first step; the prediction at t_k = k h is the step response
-    M, D, K = imp.matrices()
+    M, D, K = impedance_diagonals(imp)
     times = ocp.h * np.arange(ocp.N + 1)
     for axis in range(3):
         A = np.array([[0.0, 1.0], [-K[axis] / M[axis], -D[axis] / M[axis]]])
         b = np.array([0.0, 1.0 / M[axis]])
         x_ss = -np.linalg.solve(A, b * f[axis])
         analytic = np.array([x_ss - scipy.linalg.expm(A * t) @ x_ss for t in times])
-        pred = ctl.X[:, X.size:][:, [axis, 3 + axis]]
+        pred = m.X[:, X.size:][:, [axis, 3 + axis]]
         np.testing.assert_allclose(pred, analytic, atol=2e-5 * max(1.0, abs(f[axis])))
     # eq. 6e: chi_0 of the next step is the previous prediction at t + Ts (exactly)
-    chi_prev = ctl.X[0, X.size:].copy()
-    ctl.control(x, refs)
+    chi_prev = m.X[0, X.size:].copy()
+    _, m = step(x, refs)
     Phi, Gamma = ocp.impedance_transition(1 / 250)
-    np.testing.assert_allclose(ctl.chi, Phi @ chi_prev + Gamma @ f, atol=1e-14)
+    np.testing.assert_allclose(m.chi, Phi @ chi_prev + Gamma @ f, atol=1e-14)
 
 
 def test_qp_failure_falls_back_to_shifted_solution():
@@ -197,91 +215,97 @@ def test_qp_failure_falls_back_to_shifted_solution():
     interval make every QP infeasible: each step fails, falls back to the shifted
     previous solution (a command within the rate bounds) and is counted."""
     ocp = OcpModel(ROBOT, NmpcConfig(max_consecutive_failures=3), ImpedanceConfig(), True)
-    ctl = NmpcController(ocp, 1 / 250)
+    step = Stepper(ocp)
     refs = hover_reference(P_HOVER, ocp.N + 1)
     x = hover_state(offset=(0.2, 0.0, 0.0))
-    u, info = ctl.control(x, refs)
-    assert info.status == STATUS_OK
-    x[X.gamma] = ROBOT.thrust_max + 5.0      # 0.1 s at -20 N/s removes only 2 N
+    _, m = step(x, refs)
+    assert m.status == STATUS_OK
+    x[X.gamma] = MODEL.thrust_max + 5.0      # 0.1 s at -20 N/s removes only 2 N
     statuses, qp = [], []
     for _ in range(7):
-        u, info = ctl.control(x, refs)
-        statuses.append(info.status)
-        qp.append(info.qp_status)
+        u, m = step(x, refs)
+        statuses.append(m.status)
+        qp.append(m.qp_status)
         assert np.all(np.isfinite(u))
-        lo, hi = ROBOT.thrust_rate_bounds(x[X.gamma])
+        lo, hi = MODEL.thrust_rate_bounds(x[X.gamma])
         assert np.all(u >= lo) and np.all(u <= hi)
     assert all(s == STATUS_QP_FAILED for s in statuses)
     assert all(q == QpStatus.INFEASIBLE for q in qp)
-    assert ctl.failures == 7
+    assert m.failures == 7
     # the warm start was reset after 3 failures in a row, twice
-    assert ctl.consecutive_failures == 1
+    assert m.consecutive_failures == 1
 
 
 def test_non_finite_inputs_fall_back_without_exception():
     ocp = OcpModel(ROBOT, NmpcConfig(), ImpedanceConfig(), True)
-    ctl = NmpcController(ocp, 1 / 250)
+    step = Stepper(ocp)
     refs = hover_reference(P_HOVER, ocp.N + 1)
     x = hover_state(offset=(0.05, 0.0, 0.0))
-    u_ok, info = ctl.control(x, refs)
-    assert info.status == STATUS_OK
+    _, m = step(x, refs)
+    assert m.status == STATUS_OK
     bad = x.copy()
     bad[X.f][0] = np.nan
-    u_bad, info = ctl.control(bad, refs)
-    assert info.status == STATUS_INVALID_INPUT and np.all(np.isfinite(u_bad))
+    u_bad, m = step(bad, refs)
+    assert m.status == STATUS_INVALID_INPUT and np.all(np.isfinite(u_bad))
     bad_refs = refs.copy()
     bad_refs[3, 0] = np.inf
-    u_bad, info = ctl.control(x, bad_refs)
-    assert info.status == STATUS_INVALID_INPUT and np.all(np.isfinite(u_bad))
-    assert np.all(np.isfinite(ctl.chi))
-    u, info = ctl.control(x, refs)
-    assert info.status == STATUS_OK
+    u_bad, m = step(x, bad_refs)
+    assert m.status == STATUS_INVALID_INPUT and np.all(np.isfinite(u_bad))
+    assert np.all(np.isfinite(m.chi))
+    _, m = step(x, refs)
+    assert m.status == STATUS_OK and m.failures == 2
 
 
-def test_memory_round_trip():
+def test_control_is_a_pure_function_of_memory_and_inputs():
+    """Same memory and inputs give bit-identical outputs, and the memory passed in is
+    not changed (so a Drake Context can be copied, reset and rerun)."""
     ocp = OcpModel(ROBOT, NmpcConfig(), ImpedanceConfig(), True)
     ctl = NmpcController(ocp, 1 / 250)
     refs = hover_reference(P_HOVER, ocp.N + 1)
-    ctl.control(hover_state(force=(-2.0, 0.0, 0.0)), refs)
-    m = ctl.get_memory()
-    assert m.size == ctl.memory_size()
-    other = NmpcController(ocp, 1 / 250)
-    other.set_memory(m)
-    np.testing.assert_array_equal(other.get_memory(), m)
-    u1, _ = ctl.control(hover_state(force=(-2.0, 0.0, 0.0)), refs)
-    u2, _ = other.control(hover_state(force=(-2.0, 0.0, 0.0)), refs)
-    np.testing.assert_allclose(u1, u2, atol=1e-9)
+    x = hover_state(offset=(0.1, 0.0, 0.0), force=(-2.0, 0.0, 0.0))
+    m = ctl.initial_memory()
+    for _ in range(3):
+        _, m, _ = ctl.control(m, x, refs)
+    snapshot = copy.deepcopy(m)
+    u1, m1, _ = ctl.control(m, x, refs)
+    u2, m2, _ = NmpcController(ocp, 1 / 250).control(m, x, refs)
+    np.testing.assert_array_equal(u1, u2)
+    np.testing.assert_array_equal(m1.X, m2.X)
+    np.testing.assert_array_equal(m.X, snapshot.X)
+    assert m.steps == snapshot.steps and m1.steps == m.steps + 1
+    with pytest.raises(dc.FrozenInstanceError):
+        m.steps = 0
 
 
 def test_thrust_dependent_rate_bounds_hold_at_every_node():
     """With rotor acceleration limits the rate bounds depend on the node thrusts (eq. 6g)."""
     robot = RobotConfig(rotor_acceleration_limits=[-30.0, 30.0])
+    model = RobotModel.from_config(robot)
     ocp = OcpModel(robot, NmpcConfig(), ImpedanceConfig(), True)
-    ctl = NmpcController(ocp, 1 / 250)
+    step = Stepper(ocp)
     refs = hover_reference(P_HOVER, ocp.N + 1)
     x = hover_state(offset=(0.3, -0.2, 0.1))
     x[X.gamma] = hover_thrusts(robot)
-    active = False
     for _ in range(20):
-        u, info = ctl.control(x, refs)
-        assert info.status == STATUS_OK
+        u, m = step(x, refs)
+        assert m.status == STATUS_OK
         # the applied command respects the bounds at the current thrust exactly
-        lo0, hi0 = robot.thrust_rate_bounds(x[X.gamma])
+        lo0, hi0 = model.thrust_rate_bounds(x[X.gamma])
         assert np.all(u >= lo0 - 1e-9) and np.all(u <= hi0 + 1e-9)
         x[X.gamma] += u / 250
     # RTI linearizes the bounds at the warm start; iterated at one state, the SQP
     # converges and then they hold at every node of its own trajectory
-    x0 = np.r_[x, ctl.chi]
-    Xs, Us = ctl.X.copy(), ctl.U.copy()
+    x0 = np.r_[x, m.chi]
+    Xs, Us = m.X.copy(), m.U.copy()
     Xs[0] = x0
     for _ in range(40):
-        res = ctl.solver.step(x0, refs, Xs, Us)
+        res = step.ctl.solver.step(x0, refs, Xs, Us)
         assert res.ok
         Xs, Us = res.X, res.U
-    lo, hi = robot.thrust_rate_bounds(Xs[:-1, X.gamma])
+    lo, hi = model.thrust_rate_bounds(Xs[:-1, X.gamma])
     assert np.all(Us >= lo - 1e-6) and np.all(Us <= hi + 1e-6)
     active = bool(np.any(np.isclose(Us, lo, atol=1e-6) | np.isclose(Us, hi, atol=1e-6)))
     assert active, "the offset should ask for more than the bounds allow"
     # 30 Hz/s at the hover speed (64.4 Hz) is 2 c_t w dw/dt = 4.5 N/s
-    np.testing.assert_allclose(robot.thrust_rate_bounds(hover_thrusts(robot))[1],
+    np.testing.assert_allclose(model.thrust_rate_bounds(hover_thrusts(robot))[1],
                                2 * 11.75e-4 * np.sqrt(hover_thrusts(robot) / 11.75e-4) * 30.0)

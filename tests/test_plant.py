@@ -6,13 +6,15 @@ from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 
-from apc_drake.config import GRAVITY, RobotConfig, Scenario, load_scenario
+from apc_drake.config import GRAVITY, ConfigError, RobotConfig, Scenario, load_scenario
 from apc_drake.hexarotor import kernels
-from apc_drake.hexarotor.allocation import (allocation_condition_number, allocation_matrices,
-                                            hover_thrusts, push_capacity)
-from apc_drake.hexarotor.model import ModelParams, X, quat_to_rotation, robot_accelerations
+from apc_drake.hexarotor.allocation import (RobotModel, allocation_condition_number,
+                                            allocation_matrices, hover_thrusts, push_capacity)
+from apc_drake.hexarotor.model import ModelParams, X, robot_accelerations
+from apc_drake.hexarotor.rotation import quat_to_rotation
 from apc_drake.hexarotor.plant import (HEXAROTOR_URL, RotorActuators, add_hexarotor_plant,
-                                       make_parser, make_plant_diagram)
+                                       make_parser, models_dir)
+from apc_drake.scenarios.station import make_hexarotor_station
 
 
 def test_allocation_full_rank_and_hover():
@@ -52,16 +54,15 @@ def test_push_capacity_matches_method_fact():
 
 def _continuous_plant(scenario=None):
     scenario = scenario or Scenario()
-    scenario.simulation.plant.time_step = 0.0
     builder = DiagramBuilder()
-    hx = add_hexarotor_plant(builder, scenario)
+    hx = add_hexarotor_plant(builder, scenario.robot, MultibodyPlantConfig(time_step=0.0))
     return builder.Build(), hx
 
 
 def test_propeller_wrenches_equal_allocation(rng):
-    r = RobotConfig()
+    r = RobotModel.from_config(RobotConfig())
     diagram, hx = _continuous_plant()
-    G_f, G_tau = allocation_matrices(r)
+    G_f, G_tau = r.G_f, r.G_tau
     for _ in range(5):
         context = diagram.CreateDefaultContext()
         gamma = rng.uniform(r.thrust_min, r.thrust_max, 6)
@@ -143,19 +144,52 @@ def test_shipped_sdf_loads_by_package_url_and_matches_config():
 
 
 def test_hover_holds_position_for_5_s():
+    """The station without sensors, rotors held at the hover thrusts: the robot stays."""
     scenario = load_scenario(overrides=["{simulation: {duration: 5.0}}"])
-    diagram, hx = make_plant_diagram(scenario)
-    context = diagram.CreateDefaultContext()
-    diagram.GetInputPort("thrust_rate_command").FixValue(context, np.zeros(6))
-    diagram.GetInputPort("external_force").FixValue(context, np.zeros(3))
-    simulator = Simulator(diagram, context)
+    station = make_hexarotor_station(scenario)
+    context = station.CreateDefaultContext()
+    station.GetInputPort("thrust_rate_command").FixValue(context, np.zeros(6))
+    station.GetInputPort("external_force").FixValue(context, np.zeros(3))
+    simulator = Simulator(station, context)
     simulator.AdvanceTo(5.0)
-    state = diagram.GetOutputPort("plant_state").Eval(context)
-    np.testing.assert_allclose(state[4:7], scenario.simulation.initial_position, atol=1e-3)
+    state = station.GetOutputPort("plant_state").Eval(context)
     assert np.linalg.norm(state[4:7] - scenario.simulation.initial_position) < 1e-3
-    # the FT reading at hover is the tool tip's weight, pushed up by the body, in E (= W here)
-    ft = diagram.GetOutputPort("ft_wrench").Eval(context)
-    np.testing.assert_allclose(ft[3:], [0, 0, scenario.robot.tool_tip_mass * GRAVITY], atol=1e-6)
+    np.testing.assert_allclose(station.GetOutputPort("true_force").Eval(context), 0.0)
+    # without sensors the controllers' ports carry the truth
+    np.testing.assert_array_equal(station.GetOutputPort("estimated_state").Eval(context),
+                                  station.GetOutputPort("true_state").Eval(context))
+    # the FT joint at hover: the body holds the tool tip up, in E (= W here)
+    plant = station.GetSubsystemByName("plant")
+    ft = station.GetSubsystemByName("ft_wrench")
+    m_tip = plant.GetBodyByName("tool_tip").default_mass()
+    np.testing.assert_allclose(ft.get_output_port().Eval(ft.GetMyContextFromRoot(context))[3:],
+                               [0, 0, m_tip * GRAVITY], atol=1e-6)
+    assert m_tip == pytest.approx(scenario.sensors.ft.tool_mass)
+
+
+def test_robot_section_must_match_the_sdf():
+    """The plant's mass properties are the SDF's: a robot section that disagrees is a
+    configuration error naming the fields, not a silently different plant."""
+    scenario = load_scenario(overrides=["{robot: {mass: 3.0, tool_offset: [0.45, 0, 0]}}"])
+    with pytest.raises(ConfigError, match=r"robot\.mass .*robot\.tool_offset"):
+        make_hexarotor_station(scenario)
+
+
+def test_editing_the_sdf_changes_the_plant(tmp_path, monkeypatch):
+    """A model folder with a heavier body: the plant follows the file, and the check
+    against the robot section says so."""
+    for name in ("package.xml", "wall.sdf", "hexarotor.sdf"):
+        text = (models_dir() / name).read_text()
+        if name == "hexarotor.sdf":
+            text = text.replace("<mass>2.78</mass>", "<mass>3.08</mass>", 1)
+        (tmp_path / name).write_text(text)
+    monkeypatch.setenv("APC_DRAKE_MODELS", str(tmp_path))
+    with pytest.raises(ConfigError, match="model has 3.1 kg"):
+        make_hexarotor_station(load_scenario())
+    # the same file without the check: the plant really is 0.3 kg heavier
+    builder = DiagramBuilder()
+    hx = add_hexarotor_plant(builder, RobotConfig(), MultibodyPlantConfig(), check_model=False)
+    assert hx.plant.CalcTotalMass(hx.plant.CreateDefaultContext()) == pytest.approx(3.1)
 
 
 def _run_actuator(robot, commands, period=1e-3):
@@ -175,10 +209,11 @@ def test_actuator_respects_limits_under_random_commands(rng):
     for robot in (RobotConfig(), RobotConfig(rotor_acceleration_limits=[-600.0, 600.0])):
         commands = rng.uniform(-500, 500, size=(3000, 6))
         gammas = _run_actuator(robot, commands)
-        assert np.all(gammas >= robot.thrust_min - 1e-12)
-        assert np.all(gammas <= robot.thrust_max + 1e-12)
+        model = RobotModel.from_config(robot)
+        assert np.all(gammas >= model.thrust_min - 1e-12)
+        assert np.all(gammas <= model.thrust_max + 1e-12)
         rates = np.diff(gammas, axis=0) / 1e-3
-        lo, hi = robot.thrust_rate_bounds(gammas[:-1])
+        lo, hi = model.thrust_rate_bounds(gammas[:-1])
         assert np.all(rates >= lo - 1e-6) and np.all(rates <= hi + 1e-6)
         assert np.max(rates) > 0.9 * np.min(hi)  # the bounds are reached, not avoided
 

@@ -16,6 +16,7 @@ import scipy.linalg
 import scipy.optimize
 
 from apc_drake.config import load_scenario
+from apc_drake.control.blocks import nmpc_systems
 from apc_drake.nmpc.qp import CondensedQpSolver, QpStatus
 from apc_drake.scenarios import build
 from apc_drake.scenarios.run import run
@@ -97,7 +98,7 @@ def test_every_applied_step_is_the_exact_qp_solution(name, monkeypatch):
 
     def make_observed(*args, **kwargs):
         controller = make(*args, **kwargs)
-        controller.controller.solver.qp_observer = observe
+        nmpc_systems(controller)[0].controller.solver.qp_observer = observe
         return controller
 
     monkeypatch.setattr(build, "make_controller", make_observed)
@@ -138,8 +139,9 @@ def test_condensed_qp_solver_is_exact_on_random_ill_conditioned_qps(seed):
         active = _check(dict(M=M, c=c, lo_t=lo_t, hi_t=hi_t, lo_u=lo_u, hi_u=hi_u,
                              du=sol.du))
         assert active
-        # a second solve of the same QP uses the hot start and gives the same point
-        again = solver.solve(M, c, lo_t, hi_t, lo_u, hi_u)
+        # a second solve of the same QP, hot-started with the first one's working set,
+        # gives the same point without OSQP
+        again = solver.solve(M, c, lo_t, hi_t, lo_u, hi_u, sol.working)
         np.testing.assert_allclose(again.du, sol.du, rtol=1e-9, atol=1e-12)
     assert solver.stats["hot_start"] >= 3
 

@@ -5,10 +5,11 @@ import pytest
 import scipy.signal
 from pydrake.systems.analysis import Simulator
 
-from apc_drake.hexarotor.model import quat_multiply, quat_to_rotation
+from apc_drake.hexarotor.rotation import quat_exp, quat_log, quat_multiply, quat_to_rotation
 from apc_drake.config import FtConfig, ImuConfig, MocapConfig, UkfConfig, load_scenario
-from apc_drake.sensing.blocks import Deadband, butterworth_state_space, make_butterworth
-from apc_drake.sensing.ukf import Ukf, imu_step, local, quat_exp, quat_log, retract
+from apc_drake.sensing.estimator import UkfEstimator
+from apc_drake.sensing.ft import ForcePath, butterworth_state_space, deadband, make_butterworth
+from apc_drake.sensing.ukf import Ukf, imu_step, local, retract
 from apc_drake.scenarios.run import run
 from conftest import ROOT
 
@@ -31,7 +32,7 @@ def test_butterworth_frequency_response_matches_design():
 
 def test_butterworth_block_step_matches_lfilter_sample_for_sample():
     ft = FtConfig()
-    system = make_butterworth(ft)
+    system = make_butterworth(ft, channels=3)
     simulator = Simulator(system)
     context = simulator.get_mutable_context()
     u = np.array([1.0, -2.0, 0.5])
@@ -49,14 +50,8 @@ def test_butterworth_block_step_matches_lfilter_sample_for_sample():
 
 
 def _deadband_curve(mode):
-    block = Deadband(0.2, size=1, mode=mode)
-    ctx = block.CreateDefaultContext()
     xs = np.linspace(-1.0, 1.0, 2001)
-    ys = []
-    for x in xs:
-        block.get_input_port().FixValue(ctx, [x])
-        ys.append(block.get_output_port().Eval(ctx)[0])
-    return xs, np.array(ys)
+    return xs, deadband(xs, 0.2, mode)
 
 
 def test_hard_deadband_zero_inside_and_unbiased_outside():
@@ -73,7 +68,7 @@ def test_shifted_deadband_zero_inside_and_continuous_outside():
     np.testing.assert_allclose(ys[xs < -0.2], xs[xs < -0.2] + 0.2, atol=1e-12)
     assert np.max(np.abs(np.diff(ys))) <= np.max(np.diff(xs)) + 1e-12   # no jumps
     with pytest.raises(ValueError, match="mode"):
-        Deadband(0.2, mode="soft")
+        deadband(0.3, 0.2, "soft")
 
 
 def test_manifold_operations(rng):
@@ -196,37 +191,32 @@ def test_mocap_dropout_and_sensor_nan_in_closed_loop():
 
 
 def test_drake_blocks_reject_nan_and_say_so():
-    from apc_drake.config import RobotConfig
-    from apc_drake.sensing.blocks import FtSensorModel, UkfEstimator
-
     imu, mocap, ukf = ImuConfig(), MocapConfig(), UkfConfig()
     x0 = np.zeros(16)
     x0[2], x0[6] = 1.0, 1.0
-    block = UkfEstimator(ukf, imu, mocap, RobotConfig(), x0, imu_buffer=4)
+    block = UkfEstimator(ukf, imu, mocap, x0, o_BE=[0.4, 0.0, 0.0])
     simulator = Simulator(block)
     ctx = simulator.get_mutable_context()
-    rows = np.array([[0.000, 0, 0, 0, 0, 0, 9.81], [0.002, np.nan, 0, 0, 0, 0, 9.81],
-                     [-1, 0, 0, 0, 0, 0, 0], [-1, 0, 0, 0, 0, 0, 0]])
-    block.GetInputPort("imu_samples").FixValue(ctx, rows.ravel())
-    block.GetInputPort("mocap_sample").FixValue(ctx, [0.001, np.nan, 0, 1, 1, 0, 0, 0])
-    simulator.AdvanceTo(0.0041)
+    block.GetInputPort("imu_measurement").FixValue(ctx, [0, 0, 0, 0, 0, 9.81])
+    block.GetInputPort("mocap_sample").FixValue(ctx, [1.0, 0.001, np.nan, 0, 1, 1, 0, 0, 0])
+    simulator.AdvanceTo(0.0021)           # ticks at 0 and 2 ms
+    block.GetInputPort("imu_measurement").FixValue(ctx, [np.nan, 0, 0, 0, 0, 9.81])
+    simulator.AdvanceTo(0.0041)           # the tick at 4 ms sees a non-finite sample
     status = dict(zip(("imu_samples", "imu_rejected", "mocap_updates", "mocap_rejected"),
                       block.GetOutputPort("estimator_status").Eval(ctx)))
     assert status["imu_rejected"] == 1 and status["mocap_rejected"] == 1
     assert status["imu_samples"] == 2 and status["mocap_updates"] == 0
     est = block.GetOutputPort("estimated_state").Eval(ctx)
     assert np.all(np.isfinite(est))
-    np.testing.assert_allclose(est[2], 1.0, atol=1e-3)
+    np.testing.assert_allclose(est[0:3], [0.4, 0.0, 1.0], atol=1e-3)   # tool tip at E
 
-    ft = FtSensorModel(FtConfig(), RobotConfig(), seed=1)
-    sim = Simulator(ft)
-    c = sim.get_mutable_context()
-    ft.GetInputPort("wrench").FixValue(c, [0, 0, 0, 1.0, 0, 0.2])
-    ft.GetInputPort("estimated_state").FixValue(c, np.r_[np.zeros(6), 1, 0, 0, 0, np.zeros(3)])
-    sim.AdvanceTo(0.0015)
-    good = ft.GetOutputPort("force").Eval(c).copy()
-    ft.GetInputPort("wrench").FixValue(c, [0, 0, 0, np.nan, 0, 0.2])
-    sim.AdvanceTo(0.0035)
-    np.testing.assert_array_equal(ft.GetOutputPort("force").Eval(c), good)   # held
-    n, rejected = ft.GetOutputPort("status").Eval(c)
-    assert n == 4 and rejected == 2
+    path = ForcePath(FtConfig())
+    c = path.CreateDefaultContext()
+    level = np.r_[np.zeros(6), 1, 0, 0, 0, np.zeros(3)]
+    path.GetInputPort("estimated_state").FixValue(c, level)
+    # the body holds the tip up (its weight) and the wall pushes it back with 3 N along -x
+    m_g = FtConfig().tool_mass * 9.81
+    path.GetInputPort("filtered_wrench").FixValue(c, [0, 0, 0, 3.0, 0, m_g])
+    np.testing.assert_allclose(path.get_output_port().Eval(c), [-3.0, 0.0, 0.0], atol=1e-12)
+    path.GetInputPort("filtered_wrench").FixValue(c, [0, 0, 0, np.nan, 0, 0.2])
+    np.testing.assert_array_equal(path.get_output_port().Eval(c), 0.0)

@@ -30,7 +30,9 @@ def _static_push(push_force: float, gap: float = 0.002, duration: float = 3.0):
     gamma = hover_thrusts(scenario.robot) + np.linalg.solve(
         np.vstack([G_f, G_tau]), [push_force, 0, 0, 0, 0, 0])
     builder = DiagramBuilder()
-    hx = add_hexarotor_plant(builder, scenario, initial_thrust=gamma)
+    sim = scenario.simulation
+    hx = add_hexarotor_plant(builder, scenario.robot, sim.plant, scenario.wall,
+                             sim.initial_position, sim.initial_yaw_deg, initial_thrust=gamma)
     contact = builder.AddSystem(ToolContactForce(hx.tool_tip.index()))
     builder.Connect(hx.plant.get_contact_results_output_port(), contact.get_input_port(0))
     diagram = builder.Build()
@@ -63,7 +65,7 @@ def test_static_push_gives_the_pushed_force():
     np.testing.assert_array_equal(f[before], 0.0)
     # the FT joint reads the force of the body on the tip: minus the contact force plus
     # the tip's weight (E is aligned with W here up to the small settled pitch)
-    m_tip = scenario.robot.tool_tip_mass
+    m_tip = scenario.sensors.ft.tool_mass
     np.testing.assert_allclose(ft[steady, 3:], -f[steady] + [0, 0, m_tip * GRAVITY], atol=0.05)
 
 

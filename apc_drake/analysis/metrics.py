@@ -14,24 +14,13 @@ Signals are a dict ``name -> Signal`` (see :mod:`apc_drake.scenarios.run`).  Def
 
 from __future__ import annotations
 
-import dataclasses as dc
-
 import numpy as np
 
+from apc_drake.analysis.signals import Signal  # noqa: F401  (re-exported for users)
 from apc_drake.config import Scenario
+from apc_drake.hexarotor.allocation import RobotModel
 from apc_drake.nmpc.ocp import REF
-
-
-@dc.dataclass
-class Signal:
-    """A logged signal: sample times (n,), data (n, k) and column names (k)."""
-
-    t: np.ndarray
-    data: np.ndarray
-    columns: list
-
-    def col(self, name: str) -> np.ndarray:
-        return self.data[:, self.columns.index(name)]
+from apc_drake.sensing.ukf import NE, local
 
 
 def _rms(x):
@@ -69,13 +58,14 @@ def own_impedance_errors(signals: dict):
 
 
 def solve_time_table(signals: dict) -> dict:
-    """min / median / p90 / p99 / max of each timing field of ``solver_status`` (ms)."""
-    if "solver_status" not in signals:
+    """min / median / p90 / p99 / max of each timing field of ``solve_times`` (ms, the
+    controller's wall-clock timings, recorded outside the Context)."""
+    if "solve_times" not in signals:
         return {}
-    s = signals["solver_status"]
+    s = signals["solve_times"]
     table = {}
-    for name in ("linearize_ms", "condense_ms", "qp_ms", "total_ms", "qp_iterations"):
-        v = s.col(name)[1:]  # the first sample precedes the first solve
+    for name in ("linearize_ms", "condense_ms", "qp_ms", "total_ms"):
+        v = s.col(name)
         if v.size == 0:
             continue
         table[name] = {"min": float(np.min(v)), "median": float(np.median(v)),
@@ -103,13 +93,13 @@ def compute_metrics(scenario: Scenario, signals: dict, wall_time: float,
                  e_v_own_rms=_rms(e_v_own), e_v_own_max=_max_abs(e_v_own),
                  e_p_own_rms_window=_rms(e_p_own[w]), e_p_own_max_window=_max_abs(e_p_own[w]),
                  e_v_own_rms_window=_rms(e_v_own[w]), e_v_own_max_window=_max_abs(e_v_own[w]))
-    r = scenario.robot
+    r = RobotModel.from_config(scenario.robot)
     thrust = signals["thrust"].data
     at_limit = np.any((thrust <= r.thrust_min + 1e-3) | (thrust >= r.thrust_max - 1e-3), axis=1)
     m["thrust_saturated_fraction"] = float(np.mean(at_limit))
     if "solver_status" in signals:
         s = signals["solver_status"]
-        total = s.col("total_ms")[1:]
+        total = signals["solve_times"].col("total_ms")
         m["solve_ms_median"] = float(np.median(total)) if total.size else float("nan")
         m["solve_ms_p99"] = float(np.percentile(total, 99)) if total.size else float("nan")
         m["qp_failures"] = int(s.col("failures")[-1])
@@ -207,8 +197,6 @@ def contact_metrics(scenario: Scenario, signals: dict) -> dict:
 
 def estimation_errors(signals: dict) -> dict:
     """UKF against the truth: errors (n,15) in the error-state coordinates, NEES (n,)."""
-    from apc_drake.sensing.ukf import NE, local
-
     est, truth_plant, bias = (signals["body_estimate"], signals["plant_state"],
                               signals["imu_bias"])
     n = min(len(est.t), len(truth_plant.t), len(bias.t), len(signals["covariance"].t))

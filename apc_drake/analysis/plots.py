@@ -1,26 +1,37 @@
-"""Plots of runs in the style of the paper's figures (matplotlib, Agg backend)."""
+"""Plots of runs in the style of the paper's figures.
+
+Figures are built as ``matplotlib.figure.Figure`` objects and rendered straight to PNG
+(no pyplot, no change of the global backend, so importing this module leaves a user's
+notebook plotting alone).
+"""
 
 from __future__ import annotations
 
 import io
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+from apc_drake import io as aio
+from apc_drake.analysis.metrics import CONTACT_THRESHOLD, impedance_errors, pitch_angles
+from apc_drake.analysis.signals import load_signals
+from apc_drake.hexarotor.allocation import RobotModel
+from apc_drake.hexarotor.model import X
+from apc_drake.hexarotor.rotation import quat_to_rotation
+from apc_drake.nmpc.ocp import REF
 
-from apc_drake import io as aio  # noqa: E402
-from apc_drake.analysis.metrics import impedance_errors  # noqa: E402
-from apc_drake.nmpc.ocp import REF  # noqa: E402
+
+def subplots(rows: int, cols: int = 1, **kwargs):
+    """A new ``Figure`` and its axes (``Figure.subplots``), without pyplot."""
+    fig = Figure(figsize=kwargs.pop("figsize", (8, 6)))
+    return fig, fig.subplots(rows, cols, **kwargs)
 
 
 def save_figure(fig, path) -> None:
-    """Save atomically as PNG and close the figure."""
+    """Render ``fig`` to a PNG file, written atomically."""
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=110, bbox_inches="tight")
-    plt.close(fig)
     with aio.atomic_open(path, "wb") as f:
         f.write(buffer.getvalue())
 
@@ -32,7 +43,7 @@ def plot_run(scenario, signals: dict, out_dir) -> list[Path]:
     st, ref, ideal = signals["state"], signals["reference"], signals["ideal_impedance"]
     n = min(len(st.t), len(ref.t), len(ideal.t))
     t = st.t[:n]
-    fig, ax = plt.subplots(5, 1, figsize=(8, 12), sharex=True)
+    fig, ax = subplots(5, 1, figsize=(8, 12), sharex=True)
     ax[0].plot(t, st.col("p_WE_x")[:n], label="robot $p_x$")
     ax[0].plot(t, ref.data[:n, REF.p.start] + ideal.col("delta_x")[:n], "--",
                label=r"ideal $p_{r,x} + \delta_x$")
@@ -56,7 +67,7 @@ def plot_run(scenario, signals: dict, out_dir) -> list[Path]:
     th = signals["thrust"]
     for i in range(6):
         ax[3].plot(th.t, th.data[:, i], label=f"rotor {i + 1}")
-    r = scenario.robot
+    r = RobotModel.from_config(scenario.robot)
     ax[3].axhline(r.thrust_min, color="k", ls=":", lw=0.8)
     ax[3].axhline(r.thrust_max, color="k", ls=":", lw=0.8)
     ax[3].set_ylabel("thrust (N)")
@@ -77,18 +88,13 @@ def plot_run(scenario, signals: dict, out_dir) -> list[Path]:
 
 
 def _load_cell(out_dir: Path, name: str):
-    from apc_drake.scenarios.run import load_signals
-
     path = out_dir / name / "signals.npz"
     return load_signals(path) if path.is_file() else None
 
 
 def actuator_force_x(signals: dict, robot) -> tuple[np.ndarray, np.ndarray]:
     """(t, x_W component of the rotor force R_WB G_f gamma)."""
-    from apc_drake.hexarotor.allocation import allocation_matrices
-    from apc_drake.hexarotor.model import quat_to_rotation
-
-    G_f, _ = allocation_matrices(robot)
+    G_f = RobotModel.from_config(robot).G_f
     st, th = signals["state"], signals["thrust"]
     n = min(len(st.t), len(th.t))
     R = quat_to_rotation(st.data[:n, 6:10])
@@ -96,19 +102,19 @@ def actuator_force_x(signals: dict, robot) -> tuple[np.ndarray, np.ndarray]:
     return st.t[:n], np.einsum("nij,nj->ni", R, f_B)[:, 0]
 
 
-def plot_sweep_figures(out_dir, base) -> list[Path]:
-    """Fig. 4 (base cell), Fig. 5 (3x3 grids of e_p and e_v), Fig. 6 (mbar = 0.1 m,
-    zeta = 1.5 thrusts and actuator force) from the sweep's saved signals."""
-    from apc_drake.analysis.sweep import DAMPING_RATIOS, MASS_FACTORS, Cell
-
+def plot_sweep_figures(out_dir, base, mass_factors, damping_ratios, cell_name) -> list[Path]:
+    """Fig. 4 (base cell), Fig. 5 (grids of e_p and e_v), Fig. 6 (mbar = 0.1 m,
+    zeta = 1.5 thrusts and actuator force) from the sweep's saved signals.
+    ``cell_name(controller, mass_factor, damping_ratio)`` names a cell's folder."""
+    MASS_FACTORS, DAMPING_RATIOS = tuple(mass_factors), tuple(damping_ratios)
     out_dir = Path(out_dir)
     written = []
     colors = {"pac": "tab:blue", "sota": "tab:red"}
     labels = {"pac": "PAC", "sota": "SoTA"}
     # Fig. 4: base case mbar = m, zeta = 1
-    fig, ax = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    fig, ax = subplots(2, 1, figsize=(8, 6), sharex=True)
     for c in ("pac", "sota"):
-        sig = _load_cell(out_dir, Cell(c, 1.0, 1.0).name)
+        sig = _load_cell(out_dir, cell_name(c, 1.0, 1.0))
         if sig is None:
             continue
         st, ref, ideal = sig["state"], sig["reference"], sig["ideal_impedance"]
@@ -128,12 +134,12 @@ def plot_sweep_figures(out_dir, base) -> list[Path]:
     written.append(out_dir / "fig4_base.png")
     # Fig. 5: grids
     for which, title in (("e_p", "$e_p$ (m)"), ("e_v", "$e_v$ (m/s)")):
-        fig, axes = plt.subplots(3, 3, figsize=(12, 9), sharex=True)
+        fig, axes = subplots(3, 3, figsize=(12, 9), sharex=True)
         for i, m in enumerate(MASS_FACTORS):
             for j, z in enumerate(DAMPING_RATIOS):
                 a = axes[i, j]
                 for c in ("pac", "sota"):
-                    sig = _load_cell(out_dir, Cell(c, m, z).name)
+                    sig = _load_cell(out_dir, cell_name(c, m, z))
                     if sig is None:
                         continue
                     t, e_p, e_v = impedance_errors(sig)
@@ -149,9 +155,9 @@ def plot_sweep_figures(out_dir, base) -> list[Path]:
         save_figure(fig, path)
         written.append(path)
     # Fig. 6: mbar = 0.1 m, zeta = 1.5
-    fig, ax = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    fig, ax = subplots(2, 1, figsize=(8, 6), sharex=True)
     for c, ls in (("pac", "-"), ("sota", "--")):
-        sig = _load_cell(out_dir, Cell(c, 0.1, 1.5).name)
+        sig = _load_cell(out_dir, cell_name(c, 0.1, 1.5))
         if sig is None:
             continue
         th = sig["thrust"]
@@ -181,16 +187,13 @@ def plot_wall(scenario, signals: dict, out_dir) -> list[Path]:
     """Fig. 8 (reference, modified reference, pitch, normal force, thrusts, contact shaded)
     and Fig. 9 (the NMPC's predicted modified reference and position at successive
     instants)."""
-    from apc_drake.analysis.metrics import CONTACT_THRESHOLD, pitch_angles
-    from apc_drake.hexarotor.model import X
-
     out_dir = Path(out_dir)
     st, ref, f, th = signals["state"], signals["reference"], signals["force"], signals["thrust"]
     n = min(len(st.t), len(ref.t), len(f.t))
     t = st.t[:n]
     normal = -f.data[:n, 0]
     contact = normal > CONTACT_THRESHOLD
-    fig, ax = plt.subplots(4, 1, figsize=(8, 10), sharex=True)
+    fig, ax = subplots(4, 1, figsize=(8, 10), sharex=True)
     for a in ax:
         _shade_contact(a, t, contact)
     ax[0].plot(t, ref.data[:n, REF.p.start], "k:", label="reference $p_{r,x}$")
@@ -208,7 +211,7 @@ def plot_wall(scenario, signals: dict, out_dir) -> list[Path]:
     ax[2].set_ylabel("normal force (N)")
     for i in range(6):
         ax[3].plot(th.t, th.data[:, i], label=f"rotor {i + 1}", lw=1)
-    r = scenario.robot
+    r = RobotModel.from_config(scenario.robot)
     ax[3].axhline(r.thrust_min, color="k", ls=":", lw=0.8)
     ax[3].axhline(r.thrust_max, color="k", ls=":", lw=0.8)
     ax[3].set_ylabel("thrust (N)")
@@ -224,7 +227,7 @@ def plot_wall(scenario, signals: dict, out_dir) -> list[Path]:
         width = pred.data.shape[1] // (N + 1)
         instants = [x for x in (1.0, 1.5, 2.0, 3.0, 12.0, 12.5, 13.0, 14.0)
                     if x < pred.t[-1]]
-        fig, ax = plt.subplots(1, 1, figsize=(9, 5))
+        fig, ax = subplots(1, 1, figsize=(9, 5))
         for k, t0 in enumerate(instants):
             i = int(np.argmin(np.abs(pred.t - t0)))
             rows = pred.data[i].reshape(N + 1, width)

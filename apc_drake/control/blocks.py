@@ -24,7 +24,8 @@ Both present, from the outside:
 * ``thrust_rate_command`` (6, N/s), held between the 250 Hz updates.
 * ``prediction`` ((N+1) x nx): the NMPC's predicted state trajectory (PAC: nx = 28 with
   chi; SoTA: nx = 22 plus the held filter offset appended so both are 28 wide).
-* ``solver_status`` (see :data:`SOLVER_STATUS_FIELDS`).
+* ``solver_status`` (see :data:`SOLVER_STATUS_FIELDS`); solve times are kept outside the
+  Context (:meth:`NmpcSystem.timing_log`).
 * ``impedance_state`` (6): [delta, delta_dot] the controller uses at the current time
   (PAC: its last chi_0 propagated to now with the held force, which is exactly the chi_0
   of its next update; SoTA: the admittance filter's state).
@@ -40,37 +41,46 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.linalg
+from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import Adder, Demultiplexer, LinearSystem, MatrixGain
 
-from apc_drake.config import Scenario
-from apc_drake.hexarotor.model import CHI, X, ModelParams, impedance_matrices
+from apc_drake.config import ImpedanceConfig, NmpcConfig, RobotConfig
+from apc_drake.hexarotor.model import CHI, X, impedance_matrices
+from apc_drake.hexarotor.tool import ESTIMATED_STATE_SIZE
 from apc_drake.nmpc.ocp import REF, OcpModel
-from apc_drake.nmpc.rti import NmpcController
+from apc_drake.nmpc.rti import NmpcController, NmpcMemory
 
-ESTIMATED_STATE_SIZE = 13
-SOLVER_STATUS_FIELDS = ("status", "qp_status", "qp_iterations", "failures", "inaccurate",
-                        "linearize_ms", "condense_ms", "qp_ms", "total_ms")
+SOLVER_STATUS_FIELDS = ("status", "qp_status", "qp_iterations", "failures", "inaccurate")
 """Entries of the ``solver_status`` port.  ``status``: 0 ok, 1 QP failed (fallback to the
 shifted previous solution), 2 invalid input, 3 inaccurate QP (applied, counted);
 ``qp_status``: the :class:`apc_drake.nmpc.qp.QpStatus` of the step's QP (0 exact
 unconstrained, 1 constrained and KKT-verified, 2 inaccurate, 3 iteration limit,
 4 infeasible, 5 not convex, 6 non-finite; -1 no QP); ``failures`` and ``inaccurate`` are
-running counts."""
+running counts.  Solve times are not part of the Context: see
+:meth:`NmpcSystem.timing_log`."""
+TIMING_FIELDS = ("t", "linearize_ms", "condense_ms", "qp_ms", "total_ms")
 PREDICTION_WIDTH = X.size + CHI.size
 
 
 class NmpcSystem(LeafSystem):
-    """The RTI NMPC as a periodic discrete block (PAC with ``use_impedance``, else tracking).
+    """The RTI NMPC as a periodic block (PAC with ``use_impedance``, else tracking).
 
-    All the controller's memory (warm start, chi_0, failure counters) is discrete state,
-    so a context fully determines the controller.  See the module docstring for ports.
+    Built from its own config sections (``robot``, ``nmpc``, ``impedance``), usable in
+    any diagram.  The controller's memory is one abstract state, an immutable
+    :class:`apc_drake.nmpc.rti.NmpcMemory` replaced by a periodic unrestricted update
+    at ``nmpc.rate`` (first update at ``offset`` s), so a Context fully determines the
+    controller and a reset Context reruns identically.  Wall-clock solve times are
+    recorded outside the Context (:meth:`timing_log`).  See the module docstring for
+    the ports.
     """
 
-    def __init__(self, scenario: Scenario, use_impedance: bool, offset: float = 0.0):
+    def __init__(self, robot: RobotConfig, nmpc: NmpcConfig,
+                 impedance: ImpedanceConfig | None = None, use_impedance: bool = True,
+                 offset: float = 0.0):
         super().__init__()
-        self.ocp = OcpModel(scenario.robot, scenario.nmpc, scenario.impedance, use_impedance)
-        self.period = 1.0 / scenario.nmpc.rate
+        self.ocp = OcpModel(robot, nmpc, impedance, use_impedance)
+        self.period = 1.0 / nmpc.rate
         self.offset = float(offset)
         self.controller = NmpcController(self.ocp, self.period)
         N = self.ocp.N
@@ -79,67 +89,82 @@ class NmpcSystem(LeafSystem):
         self.DeclareVectorInputPort("thrust", 6)
         self.DeclareVectorInputPort("contact_force", 3)
         self.DeclareVectorInputPort("reference", self._ref_size)
-        self._cmd = self.DeclareDiscreteState(6)
-        self._mem = self.DeclareDiscreteState(self.controller.get_memory())
-        self._status = self.DeclareDiscreteState(len(SOLVER_STATUS_FIELDS))
-        self.DeclarePeriodicDiscreteUpdateEvent(self.period, float(offset), self._update)
-        self.DeclareStateOutputPort("thrust_rate_command", self._cmd)
+        self._mem = self.DeclareAbstractState(AbstractValue.Make(
+            self.controller.initial_memory()))
+        self.DeclarePeriodicUnrestrictedUpdateEvent(self.period, self.offset, self._update)
+        deps = {self.abstract_state_ticket(self._mem)}
+        self.DeclareVectorOutputPort("thrust_rate_command", 6, self._calc_command,
+                                     prerequisites_of_calc=deps)
         self.DeclareVectorOutputPort("prediction", (N + 1) * PREDICTION_WIDTH,
-                                     self._calc_prediction,
-                                     prerequisites_of_calc={self.discrete_state_ticket(self._mem)})
-        self.DeclareStateOutputPort("solver_status", self._status)
+                                     self._calc_prediction, prerequisites_of_calc=deps)
+        self.DeclareVectorOutputPort("solver_status", len(SOLVER_STATUS_FIELDS),
+                                     self._calc_status, prerequisites_of_calc=deps)
         self.DeclareVectorOutputPort("impedance_state", CHI.size, self._calc_chi,
-                                     prerequisites_of_calc={self.discrete_state_ticket(self._mem)})
+                                     prerequisites_of_calc=deps | {self.time_ticket()})
+        self._timings = []
 
-    def _update(self, context, discrete_state):
-        ctl = self.controller
-        ctl.set_memory(context.get_discrete_state(self._mem).value())
+    def memory(self, context) -> NmpcMemory:
+        """The controller's memory in this system's ``context``."""
+        return context.get_abstract_state(self._mem).get_value()
+
+    def timing_log(self) -> np.ndarray:
+        """Wall-clock timings of every update so far, rows :data:`TIMING_FIELDS`."""
+        return np.array(self._timings, float).reshape(-1, len(TIMING_FIELDS))
+
+    def clear_timing_log(self) -> None:
+        self._timings = []
+
+    def _update(self, context, state):
+        m = self.memory(context)
         est = self.get_input_port(0).Eval(context)
         x = np.empty(X.size)
         x[:X.gamma.start] = est
         x[X.gamma] = self.get_input_port(1).Eval(context)
         x[X.f] = self.get_input_port(2).Eval(context)
         refs = np.asarray(self.get_input_port(3).Eval(context)).reshape(self.ocp.N + 1, REF.size)
-        u, info = ctl.control(x, refs)
-        discrete_state.get_mutable_vector(self._cmd).SetFromVector(u)
-        discrete_state.get_mutable_vector(self._mem).SetFromVector(ctl.get_memory())
-        discrete_state.get_mutable_vector(self._status).SetFromVector(
-            [info.status, info.qp_status, info.qp_iterations, info.failures, info.inaccurate,
-             1e3 * info.t_linearize, 1e3 * info.t_condense, 1e3 * info.t_solve,
-             1e3 * info.t_total])
+        _, new, info = self.controller.control(m, x, refs)
+        state.get_mutable_abstract_state(self._mem).set_value(new)
+        self._timings.append((context.get_time(), 1e3 * info.t_linearize,
+                              1e3 * info.t_condense, 1e3 * info.t_solve, 1e3 * info.t_total))
+
+    def _calc_command(self, context, output):
+        output.SetFromVector(self.memory(context).command)
+
+    def _calc_status(self, context, output):
+        m = self.memory(context)
+        output.SetFromVector([m.status, m.qp_status, m.qp_iterations, m.failures, m.inaccurate])
 
     def _calc_prediction(self, context, output):
-        X_pred = self.controller.memory_trajectory(context.get_discrete_state(self._mem).value())
+        X_pred = self.memory(context).X
         pred = np.zeros((self.ocp.N + 1, PREDICTION_WIDTH))
         if X_pred is not None:
             pred[:, :self.ocp.nx] = X_pred
         output.SetFromVector(pred.ravel())
 
     def _calc_chi(self, context, output):
-        m = context.get_discrete_state(self._mem).value()
+        m = self.memory(context)
         if self.ocp.use_impedance:
-            output.SetFromVector(self.controller.memory_impedance_at(m, context.get_time(),
-                                                                     self.offset))
+            output.SetFromVector(self.controller.impedance_at(m, context.get_time(),
+                                                              self.offset))
         else:
-            output.SetFromVector(self.controller.memory_chi(m))
+            output.SetFromVector(m.chi)
 
 
-def admittance_matrices(scenario: Scenario):
+def admittance_matrices(impedance: ImpedanceConfig):
     """Continuous LTI of the admittance filter: chi_dot = A chi + B f,
     y = [delta, delta_dot, delta_ddot] = C chi + D f (eq. 5)."""
-    P = ModelParams.from_config(scenario.robot, scenario.impedance)
-    A, B = impedance_matrices(P)
+    A, B = impedance_matrices(impedance)
     C = np.vstack([np.eye(6), A[3:6]])
     D = np.vstack([np.zeros((6, 3)), B[3:6]])
     return A, B, C, D
 
 
-def make_admittance_filter(scenario: Scenario, period: float | None = None) -> LinearSystem:
+def make_admittance_filter(impedance: ImpedanceConfig, period: float | None = None) -> LinearSystem:
     """The admittance filter as a Drake ``LinearSystem``: force (3, W) -> [delta, delta_dot,
     delta_ddot] (9).  With ``period`` it is the exact zero-order-hold discretization
     (the SoTA filter integrated at the controller rate); without, continuous (the ideal
     impedance)."""
-    A, B, C, D = admittance_matrices(scenario)
+    A, B, C, D = admittance_matrices(impedance)
     if period is None:
         return LinearSystem(A, B, C, D)
     M = np.zeros((9, 9))
@@ -176,42 +201,68 @@ class _PredictionWithOffset(LeafSystem):
         output.SetFromVector(pred.ravel())
 
 
-def make_controller(scenario: Scenario, name: str | None = None, offset: float = 0.0):
-    """The controller block named by ``scenario.controller`` ("pac" or "sota"); its
-    periodic updates run at ``nmpc.rate`` starting at ``offset`` seconds."""
-    kind = name or scenario.controller
-    if kind == "pac":
-        system = NmpcSystem(scenario, use_impedance=True, offset=offset)
-        system.set_name("pac_controller")
-        return system
-    if kind != "sota":
-        raise ValueError(f"controller: no controller block named {kind!r} (pac, sota)")
-    period = 1.0 / scenario.nmpc.rate
+def make_pac_controller(robot: RobotConfig, nmpc: NmpcConfig, impedance: ImpedanceConfig,
+                        offset: float = 0.0) -> NmpcSystem:
+    """PAC: the NMPC with the impedance model in its prediction model (one LeafSystem)."""
+    system = NmpcSystem(robot, nmpc, impedance, use_impedance=True, offset=offset)
+    system.set_name("pac_controller")
+    return system
+
+
+def make_sota_controller(robot: RobotConfig, nmpc: NmpcConfig, impedance: ImpedanceConfig,
+                         offset: float = 0.0):
+    """SoTA: the admittance filter (discrete ``LinearSystem`` at the controller rate), a
+    ``MatrixGain`` + ``Adder`` holding its offsets over the horizon of the reference,
+    and the NMPC in tracking mode; one Diagram with PAC's ports."""
+    period = 1.0 / nmpc.rate
     builder = DiagramBuilder()
-    nmpc = builder.AddNamedSystem("tracking_nmpc", NmpcSystem(scenario, use_impedance=False,
-                                                              offset=offset))
-    N = nmpc.ocp.N
+    tracker = builder.AddNamedSystem("tracking_nmpc", NmpcSystem(robot, nmpc, impedance,
+                                                                 use_impedance=False,
+                                                                 offset=offset))
+    N = tracker.ocp.N
     admittance = builder.AddNamedSystem("admittance_filter",
-                                        make_admittance_filter(scenario, period))
+                                        make_admittance_filter(impedance, period))
     to_ref = builder.AddNamedSystem("offset_to_reference", MatrixGain(_offset_to_reference(N)))
     adder = builder.AddNamedSystem("modified_reference", Adder(2, (N + 1) * REF.size))
     split = builder.AddNamedSystem("admittance_split", Demultiplexer([6, 3]))
     pred = builder.AddNamedSystem("prediction_with_offset", _PredictionWithOffset(N))
-    builder.ExportInput(nmpc.GetInputPort("estimated_state"), "estimated_state")
-    builder.ExportInput(nmpc.GetInputPort("thrust"), "thrust")
+    builder.ExportInput(tracker.GetInputPort("estimated_state"), "estimated_state")
+    builder.ExportInput(tracker.GetInputPort("thrust"), "thrust")
     force_in = builder.ExportInput(admittance.get_input_port(), "contact_force")
-    builder.ConnectInput(force_in, nmpc.GetInputPort("contact_force"))
+    builder.ConnectInput(force_in, tracker.GetInputPort("contact_force"))
     builder.ExportInput(adder.get_input_port(0), "reference")
     builder.Connect(admittance.get_output_port(), to_ref.get_input_port())
     builder.Connect(to_ref.get_output_port(), adder.get_input_port(1))
-    builder.Connect(adder.get_output_port(), nmpc.GetInputPort("reference"))
+    builder.Connect(adder.get_output_port(), tracker.GetInputPort("reference"))
     builder.Connect(admittance.get_output_port(), split.get_input_port())
-    builder.Connect(nmpc.GetOutputPort("prediction"), pred.get_input_port(0))
+    builder.Connect(tracker.GetOutputPort("prediction"), pred.get_input_port(0))
     builder.Connect(split.get_output_port(0), pred.get_input_port(1))
-    builder.ExportOutput(nmpc.GetOutputPort("thrust_rate_command"), "thrust_rate_command")
+    builder.ExportOutput(tracker.GetOutputPort("thrust_rate_command"), "thrust_rate_command")
     builder.ExportOutput(pred.get_output_port(), "prediction")
-    builder.ExportOutput(nmpc.GetOutputPort("solver_status"), "solver_status")
+    builder.ExportOutput(tracker.GetOutputPort("solver_status"), "solver_status")
     builder.ExportOutput(split.get_output_port(0), "impedance_state")
     diagram = builder.Build()
     diagram.set_name("sota_controller")
     return diagram
+
+
+CONTROLLER_FACTORIES = {"pac": make_pac_controller, "sota": make_sota_controller}
+"""Controller blocks by name; every one has the ports of the module docstring."""
+
+
+def make_controller(kind: str, robot: RobotConfig, nmpc: NmpcConfig,
+                    impedance: ImpedanceConfig, offset: float = 0.0):
+    """The controller block ``kind`` ("pac" or "sota"), built from its config sections;
+    its periodic updates run at ``nmpc.rate`` starting at ``offset`` seconds."""
+    if kind not in CONTROLLER_FACTORIES:
+        raise ValueError(f"controller: no controller block named {kind!r}; choose one of "
+                         f"{sorted(CONTROLLER_FACTORIES)}")
+    return CONTROLLER_FACTORIES[kind](robot, nmpc, impedance, offset)
+
+
+def nmpc_systems(controller) -> list[NmpcSystem]:
+    """The :class:`NmpcSystem` blocks inside a controller block (PAC: itself; SoTA: its
+    tracking NMPC)."""
+    if isinstance(controller, NmpcSystem):
+        return [controller]
+    return [s for s in controller.GetSystems() if isinstance(s, NmpcSystem)]

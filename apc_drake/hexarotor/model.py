@@ -17,18 +17,20 @@ Two implementations of the same equations live here on purpose:
   :mod:`apc_drake.hexarotor.kernels`; the NMPC uses these.
 
 The rotation matrix is the homogeneous quadratic form
-``R(q) = (s^2 - r.r) I + 2 r r^T + 2 s [r]x`` (exact rotation for unit q).
+``R(q) = (s^2 - r.r) I + 2 r r^T + 2 s [r]x`` (exact rotation for unit q), as in
+:func:`apc_drake.hexarotor.rotation.quat_to_rotation`.
 """
 
 from __future__ import annotations
 
 import dataclasses as dc
+import math
 
 import numpy as np
 
 from apc_drake.config import GRAVITY, ImpedanceConfig, RobotConfig
 from apc_drake.hexarotor import kernels
-from apc_drake.hexarotor.allocation import allocation_matrices
+from apc_drake.hexarotor.allocation import RobotModel
 
 
 class X:
@@ -55,6 +57,19 @@ NU = 6
 """Input size (thrust rates)."""
 
 
+def impedance_diagonals(impedance: ImpedanceConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The diagonals (M, D, K) of eq. 5, each of length 3: as given, or from the eq. 11
+    design ``k = mbar w_n^2``, ``d = 2 zeta sqrt(k mbar)`` when ``mass`` is empty."""
+    if impedance.mass:
+        return (np.array(impedance.mass, float), np.array(impedance.damping, float),
+                np.array(impedance.stiffness, float))
+    mbar, wn, zeta = (impedance.apparent_mass, impedance.natural_frequency,
+                      impedance.damping_ratio)
+    k = mbar * wn ** 2                              # eq. 11
+    d = 2.0 * zeta * math.sqrt(k * mbar)
+    return np.full(3, float(mbar)), np.full(3, d), np.full(3, k)
+
+
 @dc.dataclass(frozen=True)
 class ModelParams:
     """Constant parameters of the prediction model, derived once from the config."""
@@ -70,91 +85,12 @@ class ModelParams:
     K: np.ndarray
 
     @staticmethod
-    def from_config(robot: RobotConfig, impedance: ImpedanceConfig | None = None) -> "ModelParams":
-        G_f, G_tau = allocation_matrices(robot)
-        J = np.diag(np.asarray(robot.inertia, float))
-        M, D, K = (impedance or ImpedanceConfig()).matrices()
-        return ModelParams(mass=float(robot.mass), J=J, J_inv=np.linalg.inv(J), G_f=G_f,
-                           G_tau=G_tau, o_BE=np.asarray(robot.tool_offset, float), M=M, D=D, K=K)
-
-
-# ---------------------------------------------------------------------------------------
-# Quaternion helpers (single and batched)
-
-
-def quat_multiply(a, b):
-    """Hamilton product a ⊗ b of w-first quaternions (works on (...,4) arrays)."""
-    a = np.asarray(a)
-    b = np.asarray(b)
-    a0, a1, a2, a3 = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
-    b0, b1, b2, b3 = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    return np.stack([a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3,
-                     a0 * b1 + a1 * b0 + a2 * b3 - a3 * b2,
-                     a0 * b2 - a1 * b3 + a2 * b0 + a3 * b1,
-                     a0 * b3 + a1 * b2 - a2 * b1 + a3 * b0], axis=-1)
-
-
-def quat_conjugate(q):
-    q = np.asarray(q)
-    return np.concatenate([q[..., :1], -q[..., 1:]], axis=-1)
-
-
-def rotation_matrix(q) -> np.ndarray:
-    """R_WB of one unit quaternion (w first), 3x3."""
-    w, x, y, z = q
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
-
-
-def quat_to_rotation(q):
-    """R(q) as the homogeneous quadratic form; (...,4) -> (...,3,3)."""
-    q = np.asarray(q)
-    s, r = q[..., 0], q[..., 1:]
-    rr = np.sum(r * r, axis=-1)
-    out = (2.0 * r[..., :, None] * r[..., None, :]
-           + 2.0 * s[..., None, None] * skew(r))
-    out = out + (s * s - rr)[..., None, None] * np.eye(3)
-    return out
-
-
-def skew(v):
-    """[v]x for (...,3) float arrays."""
-    v = np.asarray(v, dtype=float)
-    out = np.zeros(v.shape[:-1] + (3, 3))
-    x, y, z = v[..., 0], v[..., 1], v[..., 2]
-    out[..., 0, 1] = -z
-    out[..., 0, 2] = y
-    out[..., 1, 0] = z
-    out[..., 1, 2] = -x
-    out[..., 2, 0] = -y
-    out[..., 2, 1] = x
-    return out
-
-
-def attitude_error(q, q_ref):
-    """q ⊖ q_ref: the 3-vector 2 sign(s_e) vec(q_ref* ⊗ q) (about twice the half-angle sine).
-
-    Equals the rotation vector of R_ref^T R to first order.  (...,4),(...,4) -> (...,3).
-    """
-    e = quat_multiply(quat_conjugate(q_ref), q)
-    sign = np.where(np.asarray(e[..., 0], dtype=float) < 0.0, -1.0, 1.0)
-    return 2.0 * sign[..., None] * e[..., 1:]
-
-
-def attitude_error_jacobian(q, q_ref):
-    """d(q ⊖ q_ref)/dq, (...,3,4): the error is linear in q for a fixed sign."""
-    e = quat_multiply(quat_conjugate(q_ref), q)
-    sign = np.where(e[..., 0] < 0.0, -1.0, 1.0)
-    # q_ref* ⊗ q = L(q_ref*) q with L the left-multiplication matrix
-    c = quat_conjugate(q_ref)
-    s, r = c[..., 0], c[..., 1:]
-    L = np.empty(c.shape[:-1] + (4, 4))
-    L[..., 0, 0] = s
-    L[..., 0, 1:] = -r
-    L[..., 1:, 0] = r
-    L[..., 1:, 1:] = s[..., None, None] * np.eye(3) + skew(r)
-    return 2.0 * sign[..., None, None] * L[..., 1:, :]
+    def from_config(robot: RobotConfig | RobotModel,
+                    impedance: ImpedanceConfig | None = None) -> "ModelParams":
+        model = robot if isinstance(robot, RobotModel) else RobotModel.from_config(robot)
+        M, D, K = impedance_diagonals(impedance or ImpedanceConfig())
+        return ModelParams(mass=model.mass, J=model.J, J_inv=model.J_inv, G_f=model.G_f,
+                           G_tau=model.G_tau, o_BE=model.o_BE, M=M, D=D, K=K)
 
 
 # ---------------------------------------------------------------------------------------
@@ -201,14 +137,19 @@ def robot_dynamics_generic(x, u, P: ModelParams):
     return np.concatenate([x[X.v], a, q_dot, w_dot, u, 0.0 * x[X.f]])  # eq. 3, eq. 4
 
 
-def impedance_matrices(P: ModelParams) -> tuple[np.ndarray, np.ndarray]:
-    """(A_chi (6x6), B_chi (6x3)) of eq. 5: chi_dot = A_chi chi + B_chi f."""
+def impedance_matrices(impedance) -> tuple[np.ndarray, np.ndarray]:
+    """(A_chi (6x6), B_chi (6x3)) of eq. 5, ``chi_dot = A_chi chi + B_chi f``, from an
+    :class:`ImpedanceConfig` or a :class:`ModelParams`."""
+    if isinstance(impedance, ImpedanceConfig):
+        M, D, K = impedance_diagonals(impedance)
+    else:
+        M, D, K = impedance.M, impedance.D, impedance.K
     A = np.zeros((6, 6))
     A[0:3, 3:6] = np.eye(3)
-    A[3:6, 0:3] = np.diag(-P.K / P.M)
-    A[3:6, 3:6] = np.diag(-P.D / P.M)
+    A[3:6, 0:3] = np.diag(-K / M)
+    A[3:6, 3:6] = np.diag(-D / M)
     B = np.zeros((6, 3))
-    B[3:6, :] = np.diag(1.0 / P.M)
+    B[3:6, :] = np.diag(1.0 / M)
     return A, B
 
 

@@ -22,9 +22,10 @@ import scipy.linalg
 
 from apc_drake.config import ImpedanceConfig, NmpcConfig, RobotConfig
 from apc_drake.hexarotor import kernels
-from apc_drake.hexarotor.model import (CHI, NU, X, ModelParams, attitude_error,
-                                       attitude_error_jacobian, impedance_matrices,
+from apc_drake.hexarotor.allocation import RobotModel
+from apc_drake.hexarotor.model import (CHI, NU, X, ModelParams, impedance_matrices,
                                        robot_accelerations, rk4_step)
+from apc_drake.hexarotor.rotation import attitude_error, attitude_error_jacobian
 
 
 class REF:
@@ -60,10 +61,10 @@ class OcpModel:
 
     def __init__(self, robot: RobotConfig, nmpc: NmpcConfig,
                  impedance: ImpedanceConfig | None = None, use_impedance: bool = False):
-        self.robot = robot
+        self.robot = RobotModel.from_config(robot)
         self.nmpc = nmpc
         self.use_impedance = bool(use_impedance)
-        self.P = ModelParams.from_config(robot, impedance)
+        self.P = ModelParams.from_config(self.robot, impedance)
         self.N = int(nmpc.num_intervals)
         self.h = float(nmpc.interval)
         self.nx = X.size + (CHI.size if self.use_impedance else 0)

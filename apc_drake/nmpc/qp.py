@@ -86,6 +86,8 @@ class QpSolution:
     """OSQP iterations (0 on the unconstrained path)."""
     corrections: int = 0
     """Iterations of the active-set refinement after OSQP (0: OSQP's active set was right)."""
+    working: tuple = ()
+    """The verified working set, pairs ``(row, side)``: the next step's hot start."""
 
 
 BACKENDS = {"osqp": OsqpSolver, "clarabel": ClarabelSolver}
@@ -137,9 +139,6 @@ class CondensedQpSolver:
         sid = self.solver.solver_id()
         for key, value in values.items():
             self.options.SetOption(sid, key, value)
-        self.working = {}
-        """The verified working set of the last constrained step (row -> +1 upper,
-        -1 lower): the hot start of the next one."""
         self.stats = {"unconstrained": 0, "hot_start": 0, "active_set": 0, "failed": 0,
                       "backend_not_solved": 0, "stable_refinement": 0}
         """Counts of solves by path: ``unconstrained`` (exact Cholesky), ``hot_start``
@@ -149,9 +148,13 @@ class CondensedQpSolver:
         "solved" (iteration cap, "solved inaccurate", ...) before the refinement."""
 
     # ------------------------------------------------------------------ public
-    def solve(self, M, c, lo_t, hi_t, lo_u, hi_u) -> QpSolution:
+    def solve(self, M, c, lo_t, hi_t, lo_u, hi_u, working=()) -> QpSolution:
         """Solve the QP with objective ``||M du + c||^2`` (so ``H = M'M``, ``g = M'c``)
         and the bounds ``lo_t <= A_t du <= hi_t``, ``lo_u <= du <= hi_u``.
+
+        ``working`` is the hot start: the ``QpSolution.working`` of the previous step's
+        QP (pairs ``(row, side)``, side +1 upper, -1 lower).  The solver keeps no memory
+        between calls (the controller does), so the same data give the same result.
 
         The Hessian is never formed for the exact paths: a QR factorization of
         ``[M | c]`` gives the Cholesky factor ``R`` of ``H`` and ``R^-T g`` directly,
@@ -181,15 +184,15 @@ class CondensedQpSolver:
         Adu = self.A @ du
         if np.all(Adu >= lo - PRIMAL_TOL) and np.all(Adu <= hi + PRIMAL_TOL):
             self.stats["unconstrained"] += 1
-            self.working = {}
             return QpSolution(du, QpStatus.OK_UNCONSTRAINED)
         # 2. hot start: the working set of the previous constrained step, solved exactly
         self._M, self._c, self._lo, self._hi = M, c, lo, hi
-        if self.working:
-            du, _, verdict = self._verified_eqp(self.working)
+        previous = dict(working)
+        if previous:
+            du, _, verdict = self._verified_eqp(previous)
             if verdict == _VERIFIED:
                 self.stats["hot_start"] += 1
-                return QpSolution(du, QpStatus.OK_CONSTRAINED, 0, 0)
+                return QpSolution(du, QpStatus.OK_CONSTRAINED, 0, 0, _pairs(previous))
         # 3. OSQP on the persistent program
         self._cost.evaluator().UpdateCoefficients(R.T @ R, R.T @ gt, 0.0, is_convex=True)
         self._thrust.evaluator().set_bounds(lo_t, hi_t)
@@ -200,7 +203,6 @@ class CondensedQpSolver:
         if outcome in (SolutionResult.kInfeasibleConstraints, SolutionResult.kUnbounded,
                        SolutionResult.kInfeasibleOrUnbounded, SolutionResult.kDualInfeasible):
             self.stats["failed"] += 1
-            self.working = {}
             return QpSolution(None, QpStatus.INFEASIBLE, iterations)
         if outcome != SolutionResult.kSolutionFound or _inaccurate(result):
             # an iteration cap or "solved inaccurate": the iterate is only a starting
@@ -211,28 +213,27 @@ class CondensedQpSolver:
         y = -np.r_[result.GetDualSolution(self._thrust), result.GetDualSolution(self._rate)]
         if not (np.all(np.isfinite(du_osqp)) and np.all(np.isfinite(y))):
             self.stats["failed"] += 1
-            self.working = {}
             return QpSolution(None, QpStatus.NON_FINITE, iterations)
         # 4. the exact refinement of OSQP's point
-        sol, self.working = self._refine(R, gt, du_osqp, y, iterations)
+        sol = self._refine(R, gt, du_osqp, y, iterations, previous)
         self.stats["active_set" if sol.status.ok else "failed"] += 1
         return sol
 
-    def _refine(self, R, gt, du_osqp, y, iterations):
+    def _refine(self, R, gt, du_osqp, y, iterations, previous: dict):
         """OSQP's active set verified exactly, else the compiled primal active-set method
         from OSQP's point made feasible; every candidate is verified by
-        :meth:`_verified_eqp`.  Returns (solution, working set)."""
+        :meth:`_verified_eqp`.  ``previous``: the previous step's working set."""
         A, lo, hi = self.A, self._lo, self._hi
         guess = _active_set(A @ du_osqp, y, lo, hi)
         du, _, verdict = self._verified_eqp(guess)
         if verdict == _VERIFIED:
-            return QpSolution(du, QpStatus.OK_CONSTRAINED, iterations, 0), guess
+            return QpSolution(du, QpStatus.OK_CONSTRAINED, iterations, 0, _pairs(guess))
         N = self.n // self.nu
         x0, feasible = active_set.feasible_point(np.ascontiguousarray(du_osqp), lo, hi, N,
                                                  self.nu, self.h)
         if not feasible:
-            return QpSolution(None, QpStatus.INFEASIBLE, iterations), {}
-        for i, side in self.working.items():
+            return QpSolution(None, QpStatus.INFEASIBLE, iterations)
+        for i, side in previous.items():
             guess.setdefault(i, side)
         g = np.ascontiguousarray(R.T @ gt)
         Ax0 = A @ x0
@@ -247,7 +248,7 @@ class CondensedQpSolver:
         if status != active_set.STATUS_ITERATION_LIMIT:
             du, _, verdict = self._verified_eqp(working)
             if verdict == _VERIFIED:
-                return QpSolution(du, QpStatus.OK_CONSTRAINED, iterations, its), working
+                return QpSolution(du, QpStatus.OK_CONSTRAINED, iterations, its, _pairs(working))
         # The compiled iteration works in z = R du, whose accuracy follows cond(H); on a
         # QP near the limit of double precision (measured at a wall impact: cond(M) up to
         # 4e11) its working set can be wrong.  Continue with the same method on the
@@ -257,8 +258,9 @@ class CondensedQpSolver:
         du, working, more, ok = self._stable_active_set(x, working)
         self.stats["stable_refinement"] += 1
         if ok:
-            return QpSolution(du, QpStatus.OK_CONSTRAINED, iterations, its + more), working
-        return QpSolution(x0, QpStatus.INACCURATE, iterations, its + more), {}
+            return QpSolution(du, QpStatus.OK_CONSTRAINED, iterations, its + more,
+                              _pairs(working))
+        return QpSolution(x0, QpStatus.INACCURATE, iterations, its + more)
 
     def _stable_active_set(self, x, working: dict, max_iter: int = 100):
         """The primal active-set method of :mod:`apc_drake.nmpc.active_set` with every
@@ -360,6 +362,10 @@ class CondensedQpSolver:
 
 
 _VERIFIED, _WRONG_SIGN, _INFEASIBLE_POINT, _NOT_STATIONARY, _DEPENDENT = range(5)
+
+
+def _pairs(working: dict) -> tuple:
+    return tuple(sorted((int(i), int(side)) for i, side in working.items()))
 
 
 def _inaccurate(result) -> bool:

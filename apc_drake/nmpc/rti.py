@@ -64,6 +64,7 @@ class QpResult:
     t_condense: float
     t_solve: float
     t_total: float
+    working: tuple = ()        # the QP's verified working set (hot start of the next step)
 
     @property
     def ok(self) -> bool:
@@ -105,9 +106,11 @@ class RtiSolver:
         return (M, c_ls, (tmin - gam).reshape(-1), (tmax - gam).reshape(-1),
                 (lo - Ug).reshape(-1), (hi - Ug).reshape(-1), S, c)
 
-    def step(self, x0: np.ndarray, refs: np.ndarray, Xg: np.ndarray, Ug: np.ndarray) -> QpResult:
+    def step(self, x0: np.ndarray, refs: np.ndarray, Xg: np.ndarray, Ug: np.ndarray,
+             working: tuple = ()) -> QpResult:
         """One RTI step from the guess (Xg, Ug) for initial state ``x0`` (nx) and
-        references ``refs`` (N+1, 19).  Returns the updated trajectories."""
+        references ``refs`` (N+1, 19); ``working`` is the QP hot start (the previous
+        step's ``QpResult.working``).  Returns the updated trajectories."""
         ocp = self.ocp
         N, nu = ocp.N, ocp.nu
         t0 = time.perf_counter()
@@ -123,7 +126,7 @@ class RtiSolver:
         M, c_ls, lo_t, hi_t, lo_u, hi_u, S, c = self._condense(x0, Xg, Ug, Fx, A, B, C, r)
         t2 = time.perf_counter()
         # --- QP
-        sol = self.qp.solve(M, c_ls, lo_t, hi_t, lo_u, hi_u)
+        sol = self.qp.solve(M, c_ls, lo_t, hi_t, lo_u, hi_u, working)
         t3 = time.perf_counter()
         if self.qp_observer is not None:
             self.qp_observer(dict(M=M, c=c_ls, lo_t=lo_t, hi_t=hi_t, lo_u=lo_u, hi_u=hi_u,
@@ -139,7 +142,8 @@ class RtiSolver:
         else:
             Xn, Un = Xg, Ug
         t4 = time.perf_counter()
-        return QpResult(Xn, Un, sol.status, sol.iterations, t1 - t0, t2 - t1, t3 - t2, t4 - t0)
+        return QpResult(Xn, Un, sol.status, sol.iterations, t1 - t0, t2 - t1, t3 - t2, t4 - t0,
+                        sol.working)
 
 
 def shift(ocp: OcpModel, Xs: np.ndarray, Us: np.ndarray, dt: float):
@@ -161,16 +165,39 @@ def initial_guess(ocp: OcpModel, x0: np.ndarray):
     return Xs, Us
 
 
-@dc.dataclass
-class ControlInfo:
-    """What one control step reports."""
+@dc.dataclass(frozen=True)
+class NmpcMemory:
+    """Everything the controller carries from one step to the next, as one immutable
+    value (held in the Drake Context as abstract state; never changed in place).
 
-    status: int              # STATUS_* of this step
-    qp_status: int           # apc_drake.nmpc.qp.QpStatus of this step's QP (-1: none)
+    ``X``, ``U``: the warm start (None before the first step or after a reset);
+    ``chi``: chi_0 of the last step; ``chi_force``: (chi_0, f) of the last step for
+    eq. 6e; ``working``: the last QP's verified working set (hot start); ``command``:
+    the last thrust-rate command; the last step's ``status``, ``qp_status``,
+    ``qp_iterations``; running counts of ``failures`` (failed steps: QP failures and
+    invalid inputs) and ``inaccurate`` QP solutions; ``consecutive_failures``; ``steps``.
+    """
+
+    X: np.ndarray | None
+    U: np.ndarray | None
+    chi: np.ndarray
+    chi_force: tuple | None
+    working: tuple
+    command: np.ndarray
+    status: int
+    qp_status: int
     qp_iterations: int
-    failures: int            # total failed steps so far (QP failures and invalid inputs)
-    inaccurate: int          # total inaccurate QP solutions so far (applied, but counted)
+    failures: int
+    inaccurate: int
     consecutive_failures: int
+    steps: int
+
+
+@dc.dataclass(frozen=True)
+class ControlInfo:
+    """What one control step reports besides the new memory: wall-clock timings (s),
+    which are kept out of the Context so that it stays deterministic."""
+
     t_linearize: float
     t_condense: float
     t_solve: float
@@ -178,11 +205,12 @@ class ControlInfo:
 
 
 class NmpcController:
-    """The NMPC as a plain numpy controller: PAC (``use_impedance``) or tracking.
+    """The NMPC as a pure function: PAC (``use_impedance``) or tracking.
 
-    :meth:`control` maps (estimated state, contact force, reference over the horizon)
-    to the thrust-rate command, keeping the warm start, the impedance state chi_0 and
-    the failure counters.  The Drake blocks in :mod:`apc_drake.control` wrap it.
+    :meth:`control` maps (memory, robot state with the measured contact force,
+    reference over the horizon) to (thrust-rate command, new memory, timings); the
+    controller object holds only constants (the OCP, the QP workspace) and no state, so
+    a Drake Context (which holds the :class:`NmpcMemory`) fully determines it.
     """
 
     def __init__(self, ocp: OcpModel, period: float):
@@ -190,64 +218,23 @@ class NmpcController:
         self.period = float(period)
         self.solver = RtiSolver(ocp)
         self.Phi_Ts, self.Gamma_Ts = ocp.impedance_transition(self.period)
-        self.reset()
 
-    def reset(self):
-        """Forget the warm start, chi and the counters."""
-        self.X = None
-        self.U = None
-        self.chi = np.zeros(6)
-        self._chi_force = None   # (chi_0, f) of the previous step, for eq. 6e
-        self.failures = 0
-        self.inaccurate = 0
-        self.consecutive_failures = 0
-        self.steps = 0
+    def initial_memory(self) -> NmpcMemory:
+        """The memory before the first step: no warm start, chi = 0, zero counts."""
+        return NmpcMemory(X=None, U=None, chi=np.zeros(6), chi_force=None, working=(),
+                          command=np.zeros(self.ocp.nu), status=STATUS_OK, qp_status=-1,
+                          qp_iterations=0, failures=0, inaccurate=0, consecutive_failures=0,
+                          steps=0)
 
-    # --- the controller's memory as one flat vector (Drake discrete state) -------------
-    def memory_size(self) -> int:
-        ocp = self.ocp
-        return 1 + (ocp.N + 1) * ocp.nx + ocp.N * ocp.nu + 6 + 1 + 6 + 3 + 4
-
-    def get_memory(self) -> np.ndarray:
-        """Warm start, chi, eq. 6e data and counters packed into one vector."""
-        ocp = self.ocp
-        has_warm = self.X is not None
-        X_ = self.X if has_warm else np.zeros((ocp.N + 1, ocp.nx))
-        U_ = self.U if has_warm else np.zeros((ocp.N, ocp.nu))
-        has_cf = self._chi_force is not None
-        chi_prev, f_prev = self._chi_force if has_cf else (np.zeros(6), np.zeros(3))
-        return np.concatenate([[float(has_warm)], X_.ravel(), U_.ravel(), self.chi,
-                               [float(has_cf)], chi_prev, f_prev,
-                               [self.failures, self.inaccurate, self.consecutive_failures,
-                                self.steps]])
-
-    def memory_trajectory(self, m: np.ndarray) -> np.ndarray | None:
-        """The predicted state trajectory (N+1, nx) held in memory ``m`` (None if empty)."""
-        ocp = self.ocp
-        if m[0] <= 0.5:
-            return None
-        return np.asarray(m[1:1 + (ocp.N + 1) * ocp.nx]).reshape(ocp.N + 1, ocp.nx)
-
-    def memory_chi(self, m: np.ndarray) -> np.ndarray:
-        """The impedance state chi_0 held in memory ``m``."""
-        ocp = self.ocp
-        i = 1 + (ocp.N + 1) * ocp.nx + ocp.N * ocp.nu
-        return np.asarray(m[i:i + 6])
-
-    def memory_impedance_at(self, m: np.ndarray, t: float, offset: float) -> np.ndarray:
-        """The impedance state the controller predicts for time ``t`` from memory ``m``:
-        the chi_0 of its last update, propagated with that update's force held (eq. 5,
-        eq. 6e).  At the next update time this is exactly the chi_0 that update will use,
-        so a log of it lines up with the plant state (no one-period lag).  ``offset`` is
-        the time of the controller's first update."""
-        ocp = self.ocp
-        i = 1 + (ocp.N + 1) * ocp.nx + ocp.N * ocp.nu + 6
-        m = np.asarray(m)
-        if m[i] <= 0.5:
-            return np.zeros(6)
-        chi, f = m[i + 1:i + 7], m[i + 7:i + 10]
-        steps = m[i + 10 + 3]
-        dt = t - (offset + (steps - 1) * self.period)
+    def impedance_at(self, m: NmpcMemory, t: float, offset: float) -> np.ndarray:
+        """The impedance state the controller predicts for time ``t``: the chi_0 of its
+        last update (made at ``offset + (steps - 1) * period``), propagated with that
+        update's force held (eq. 5, eq. 6e).  At the next update time this is exactly the
+        chi_0 that update will use, so a log of it lines up with the plant state."""
+        if m.chi_force is None:
+            return np.array(m.chi)
+        chi, f = m.chi_force
+        dt = t - (offset + (m.steps - 1) * self.period)
         if abs(dt - self.period) <= 1e-9:
             Phi, Gamma = self.Phi_Ts, self.Gamma_Ts
         elif abs(dt) <= 1e-12:
@@ -256,82 +243,65 @@ class NmpcController:
             Phi, Gamma = self.ocp.impedance_transition(max(dt, 0.0))
         return Phi @ chi + Gamma @ f
 
-    def set_memory(self, m: np.ndarray) -> None:
-        """Inverse of :meth:`get_memory`."""
+    def control(self, m: NmpcMemory, x_robot: np.ndarray, refs: np.ndarray):
+        """One control step.  ``x_robot`` (22) holds the measured contact force in its f
+        entries; ``refs`` is (N+1, 19).  Returns (u (6), new memory, ControlInfo)."""
         ocp = self.ocp
-        m = np.asarray(m, float)
-        nX, nU = (ocp.N + 1) * ocp.nx, ocp.N * ocp.nu
-        i = 1
-        X_ = m[i:i + nX].reshape(ocp.N + 1, ocp.nx)
-        i += nX
-        U_ = m[i:i + nU].reshape(ocp.N, ocp.nu)
-        i += nU
-        if m[0] > 0.5:
-            self.X, self.U = X_.copy(), U_.copy()
-        else:
-            self.X = self.U = None
-        self.chi = m[i:i + 6].copy()
-        i += 6
-        self._chi_force = (m[i + 1:i + 7].copy(), m[i + 7:i + 10].copy()) if m[i] > 0.5 else None
-        i += 10
-        (self.failures, self.inaccurate, self.consecutive_failures,
-         self.steps) = (int(v) for v in m[i:i + 4])
-
-    def control(self, x_robot: np.ndarray, refs: np.ndarray):
-        """One control step.  ``x_robot`` (22) already holds the measured contact force
-        in its f entries; ``refs`` is (N+1, 19).  Returns (u (6), ControlInfo)."""
-        ocp = self.ocp
-        self.steps += 1
-        if self._chi_force is not None and ocp.use_impedance:
+        steps = m.steps + 1
+        chi = m.chi
+        if m.chi_force is not None and ocp.use_impedance:
             # eq. 6e: chi_0 is what the previous solve predicted for now (its force held)
-            chi_prev, f_prev = self._chi_force
-            self.chi = self.Phi_Ts @ chi_prev + self.Gamma_Ts @ f_prev
+            chi_prev, f_prev = m.chi_force
+            chi = self.Phi_Ts @ chi_prev + self.Gamma_Ts @ f_prev
         if not (np.all(np.isfinite(x_robot)) and np.all(np.isfinite(refs))):
-            if self.X is not None:
-                self.X, self.U = shift(ocp, self.X, self.U, self.period)
-            self._chi_force = (self.chi, np.zeros(3)) if ocp.use_impedance else None
-            return self._fallback(STATUS_INVALID_INPUT, None)
+            X_, U_ = (None, None) if m.X is None else shift(ocp, m.X, m.U, self.period)
+            chi_force = (chi, np.zeros(3)) if ocp.use_impedance else None
+            return self._fallback(m, STATUS_INVALID_INPUT, None, X_, U_, chi, chi_force, steps)
         x0 = np.asarray(x_robot, float).copy()
         x0[X.q] /= np.linalg.norm(x0[X.q])
+        chi_force = None
         if ocp.use_impedance:
-            x0 = np.r_[x0, self.chi]
-            self._chi_force = (self.chi.copy(), x0[X.f].copy())
-        if self.X is None:
+            x0 = np.r_[x0, chi]
+            chi_force = (chi.copy(), x0[X.f].copy())
+        if m.X is None:
             Xg, Ug = initial_guess(ocp, x0)
         else:
             with np.errstate(all="ignore"):
-                Xg, Ug = shift(ocp, self.X, self.U, self.period)
+                Xg, Ug = shift(ocp, m.X, m.U, self.period)
             if not (np.all(np.isfinite(Xg)) and np.all(np.abs(Xg) < DIVERGED)):
                 Xg, Ug = initial_guess(ocp, x0)   # the warm start diverged: cold start now
         with np.errstate(all="ignore"):
-            res = self.solver.step(x0, refs, Xg, Ug)
+            res = self.solver.step(x0, refs, Xg, Ug, m.working)
         if not (res.ok or res.qp_status == QpStatus.INACCURATE):
             Xg[0] = x0
-            self.X, self.U = Xg, Ug
-            return self._fallback(STATUS_QP_FAILED, res)
-        self.X, self.U = res.X, res.U
-        self.consecutive_failures = 0
-        status = STATUS_OK
+            return self._fallback(m, STATUS_QP_FAILED, res, Xg, Ug, chi, chi_force, steps)
+        status, inaccurate = STATUS_OK, m.inaccurate
         if not res.ok:
-            self.inaccurate += 1
-            status = STATUS_QP_INACCURATE
-        return self._command(self.U[0]), ControlInfo(
-            status, int(res.qp_status), res.qp_iterations, self.failures, self.inaccurate, 0,
-            res.t_linearize, res.t_condense, res.t_solve, res.t_total)
+            status, inaccurate = STATUS_QP_INACCURATE, m.inaccurate + 1
+        u = self._command(res.X, res.U)
+        new = NmpcMemory(X=res.X, U=res.U, chi=chi, chi_force=chi_force, working=res.working,
+                         command=u, status=status, qp_status=int(res.qp_status),
+                         qp_iterations=res.qp_iterations, failures=m.failures,
+                         inaccurate=inaccurate, consecutive_failures=0, steps=steps)
+        return u, new, ControlInfo(res.t_linearize, res.t_condense, res.t_solve, res.t_total)
 
-    def _command(self, u):
-        lo, hi = self.ocp.rate_bounds(self.X[0, X.gamma])
-        return np.clip(u, lo, hi)
+    def _command(self, Xs, Us):
+        lo, hi = self.ocp.rate_bounds(Xs[0, X.gamma])
+        return np.clip(Us[0], lo, hi)
 
-    def _fallback(self, status, res):
-        self.failures += 1
-        self.consecutive_failures += 1
-        u = np.zeros(self.ocp.nu) if self.X is None else self._command(self.U[0])
-        if self.consecutive_failures >= self.ocp.nmpc.max_consecutive_failures:
-            self.X = self.U = None  # reset the warm start; chi and the counters stay
-            self.consecutive_failures = 0
+    def _fallback(self, m, status, res, X_, U_, chi, chi_force, steps):
+        """A failed step: the shifted previous solution's first input (zero without a
+        warm start), counted; the warm start is reset after too many in a row."""
+        consecutive = m.consecutive_failures + 1
+        u = np.zeros(self.ocp.nu) if X_ is None else self._command(X_, U_)
+        if consecutive >= self.ocp.nmpc.max_consecutive_failures:
+            X_ = U_ = None      # reset the warm start; chi and the counts stay
+            consecutive = 0
+        new = NmpcMemory(X=X_, U=U_, chi=chi, chi_force=chi_force, working=(), command=u,
+                         status=status, qp_status=int(res.qp_status) if res else -1,
+                         qp_iterations=res.qp_iterations if res else 0,
+                         failures=m.failures + 1, inaccurate=m.inaccurate,
+                         consecutive_failures=consecutive, steps=steps)
         timing = ((res.t_linearize, res.t_condense, res.t_solve, res.t_total) if res
                   else (0.0, 0.0, 0.0, 0.0))
-        return u, ControlInfo(status, int(res.qp_status) if res else -1,
-                              res.qp_iterations if res else 0, self.failures, self.inaccurate,
-                              self.consecutive_failures, *timing)
+        return u, new, ControlInfo(*timing)

@@ -9,24 +9,28 @@ as ``<name>_t``, ``<name>`` and ``<name>_columns``), ``metrics.json``,
 from __future__ import annotations
 
 import dataclasses as dc
-import io
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
-from pydrake.systems.analysis import Simulator
+from pydrake.common import RandomGenerator
+from pydrake.geometry import Meshcat
+from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
 from pydrake.systems.framework import EventStatus
 
 from apc_drake import io as aio
-from apc_drake.analysis.metrics import (Signal, compute_metrics, contact_metrics,
-                                        estimation_metrics, solve_time_table)
+from apc_drake.analysis.metrics import (compute_metrics, contact_metrics, estimation_metrics,
+                                        solve_time_table)
+from apc_drake.analysis.plots import plot_run
+from apc_drake.analysis.signals import Signal, load_signals, save_signals  # noqa: F401
 from apc_drake.config import Scenario, dump_scenario, validate
-from apc_drake.control.blocks import SOLVER_STATUS_FIELDS
+from apc_drake.control.blocks import SOLVER_STATUS_FIELDS, TIMING_FIELDS, nmpc_systems
 from apc_drake.hexarotor import kernels
+from apc_drake.hexarotor.allocation import RobotModel
 from apc_drake.nmpc import active_set
-from apc_drake.sensing.blocks import ESTIMATOR_STATUS_FIELDS
 from apc_drake.scenarios.build import build_closed_loop
+from apc_drake.sensing.estimator import ESTIMATOR_STATUS_FIELDS
 
 STATE_COLUMNS = ["p_WE_x", "p_WE_y", "p_WE_z", "v_WE_x", "v_WE_y", "v_WE_z",
                  "q_w", "q_x", "q_y", "q_z", "w_x", "w_y", "w_z"]
@@ -34,11 +38,11 @@ STATE_COLUMNS = ["p_WE_x", "p_WE_y", "p_WE_z", "v_WE_x", "v_WE_y", "v_WE_z",
 
 def _columns(name: str, width: int, N: int) -> list:
     xyz = ("x", "y", "z")
-    if name == "state":
+    if name in ("state", "estimated_state"):
         return STATE_COLUMNS
     if name in ("thrust", "command"):
         return [f"{'gamma' if name == 'thrust' else 'gamma_dot'}_{i + 1}" for i in range(6)]
-    if name == "force":
+    if name in ("force", "measured_force"):
         return [f"f_{a}" for a in xyz]
     if name == "impedance_state":
         return [f"delta_{a}" for a in xyz] + [f"delta_dot_{a}" for a in xyz]
@@ -47,10 +51,6 @@ def _columns(name: str, width: int, N: int) -> list:
                 + [f"delta_ddot_{a}" for a in xyz])
     if name == "solver_status":
         return list(SOLVER_STATUS_FIELDS)
-    if name == "estimated_state":
-        return STATE_COLUMNS
-    if name == "measured_force":
-        return [f"f_{a}" for a in xyz]
     if name == "estimator_status":
         return list(ESTIMATOR_STATUS_FIELDS)
     if name == "plant_state":
@@ -63,6 +63,8 @@ def _columns(name: str, width: int, N: int) -> list:
         return ["t_estimate"]
     if name == "imu_bias":
         return [f"b_g_{a}" for a in xyz] + [f"b_a_{a}" for a in xyz]
+    if name == "covariance":
+        return [f"P_{i}_{j}" for i in range(15) for j in range(15)]
     per_node = width // (N + 1)
     return [f"k{k}_{i}" for k in range(N + 1) for i in range(per_node)]
 
@@ -76,6 +78,21 @@ class RunResult:
     metrics: dict
     out_dir: Path | None
     crashed: str | None = None
+
+
+def check_scenario(scenario: Scenario) -> Scenario:
+    """Every check that can be made before building: the config rules
+    (:func:`apc_drake.config.validate`) and the robot's physics (the thrust limits must
+    hover it).  Raises :class:`apc_drake.config.ConfigError` naming the field."""
+    validate(scenario)
+    RobotModel.from_config(scenario.robot).check_hover()
+    return scenario
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) every compiled kernel before a run."""
+    kernels.warm_up()
+    active_set.warm_up()
 
 
 COS_MAX_TILT = np.cos(np.deg2rad(60.0))
@@ -106,25 +123,28 @@ def run(scenario: Scenario, out_dir: str | Path | None = None, progress: bool = 
     ``meshcat`` (a ``pydrake.geometry.Meshcat``) shows the run live; ``record`` saves a
     self-contained Meshcat recording (``StaticHtml``) to that HTML file.
     """
-    validate(scenario)
+    check_scenario(scenario)
     t_compile = time.perf_counter()
-    kernels.warm_up()
-    active_set.warm_up()
+    warm_up()
     if progress and time.perf_counter() - t_compile > 1.0:
         print(f"[{scenario.name}] compiled the model kernels in "
               f"{time.perf_counter() - t_compile:.0f} s (cached for later runs)",
               file=sys.stderr, flush=True)
     if record is not None and meshcat is None:
-        from pydrake.geometry import Meshcat
-
         meshcat = Meshcat()
     loop = build_closed_loop(scenario, meshcat=meshcat)
     diagram = loop.diagram
     simulator = Simulator(diagram)
-    simulator.set_target_realtime_rate(0.0)
+    ApplySimulatorConfig(scenario.simulator, simulator)
+    if meshcat is not None and record is None and scenario.simulator.target_realtime_rate == 0:
+        simulator.set_target_realtime_rate(1.0)      # a live view plays in real time
     context = simulator.get_mutable_context()
+    diagram.SetRandomContext(context, RandomGenerator(scenario.random_seed))
+    controllers = nmpc_systems(loop.controller) if loop.controller is not None else []
+    for system in controllers:
+        system.clear_timing_log()
     plant = loop.plant
-    body_index = loop.hexarotor.body.index()
+    body_index = plant.GetBodyByName("body").index()
 
     def _body_contact(results):
         for i in range(results.num_point_pair_contacts()):
@@ -175,6 +195,9 @@ def run(scenario: Scenario, out_dir: str | Path | None = None, progress: bool = 
         data = log.data().T.copy()
         signals[name] = Signal(log.sample_times().copy(), data,
                                _columns(name, data.shape[1], N))
+    if controllers:
+        timings = controllers[0].timing_log()
+        signals["solve_times"] = Signal(timings[:, 0], timings[:, 1:], list(TIMING_FIELDS[1:]))
     metrics = compute_metrics(scenario, signals, wall, sim_time)
     if scenario.wall.enabled:
         metrics.update(contact_metrics(scenario, signals))
@@ -192,25 +215,6 @@ def run(scenario: Scenario, out_dir: str | Path | None = None, progress: bool = 
               f"{wall:.1f} s (x{metrics['realtime_factor']:.2f} real time)",
               file=sys.stderr, flush=True)
     return result
-
-
-def save_signals(path: Path, signals: dict) -> None:
-    arrays = {}
-    for name, s in signals.items():
-        arrays[f"{name}_t"] = s.t
-        arrays[name] = s.data
-        arrays[f"{name}_columns"] = np.array(s.columns)
-    buffer = io.BytesIO()
-    np.savez_compressed(buffer, **arrays)
-    with aio.atomic_open(path, "wb") as f:
-        f.write(buffer.getvalue())
-
-
-def load_signals(path) -> dict:
-    """Read ``signals.npz`` back into ``name -> Signal``."""
-    with np.load(path) as z:
-        names = [k for k in z.files if not k.endswith("_t") and not k.endswith("_columns")]
-        return {n: Signal(z[f"{n}_t"], z[n], list(z[f"{n}_columns"])) for n in names}
 
 
 def format_solve_times(table: dict) -> str:
@@ -231,5 +235,4 @@ def write_results(result: RunResult, plots: bool = True) -> None:
     aio.write_json(out / "metrics.json", result.metrics)
     aio.write_text(out / "solve_times.md", format_solve_times(solve_time_table(result.signals)))
     if plots:
-        from apc_drake.analysis.plots import plot_run
         plot_run(result.scenario, result.signals, out)

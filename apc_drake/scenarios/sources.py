@@ -1,4 +1,4 @@
-"""Sources of the closed loop: the motion reference, the external force, the true state."""
+"""Sources of the closed loop: the motion reference and the external force."""
 
 from __future__ import annotations
 
@@ -9,8 +9,6 @@ from pydrake.trajectories import PiecewisePolynomial
 from pydrake.systems.primitives import TrajectorySource
 
 from apc_drake.config import ExternalForceConfig, ReferenceConfig
-from apc_drake.control.blocks import ESTIMATED_STATE_SIZE
-from apc_drake.hexarotor.plant import plant_state_to_model_state
 from apc_drake.nmpc.ocp import REF
 
 
@@ -101,30 +99,3 @@ def make_force_source(config: ExternalForceConfig) -> TrajectorySource:
         values = [zero, f, zero, zero]
     pp = PiecewisePolynomial.ZeroOrderHold(times, np.column_stack(values))
     return TrajectorySource(pp, output_derivative_order=0, zero_derivatives_beyond_limits=True)
-
-
-class TrueState(LeafSystem):
-    """The plant's true state in the controller's terms (perfect information).
-
-    .. pydrake_system::
-
-        name: TrueState
-        input_ports:
-        - plant_state
-        output_ports:
-        - estimated_state
-
-    ``estimated_state`` (13) = [p_WE, v_WE, q_WB, w_WB_B] from the free body's state
-    and the tool offset.
-    """
-
-    def __init__(self, robot):
-        super().__init__()
-        self._robot = robot
-        self.DeclareVectorInputPort("plant_state", 13)
-        self.DeclareVectorOutputPort("estimated_state", ESTIMATED_STATE_SIZE, self._calc)
-
-    def _calc(self, context, output):
-        x = plant_state_to_model_state(self.get_input_port(0).Eval(context), np.zeros(6),
-                                       np.zeros(3), self._robot)
-        output.SetFromVector(x[:ESTIMATED_STATE_SIZE])

@@ -10,7 +10,7 @@ points on a quaternion would be wrong).
 
 Propagation is driven by IMU samples (gyro and specific force in B); updates use motion
 capture position and attitude.  Drake systems wrap this in
-:class:`apc_drake.sensing.blocks.UkfEstimator`.
+:class:`apc_drake.sensing.estimator.UkfEstimator`.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import dataclasses as dc
 import numpy as np
 
 from apc_drake.config import GRAVITY, ImuConfig, MocapConfig, UkfConfig
-from apc_drake.hexarotor.model import quat_multiply, quat_to_rotation
+from apc_drake.hexarotor.rotation import quat_exp, quat_log, quat_multiply, quat_to_rotation
 
 NX = 16
 NE = 15
@@ -35,27 +35,6 @@ class E:
     th = slice(6, 9)
     bg = slice(9, 12)
     ba = slice(12, 15)
-
-
-def quat_exp(phi: np.ndarray) -> np.ndarray:
-    """exp of rotation vectors (...,3) -> unit quaternions (...,4)."""
-    phi = np.asarray(phi, float)
-    angle = np.linalg.norm(phi, axis=-1, keepdims=True)
-    half = 0.5 * angle
-    # sin(half)/angle, with its limit 1/2 at zero
-    k = np.where(angle > 1e-12, np.sin(half) / np.where(angle > 1e-12, angle, 1.0), 0.5)
-    return np.concatenate([np.cos(half), k * phi], axis=-1)
-
-
-def quat_log(q: np.ndarray) -> np.ndarray:
-    """log of unit quaternions (...,4) -> rotation vectors (...,3), shortest rotation."""
-    q = np.asarray(q, float)
-    q = np.where(q[..., :1] < 0.0, -q, q)
-    v = q[..., 1:]
-    s = np.linalg.norm(v, axis=-1, keepdims=True)
-    angle = 2.0 * np.arctan2(s, q[..., :1])
-    k = np.where(s > 1e-12, angle / np.where(s > 1e-12, s, 1.0), 2.0)
-    return k * v
 
 
 def retract(x: np.ndarray, d: np.ndarray) -> np.ndarray:

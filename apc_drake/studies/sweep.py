@@ -19,7 +19,9 @@ import time
 from pathlib import Path
 
 from apc_drake import io as aio
+from apc_drake.analysis.plots import plot_sweep_figures
 from apc_drake.config import ImpedanceConfig, Scenario, dump_scenario, load_scenario, validate
+from apc_drake.scenarios.run import run
 
 MASS_FACTORS = (0.1, 1.0, 10.0)
 DAMPING_RATIOS = (0.5, 1.0, 1.5)
@@ -55,8 +57,6 @@ def cell_scenario(base: Scenario, cell: Cell) -> Scenario:
 
 def _run_cell(args):
     base_yaml, cell, out = args   # YAML text: Drake's config types do not pickle
-    from apc_drake.scenarios.run import run
-
     t0 = time.perf_counter()
     base = load_scenario(data=base_yaml)
     result = run(cell_scenario(base, cell), out_dir=out, progress=False)
@@ -83,9 +83,8 @@ def run_sweep(base: Scenario, out_dir, jobs: int = 2, progress: bool = True) -> 
                       f" in {wall:.0f} s (elapsed {time.perf_counter() - t0:.0f} s)",
                       file=sys.stderr, flush=True)
     write_summary(results, out_dir, wall_time=time.perf_counter() - t0)
-    from apc_drake.analysis.plots import plot_sweep_figures
-
-    plot_sweep_figures(out_dir, base)
+    plot_sweep_figures(out_dir, base, MASS_FACTORS, DAMPING_RATIOS,
+                       lambda c, m, z: Cell(c, m, z).name)
     return results
 
 

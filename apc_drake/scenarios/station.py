@@ -1,0 +1,154 @@
+"""The hexarotor station: plant, propellers, actuators, sensors, estimator and force path
+as one Drake Diagram with named ports (as manipulation's ``MakeHardwareStation``); the
+caller wires a controller to it.
+
+.. pydrake_system::
+
+    name: hexarotor_station
+    input_ports:
+    - thrust_rate_command
+    - external_force
+    output_ports:
+    - estimated_state
+    - measured_force
+    - true_state
+    - true_force
+    - thrust
+    - plant_state
+    - contact_results
+    - query_object
+    - (with sensors) imu_measurement, imu_bias, mocap_sample, ft_wrench,
+      filtered_wrench, estimator_status, body_estimate, covariance, estimate_time
+
+Inputs: ``thrust_rate_command`` (6, N/s) to the rotor actuators; ``external_force`` (3,
+N, on the tool tip at E, in W; zero when unconnected is not allowed: connect a source).
+
+Outputs: ``estimated_state`` (13, ``[p_WE, v_WE, q_WB, w_WB_B]``) and ``measured_force``
+(3, N, W) are what a controller reads: with ``estimation: true`` the UKF estimate (IMU +
+motion capture) and the force path's filtered FT reading; with ``estimation: perfect``
+the station has no sensors and these two ports carry the truth.  ``true_state`` (13) is
+the plant's state in the same terms, ``true_force`` (3) the total environment force on
+the tool tip (contact plus ``external_force``), ``thrust`` (6, N) the rotor thrusts,
+``plant_state`` the MultibodyPlant state, ``contact_results`` and ``query_object`` for
+visualizers.  With a ``meshcat``, Drake's ``ApplyVisualizationConfig`` (the scenario's
+``visualization``) draws the plant, the wall and the contact forces in it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydrake.systems.framework import DiagramBuilder, LeafSystem
+from pydrake.visualization import ApplyVisualizationConfig
+
+from apc_drake.config import Scenario, uses_estimation
+from apc_drake.hexarotor.plant import add_hexarotor_plant
+from apc_drake.hexarotor.tool import ESTIMATED_STATE_SIZE, plant_state_to_tool_state
+from apc_drake.scenarios.contact import ToolContactForce
+from apc_drake.sensing.estimator import UkfEstimator, initial_nominal_state
+from apc_drake.sensing.ft import ForcePath, make_butterworth, make_ft_sensor
+from apc_drake.sensing.imu import make_imu
+from apc_drake.sensing.mocap import make_mocap
+
+STATION_OUTPUTS = ("estimated_state", "measured_force", "true_state", "true_force", "thrust")
+"""The outputs every station has, whatever its sensors."""
+
+
+class TrueState(LeafSystem):
+    """The plant's state in the controllers' terms.
+
+    .. pydrake_system::
+
+        name: TrueState
+        input_ports:
+        - plant_state
+        output_ports:
+        - state
+
+    ``state`` (13) = ``[p_WE, v_WE, q_WB, w_WB_B]`` from the free body's state and the
+    tool offset ``o_BE`` (m, in B).
+    """
+
+    def __init__(self, o_BE):
+        super().__init__()
+        self._o_BE = np.asarray(o_BE, float)
+        self.DeclareVectorInputPort("plant_state", 13)
+        self.DeclareVectorOutputPort("state", ESTIMATED_STATE_SIZE, self._calc)
+
+    def _calc(self, context, output):
+        output.SetFromVector(plant_state_to_tool_state(self.get_input_port(0).Eval(context),
+                                                       self._o_BE))
+
+
+def make_hexarotor_station(scenario: Scenario, meshcat=None):
+    """The station of ``scenario`` (see the module docstring).  Uses the sections
+    ``robot``, ``simulation``, ``wall``, ``estimation``, ``sensors`` and, with a
+    ``meshcat``, ``visualization``."""
+    sim, robot = scenario.simulation, scenario.robot
+    builder = DiagramBuilder()
+    hx = add_hexarotor_plant(builder, robot, sim.plant, scenario.wall, sim.initial_position,
+                             sim.initial_yaw_deg, sim.robot_model)
+    plant = hx.plant
+    builder.ExportInput(hx.actuators.get_input_port(), "thrust_rate_command")
+    force_in = builder.ExportInput(hx.force_applier.get_input_port(), "external_force")
+    true_state = builder.AddNamedSystem("true_state", TrueState(robot.tool_offset))
+    builder.Connect(plant.get_state_output_port(), true_state.get_input_port())
+    true_force = builder.AddNamedSystem("true_force", ToolContactForce(hx.tool_tip.index()))
+    builder.Connect(plant.get_contact_results_output_port(),
+                    true_force.GetInputPort("contact_results"))
+    builder.ConnectInput(force_in, true_force.GetInputPort("external_force"))
+
+    if uses_estimation(scenario):
+        se = scenario.sensors
+        imu = builder.AddNamedSystem("imu", make_imu(se.imu, hx.body,
+                                                     plant.gravity_field().gravity_vector()))
+        builder.Connect(plant.get_body_poses_output_port(), imu.GetInputPort("body_poses"))
+        builder.Connect(plant.get_body_spatial_velocities_output_port(),
+                        imu.GetInputPort("body_spatial_velocities"))
+        builder.Connect(plant.get_body_spatial_accelerations_output_port(),
+                        imu.GetInputPort("body_spatial_accelerations"))
+        mocap = builder.AddNamedSystem("mocap", make_mocap(se.mocap))
+        builder.Connect(plant.get_state_output_port(), mocap.GetInputPort("plant_state"))
+        ukf = builder.AddNamedSystem("ukf", UkfEstimator(
+            se.ukf, se.imu, se.mocap, initial_nominal_state(sim.initial_position,
+                                                            sim.initial_yaw_deg),
+            robot.tool_offset))
+        builder.Connect(imu.GetOutputPort("measurement"), ukf.GetInputPort("imu_measurement"))
+        builder.Connect(mocap.GetOutputPort("sample"), ukf.GetInputPort("mocap_sample"))
+        ft = builder.AddNamedSystem("ft_sensor", make_ft_sensor(se.ft))
+        builder.Connect(hx.ft_wrench.get_output_port(), ft.GetInputPort("wrench"))
+        butter = builder.AddNamedSystem("ft_butterworth", make_butterworth(se.ft))
+        builder.Connect(ft.GetOutputPort("wrench"), butter.get_input_port())
+        force_path = builder.AddNamedSystem("force_path", ForcePath(se.ft))
+        builder.Connect(butter.get_output_port(), force_path.GetInputPort("filtered_wrench"))
+        builder.Connect(ukf.GetOutputPort("estimated_state"),
+                        force_path.GetInputPort("estimated_state"))
+        builder.ExportOutput(ukf.GetOutputPort("estimated_state"), "estimated_state")
+        builder.ExportOutput(force_path.get_output_port(), "measured_force")
+        builder.ExportOutput(imu.GetOutputPort("measurement"), "imu_measurement")
+        builder.ExportOutput(imu.GetOutputPort("bias"), "imu_bias")
+        builder.ExportOutput(mocap.GetOutputPort("sample"), "mocap_sample")
+        builder.ExportOutput(ft.GetOutputPort("wrench"), "ft_wrench")
+        builder.ExportOutput(butter.get_output_port(), "filtered_wrench")
+        for name, port in (("estimator_status", "estimator_status"),
+                           ("body_estimate", "body_state"), ("covariance", "covariance"),
+                           ("estimate_time", "estimate_time")):
+            builder.ExportOutput(ukf.GetOutputPort(port), name)
+    else:
+        builder.ExportOutput(true_state.get_output_port(), "estimated_state")
+        builder.ExportOutput(true_force.get_output_port(), "measured_force")
+    builder.ExportOutput(true_state.get_output_port(), "true_state")
+    builder.ExportOutput(true_force.get_output_port(), "true_force")
+    builder.ExportOutput(hx.actuators.get_output_port(), "thrust")
+    builder.ExportOutput(plant.get_state_output_port(), "plant_state")
+    builder.ExportOutput(plant.get_contact_results_output_port(), "contact_results")
+    builder.ExportOutput(hx.scene_graph.get_query_output_port(), "query_object")
+    if meshcat is not None:
+        ApplyVisualizationConfig(scenario.visualization, builder, meshcat=meshcat)
+    diagram = builder.Build()
+    diagram.set_name("hexarotor_station")
+    return diagram
+
+
+def station_plant(station):
+    """The MultibodyPlant inside a station."""
+    return station.GetSubsystemByName("plant")

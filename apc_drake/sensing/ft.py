@@ -1,0 +1,119 @@
+"""The 6-axis force/torque sensor and the force path that turns its reading into the
+contact force the controllers use.
+
+The *sensor* (:func:`make_ft_sensor`) models only the sensor: it samples the
+``ft_sensor`` joint reaction (the wrench of the body on the tool tip at E, in E) at
+``ft.rate`` and adds Gaussian noise; its output is the raw noisy wrench in its own frame.
+
+The *force path* (on the estimation side, inside the station) filters that wrench with
+the 2nd-order Butterworth low-pass (:func:`make_butterworth`, a discrete Drake
+``LinearSystem`` at the sensor rate), then :class:`ForcePath` removes the tool tip's
+weight with the *estimated* attitude, applies the deadband per sensor axis and rotates
+the result to W: ``f_c = R_WB dead(-F_E - m_tip R_WB' g_W)``, the environment's force on
+the tip (quasi-static; E is aligned with B).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.signal
+from pydrake.common import RandomDistribution
+from pydrake.systems.framework import DiagramBuilder, LeafSystem
+from pydrake.systems.primitives import Adder, LinearSystem, MatrixGain, RandomSource, ZeroOrderHold
+
+from apc_drake.config import GRAVITY, FtConfig
+from apc_drake.hexarotor.rotation import quat_to_rotation
+from apc_drake.hexarotor.tool import ESTIMATED_STATE_SIZE
+
+
+def make_ft_sensor(ft: FtConfig) -> "Diagram":
+    """The FT sensor: input ``wrench`` (6, [torque; force] of the joint reaction in E),
+    output ``wrench`` (6, sampled at ``ft.rate`` with noise ``torque_noise``,
+    ``force_noise`` per axis, held between samples)."""
+    period = 1.0 / ft.rate
+    builder = DiagramBuilder()
+    sample = builder.AddNamedSystem("sample", ZeroOrderHold(period, 6))
+    builder.ExportInput(sample.get_input_port(), "wrench")
+    noise = builder.AddNamedSystem("noise", RandomSource(RandomDistribution.kGaussian, 6, period))
+    std = builder.AddNamedSystem("noise_std", MatrixGain(np.diag(
+        np.r_[np.full(3, ft.torque_noise), np.full(3, ft.force_noise)])))
+    builder.Connect(noise.get_output_port(), std.get_input_port())
+    out = builder.AddNamedSystem("reading", Adder(2, 6))
+    builder.Connect(sample.get_output_port(), out.get_input_port(0))
+    builder.Connect(std.get_output_port(), out.get_input_port(1))
+    builder.ExportOutput(out.get_output_port(), "wrench")
+    diagram = builder.Build()
+    diagram.set_name("ft_sensor")
+    return diagram
+
+
+def butterworth_state_space(ft: FtConfig):
+    """Discrete state-space (A, B, C, D) of the Butterworth low-pass for one channel."""
+    b, a = scipy.signal.butter(ft.order, ft.cutoff, btype="low", fs=ft.rate)
+    # tf2ss is pure polynomial algebra: b(z)/a(z) = C (zI - A)^-1 B + D
+    return scipy.signal.tf2ss(b, a)
+
+
+def make_butterworth(ft: FtConfig, channels: int = 6) -> LinearSystem:
+    """The Butterworth low-pass of every channel as one discrete Drake ``LinearSystem``
+    at the sensor rate (coefficients from ``scipy.signal.butter``)."""
+    A, B, C, D = butterworth_state_space(ft)
+    I = np.eye(channels)
+    return LinearSystem(np.kron(I, A), np.kron(I, B), np.kron(I, C), np.kron(I, D),
+                        time_period=1.0 / ft.rate)
+
+
+def deadband(u, width: float, mode: str) -> np.ndarray:
+    """Per-axis deadband (see :class:`apc_drake.config.FtConfig`): ``hard`` keeps values
+    beyond ``width`` unchanged, ``shifted`` moves them towards zero by ``width``."""
+    u = np.asarray(u, float)
+    if mode == "hard":
+        return np.where(np.abs(u) > width, u, 0.0)
+    if mode == "shifted":
+        return np.sign(u) * np.maximum(np.abs(u) - width, 0.0)
+    raise ValueError(f"deadband mode must be hard or shifted, got {mode!r}")
+
+
+class ForcePath(LeafSystem):
+    """Filtered FT wrench + estimated attitude -> the contact force on the tool tip in W.
+
+    .. pydrake_system::
+
+        name: ForcePath
+        input_ports:
+        - filtered_wrench
+        - estimated_state
+        output_ports:
+        - measured_force
+
+    ``filtered_wrench`` (6, [torque; force] in E); ``estimated_state`` (13, the
+    estimator's ``[p_WE, v_WE, q_WB, w_B]``); ``measured_force`` (3, N, in W), see the
+    module docstring.  A non-finite wrench or attitude gives zero force (no contact
+    information; the controller's own input check then sees finite values).  Direct
+    feedthrough: evaluated when the controller or a logger reads it.
+    """
+
+    def __init__(self, ft: FtConfig):
+        super().__init__()
+        self.width, self.mode = float(ft.deadband), ft.deadband_mode
+        deadband(0.0, self.width, self.mode)          # validates the mode
+        self.m_tip = float(ft.tool_mass)
+        self.DeclareVectorInputPort("filtered_wrench", 6)
+        self.DeclareVectorInputPort("estimated_state", ESTIMATED_STATE_SIZE)
+        self.DeclareVectorOutputPort("measured_force", 3, self._calc)
+
+    def force(self, wrench, q_WB) -> np.ndarray | None:
+        F = np.asarray(wrench, float)[3:6]
+        q = np.asarray(q_WB, float)
+        norm = float(np.sqrt(q @ q)) if np.all(np.isfinite(q)) else 0.0
+        if not (np.all(np.isfinite(F)) and norm > 0.5):
+            return None
+        R = quat_to_rotation(q / norm)
+        weight_E = R.T @ np.array([0.0, 0.0, -self.m_tip * GRAVITY])
+        f_E = -F - weight_E           # the environment's force on the tip, in E
+        return R @ deadband(f_E, self.width, self.mode)
+
+    def _calc(self, context, output):
+        f = self.force(self.get_input_port(0).Eval(context),
+                       np.asarray(self.get_input_port(1).Eval(context))[6:10])
+        output.SetFromVector(np.zeros(3) if f is None else f)

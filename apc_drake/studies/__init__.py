@@ -1,0 +1,1 @@
+"""Studies of many runs: the impedance sweep (and Monte Carlo), built on ``run()``."""
