@@ -295,6 +295,11 @@ class SimulationConfig:
     initial_yaw_deg: float = 0.0
     publish_period: float = 0.01
     """Logging period (s)."""
+    control_delay: float = 0.0
+    """Time from a controller update to the rotors acting on its command (s, a whole
+    number of plant steps; the control-path latency).  0: the command acts from the
+    instant it is computed, as the NMPC's prediction assumes.  The paper's solver takes
+    about 2.2 ms per step."""
     robot_model: str = "package://apc_drake/hexarotor.sdf"
     """SDFormat model of the hexarotor (links ``body`` and ``tool_tip``, fixed joint
     ``ft_sensor``); ``package://apc_drake/`` is this package's ``models/`` folder."""
@@ -476,6 +481,14 @@ def validate(s: Scenario) -> Scenario:
         raise ConfigError("simulation.plant.contact_model: only 'point' is supported (the "
                           f"tool-force readout uses point-pair results), got "
                           f"{sim.plant.contact_model!r}")
+    if not (np.isfinite(sim.control_delay) and sim.control_delay >= 0):
+        raise ConfigError(f"simulation.control_delay: must be finite and >= 0, got "
+                          f"{sim.control_delay}")
+    if sim.plant.time_step > 0:
+        steps = sim.control_delay / sim.plant.time_step
+        if abs(steps - round(steps)) > 1e-9:
+            raise ConfigError("simulation.control_delay: must be a whole number of plant "
+                              f"steps ({sim.plant.time_step:g} s), got {sim.control_delay:g} s")
     ctrl_steps = 1.0 / (n.rate * sim.plant.time_step)
     if abs(ctrl_steps - round(ctrl_steps)) > 1e-9:
         raise ConfigError("simulation.plant.time_step: the control period 1/nmpc.rate must be a "

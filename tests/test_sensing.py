@@ -220,3 +220,29 @@ def test_drake_blocks_reject_nan_and_say_so():
     np.testing.assert_allclose(path.get_output_port().Eval(c), [-3.0, 0.0, 0.0], atol=1e-12)
     path.GetInputPort("filtered_wrench").FixValue(c, [0, 0, 0, np.nan, 0, 0.2])
     np.testing.assert_array_equal(path.get_output_port().Eval(c), 0.0)
+
+
+def test_compiled_ukf_equals_the_numpy_reference(rng):
+    """The numba kernels of the filter against the NumPy reference, sample for sample."""
+    from apc_drake.sensing import ukf_kernels
+    from apc_drake.config import GRAVITY
+
+    assert ukf_kernels.GRAVITY == GRAVITY
+    x0 = np.zeros(16)
+    x0[2], x0[6] = 1.0, 1.0
+    a = Ukf(UkfConfig(), ImuConfig(), MocapConfig(), x0)
+    b = Ukf(UkfConfig(), ImuConfig(), MocapConfig(), x0)
+    for k in range(300):
+        gyro = rng.normal(size=3) * 0.2
+        accel = np.array([0.0, 0.0, GRAVITY]) + rng.normal(size=3) * 0.3
+        a.predict([(0.002, gyro, accel)])
+        b.predict([(0.002, gyro, accel)], compiled=False)
+        if k % 3 == 0:
+            p = a.x[0:3] + rng.normal(size=3) * 5e-4
+            q = quat_multiply(a.x[6:10], quat_exp(rng.normal(size=3) * 3e-3))
+            if k == 150:
+                p = p + 1.0                       # an outlier: both gates reject it
+            assert a.update_mocap(p, q) == b.update_mocap(p, q, compiled=False)
+    np.testing.assert_allclose(a.x, b.x, atol=1e-12)
+    np.testing.assert_allclose(a.P, b.P, atol=1e-15)
+    assert a.stats == b.stats and a.stats.mocap_rejected == 1

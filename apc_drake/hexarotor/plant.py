@@ -117,29 +117,42 @@ class RotorActuators(LeafSystem):
     the thrust is advanced by ``period * rate`` (exact for a held command) and clamped to
     [thrust_min, thrust_max].  ``thrust`` (6, N) is the discrete state; it starts at the
     hover thrusts (or ``initial_thrust``).  A non-finite command entry is treated as zero
-    rate for that rotor (hold the thrust).
+    rate for that rotor (hold the thrust).  With ``delay_steps`` a command acts that many
+    periods after it arrives (the control-path latency; zero-rate commands before).
     """
 
-    def __init__(self, robot: RobotConfig | RobotModel, period: float, initial_thrust=None):
+    def __init__(self, robot: RobotConfig | RobotModel, period: float, initial_thrust=None,
+                 delay_steps: int = 0):
         super().__init__()
         model = robot if isinstance(robot, RobotModel) else RobotModel.from_config(robot)
         self._robot = model
         self._period = float(period)
+        self._delay = int(delay_steps)
         gamma0 = model.hover_thrust if initial_thrust is None else np.asarray(initial_thrust)
         self.DeclareVectorInputPort("thrust_rate_command", NUM_ROTORS)
-        state = self.DeclareDiscreteState(np.clip(gamma0, model.thrust_min, model.thrust_max))
+        self._gamma = self.DeclareDiscreteState(np.clip(gamma0, model.thrust_min,
+                                                        model.thrust_max))
+        if self._delay:
+            # commands received but not yet acting, oldest first
+            self._pending = self.DeclareDiscreteState(np.zeros(NUM_ROTORS * self._delay))
         self.DeclarePeriodicDiscreteUpdateEvent(self._period, 0.0, self._update)
-        self.DeclareStateOutputPort("thrust", state)
+        self.DeclareStateOutputPort("thrust", self._gamma)
 
     def _update(self, context, discrete_state):
-        gamma = context.get_discrete_state_vector().value()
+        gamma = context.get_discrete_state(self._gamma).get_value()
         u = np.array(self.get_input_port(0).Eval(context), dtype=float)
+        if self._delay:
+            pending = context.get_discrete_state(self._pending).get_value().reshape(
+                self._delay, NUM_ROTORS)
+            discrete_state.get_mutable_vector(self._pending).SetFromVector(
+                np.vstack([pending[1:], u]).ravel())
+            u = pending[0].copy()
         u[~np.isfinite(u)] = 0.0
         lo, hi = self._robot.thrust_rate_bounds(gamma)
         u = np.clip(u, lo, hi)
         gamma_next = np.clip(gamma + self._period * u, self._robot.thrust_min,
                              self._robot.thrust_max)
-        discrete_state.set_value(gamma_next)
+        discrete_state.get_mutable_vector(self._gamma).SetFromVector(gamma_next)
 
 
 class ToolForceApplier(LeafSystem):
@@ -219,14 +232,15 @@ def add_hexarotor_plant(builder: DiagramBuilder, robot: RobotConfig,
                         plant_config: MultibodyPlantConfig, wall: WallConfig | None = None,
                         initial_position=(0.0, 0.0, 1.0), initial_yaw_deg: float = 0.0,
                         robot_model_url: str = HEXAROTOR_URL, initial_thrust=None,
-                        check_model: bool = True) -> HexarotorPlant:
+                        check_model: bool = True, control_delay: float = 0.0) -> HexarotorPlant:
     """Add the plant, rotors, actuators, the tool-force applier and the FT readout.
 
     ``robot`` gives the rotors and their limits; the mass properties come from the
     model at ``robot_model_url`` and, with ``check_model``, must agree with ``robot``
     (:func:`check_model_matches`).  The actuators step at the plant's time step (or
-    1 ms for a continuous plant).  Unconnected inputs left for the caller: ``actuators``
-    ``thrust_rate_command`` and ``force_applier`` ``force``.
+    1 ms for a continuous plant) and act on a command ``control_delay`` s after it
+    arrives (rounded to whole steps).  Unconnected inputs left for the caller:
+    ``actuators`` ``thrust_rate_command`` and ``force_applier`` ``force``.
     """
     model = RobotModel.from_config(robot)
     model.check_hover()
@@ -251,8 +265,8 @@ def add_hexarotor_plant(builder: DiagramBuilder, robot: RobotConfig,
     propeller = builder.AddNamedSystem("propellers", Propeller(propeller_infos(model,
                                                                                 body.index())))
     period = plant.time_step() if plant.time_step() > 0 else 1e-3
-    actuators = builder.AddNamedSystem("rotor_actuators",
-                                       RotorActuators(model, period, initial_thrust))
+    actuators = builder.AddNamedSystem("rotor_actuators", RotorActuators(
+        model, period, initial_thrust, delay_steps=int(round(control_delay / period))))
     applier = builder.AddNamedSystem("tool_force_applier", ToolForceApplier(tool_tip.index()))
     mux = builder.AddNamedSystem("applied_force_mux", ExternallyAppliedSpatialForceMultiplexer(2))
     ft = builder.AddNamedSystem("ft_wrench", FtSensorWrench(ft_joint.index()))

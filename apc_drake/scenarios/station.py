@@ -86,7 +86,8 @@ def make_hexarotor_station(scenario: Scenario, meshcat=None):
     sim, robot = scenario.simulation, scenario.robot
     builder = DiagramBuilder()
     hx = add_hexarotor_plant(builder, robot, sim.plant, scenario.wall, sim.initial_position,
-                             sim.initial_yaw_deg, sim.robot_model)
+                             sim.initial_yaw_deg, sim.robot_model,
+                             control_delay=sim.control_delay)
     plant = hx.plant
     builder.ExportInput(hx.actuators.get_input_port(), "thrust_rate_command")
     force_in = builder.ExportInput(hx.force_applier.get_input_port(), "external_force")

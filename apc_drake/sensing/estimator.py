@@ -39,7 +39,8 @@ from pydrake.systems.framework import LeafSystem
 
 from apc_drake.config import GRAVITY, ImuConfig, MocapConfig, UkfConfig
 from apc_drake.hexarotor.tool import ESTIMATED_STATE_SIZE, tool_state
-from apc_drake.sensing.ukf import NE, NX, Ukf, imu_step
+from apc_drake.sensing import ukf_kernels
+from apc_drake.sensing.ukf import NE, NX, Ukf
 
 ESTIMATOR_STATUS_FIELDS = ("imu_samples", "imu_rejected", "mocap_updates", "mocap_rejected")
 
@@ -125,7 +126,10 @@ class UkfEstimator(LeafSystem):
         dt = context.get_time() - aux[0]
         gyro, accel = aux[2:5], aux[5:8]
         if dt > 0.0:
-            x = imu_step(np.asarray(x)[None], gyro, accel, dt)[0]
+            propagated = np.empty(NX)
+            ukf_kernels.imu_step(np.asarray(x, float), np.asarray(gyro, float),
+                                 np.asarray(accel, float), float(dt), propagated)
+            x = propagated
         output.SetFromVector(tool_state(x[0:3], x[3:6], x[6:10], gyro - x[10:13], self.o_BE))
 
 

@@ -21,6 +21,7 @@ import numpy as np
 
 from apc_drake.config import GRAVITY, ImuConfig, MocapConfig, UkfConfig
 from apc_drake.hexarotor.rotation import quat_exp, quat_log, quat_multiply, quat_to_rotation
+from apc_drake.sensing import ukf_kernels
 
 NX = 16
 NE = 15
@@ -126,41 +127,62 @@ class Ukf:
         D = self._scale * L.T           # rows: sigma directions
         return np.vstack([np.zeros(NE), D, -D])
 
-    def predict(self, samples) -> int:
-        """Propagate through IMU samples ``[(dt, gyro (3), accel (3)), ...]`` (in order):
-        one unscented transform of the whole sequence (sigma points drawn once, pushed
-        through every sample), process noise for the total time added after.
-        Non-finite samples are skipped (counted in ``stats.imu_rejected``); returns the
-        number used."""
-        good = []
+    def predict(self, samples, compiled: bool = True) -> int:
+        """Propagate through IMU samples ``[(dt, gyro (3), accel (3)), ...]`` in order, one
+        unscented transform per sample (the compiled kernel of
+        :mod:`apc_drake.sensing.ukf_kernels`, or with ``compiled=False`` the NumPy
+        reference).  Non-finite samples are skipped (counted in ``stats.imu_rejected``);
+        returns the number used."""
+        used = 0
         for dt, gyro, accel in samples:
-            if np.isfinite(dt) and dt > 0 and np.all(np.isfinite(gyro)) \
-                    and np.all(np.isfinite(accel)):
-                good.append((dt, gyro, accel))
-            else:
+            gyro = np.asarray(gyro, float)
+            accel = np.asarray(accel, float)
+            if not (np.isfinite(dt) and dt > 0 and np.all(np.isfinite(gyro))
+                    and np.all(np.isfinite(accel))):
                 self.stats.imu_rejected += 1
-        if not good:
-            return 0
+                continue
+            if compiled:
+                self.x, self.P = ukf_kernels.ukf_predict(self.x, self.P, gyro, accel,
+                                                         float(dt), self.wm, self.wc,
+                                                         float(self._scale), self._q_rates)
+            else:
+                self._predict_reference(dt, gyro, accel)
+            used += 1
+        return used
+
+    def _predict_reference(self, dt, gyro, accel) -> None:
         Xs = retract(self.x[None, :], self._sigma_offsets())
-        total = 0.0
-        for dt, gyro, accel in good:
-            Xs = imu_step(Xs, gyro, accel, dt)
-            total += dt
+        Xs = imu_step(Xs, gyro, accel, dt)
         d = local(Xs[0:1], Xs)
         mean = self.wm @ d
         self.x = retract(Xs[0], mean)
         dev = d - mean
-        self.P = (dev.T * self.wc) @ dev + np.diag(self._q_rates * total)
-        return len(good)
+        self.P = (dev.T * self.wc) @ dev + np.diag(self._q_rates * dt)
 
-    def update_mocap(self, p_meas: np.ndarray, q_meas: np.ndarray) -> bool:
+    def update_mocap(self, p_meas: np.ndarray, q_meas: np.ndarray,
+                     compiled: bool = True) -> bool:
         """Fuse one motion-capture sample (p_WB, q_WB).  Rejects non-finite or outlying
         samples (counted) and returns whether the sample was used."""
+        p_meas = np.asarray(p_meas, float)
+        q_meas = np.asarray(q_meas, float)
+        if compiled:
+            self.x, self.P, code = ukf_kernels.ukf_update(
+                self.x, self.P, p_meas, q_meas, self.wm, self.wc, float(self._scale),
+                self.R_mocap, float(self.GATE))
+            used = code == 1
+        else:
+            used = self._update_reference(p_meas, q_meas)
+        if used:
+            self.stats.mocap_updates += 1
+        else:
+            self.stats.mocap_rejected += 1
+        return used
+
+    def _update_reference(self, p_meas, q_meas) -> bool:
         if not (np.all(np.isfinite(p_meas)) and np.all(np.isfinite(q_meas))
                 and np.linalg.norm(q_meas) > 0.5):
-            self.stats.mocap_rejected += 1
             return False
-        q_meas = np.asarray(q_meas, float) / np.linalg.norm(q_meas)
+        q_meas = q_meas / np.linalg.norm(q_meas)
         D = self._sigma_offsets()
         Xs = retract(self.x[None, :], D)
         conj = self.x[6:10] * np.array([1.0, -1.0, -1.0, -1.0])
@@ -171,12 +193,10 @@ class Ukf:
         C = (D.T * self.wc) @ dz
         nu = np.r_[p_meas, quat_log(quat_multiply(conj, q_meas))] - z_mean
         Sinv_nu = np.linalg.solve(S, nu)
-        if float(nu @ Sinv_nu) > self.GATE:
-            self.stats.mocap_rejected += 1
+        if not float(nu @ Sinv_nu) <= self.GATE:
             return False
         K = np.linalg.solve(S, C.T).T
         self.x = retract(self.x, K @ nu)
         self.P = self.P - K @ S @ K.T
         self.P = 0.5 * (self.P + self.P.T)
-        self.stats.mocap_updates += 1
         return True

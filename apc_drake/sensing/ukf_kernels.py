@@ -1,0 +1,283 @@
+"""Compiled (numba) kernels of the error-state UKF of :mod:`apc_drake.sensing.ukf`.
+
+The same algebra as the NumPy reference in :mod:`apc_drake.sensing.ukf` (the tests
+check that both agree to rounding): sigma points drawn in the 15-d error space and
+retracted onto the pose manifold, strapdown propagation through one IMU sample, the
+attitude mean taken in the tangent space, the motion-capture update with a chi-square
+gate.  Quaternions are Hamilton, w first; attitude errors act on the body side.
+
+Return codes of :func:`ukf_update`: 1 fused, 0 rejected by the gate, -1 not finite.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+GRAVITY = 9.81  # duplicated from config for the compiled code; a test checks they agree
+
+
+@njit(cache=True)
+def _qmul(a, b, out):
+    a0, a1, a2, a3 = a[0], a[1], a[2], a[3]
+    b0, b1, b2, b3 = b[0], b[1], b[2], b[3]
+    out[0] = a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3
+    out[1] = a0 * b1 + a1 * b0 + a2 * b3 - a3 * b2
+    out[2] = a0 * b2 - a1 * b3 + a2 * b0 + a3 * b1
+    out[3] = a0 * b3 + a1 * b2 - a2 * b1 + a3 * b0
+
+
+@njit(cache=True)
+def _qexp(phi, out):
+    angle = math.sqrt(phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2])
+    half = 0.5 * angle
+    k = math.sin(half) / angle if angle > 1e-12 else 0.5
+    out[0] = math.cos(half)
+    out[1] = k * phi[0]
+    out[2] = k * phi[1]
+    out[3] = k * phi[2]
+
+
+@njit(cache=True)
+def _qlog(q, out):
+    s, x, y, z = q[0], q[1], q[2], q[3]
+    if s < 0.0:
+        s, x, y, z = -s, -x, -y, -z
+    n = math.sqrt(x * x + y * y + z * z)
+    k = 2.0 * math.atan2(n, s) / n if n > 1e-12 else 2.0
+    out[0] = k * x
+    out[1] = k * y
+    out[2] = k * z
+
+
+@njit(cache=True)
+def _normalize4(q):
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    for i in range(4):
+        q[i] /= n
+
+
+@njit(cache=True)
+def _retract(x, d, out, tmp4a, tmp4b):
+    for i in range(6):
+        out[i] = x[i] + d[i]
+    _qexp(d[6:9], tmp4a)
+    _qmul(x[6:10], tmp4a, tmp4b)
+    _normalize4(tmp4b)
+    out[6:10] = tmp4b
+    for i in range(6):
+        out[10 + i] = x[10 + i] + d[9 + i]
+
+
+@njit(cache=True)
+def _local(x, y, out, tmp4a, tmp4b):
+    """y ⊟ x."""
+    for i in range(6):
+        out[i] = y[i] - x[i]
+    tmp4a[0] = x[6]
+    tmp4a[1] = -x[7]
+    tmp4a[2] = -x[8]
+    tmp4a[3] = -x[9]
+    _qmul(tmp4a, y[6:10], tmp4b)
+    _qlog(tmp4b, out[6:9])
+    for i in range(6):
+        out[9 + i] = y[10 + i] - x[10 + i]
+
+
+@njit(cache=True)
+def imu_step(x, gyro, accel, dt, out):
+    """Strapdown propagation of one nominal state (16) over one IMU sample into out."""
+    w0, w1, w2 = gyro[0] - x[10], gyro[1] - x[11], gyro[2] - x[12]
+    a0, a1, a2 = accel[0] - x[13], accel[1] - x[14], accel[2] - x[15]
+    s, qx, qy, qz = x[6], x[7], x[8], x[9]
+    d = s * s - (qx * qx + qy * qy + qz * qz)
+    # R(q) a_B (homogeneous form, unit q)
+    aw0 = (d + 2 * qx * qx) * a0 + 2 * (qx * qy - s * qz) * a1 + 2 * (qx * qz + s * qy) * a2
+    aw1 = 2 * (qy * qx + s * qz) * a0 + (d + 2 * qy * qy) * a1 + 2 * (qy * qz - s * qx) * a2
+    aw2 = 2 * (qz * qx - s * qy) * a0 + 2 * (qz * qy + s * qx) * a1 + (d + 2 * qz * qz) * a2
+    aw2 -= GRAVITY
+    out[0] = x[0] + x[3] * dt + 0.5 * aw0 * dt * dt
+    out[1] = x[1] + x[4] * dt + 0.5 * aw1 * dt * dt
+    out[2] = x[2] + x[5] * dt + 0.5 * aw2 * dt * dt
+    out[3] = x[3] + aw0 * dt
+    out[4] = x[4] + aw1 * dt
+    out[5] = x[5] + aw2 * dt
+    phi = np.empty(3)
+    phi[0], phi[1], phi[2] = w0 * dt, w1 * dt, w2 * dt
+    e = np.empty(4)
+    _qexp(phi, e)
+    qn = np.empty(4)
+    _qmul(x[6:10], e, qn)
+    _normalize4(qn)
+    out[6:10] = qn
+    out[10:16] = x[10:16]
+
+
+@njit(cache=True)
+def _cholesky(P, L):
+    """Lower Cholesky factor of a symmetric P into L; a non-positive pivot is replaced by
+    1e-12 (the covariance stays usable when rounding makes it slightly indefinite)."""
+    n = P.shape[0]
+    for j in range(n):
+        acc = 0.5 * (P[j, j] + P[j, j])
+        for k in range(j):
+            acc -= L[j, k] * L[j, k]
+        L[j, j] = math.sqrt(acc) if acc > 1e-24 else 1e-12
+        for i in range(j + 1, n):
+            acc = 0.5 * (P[i, j] + P[j, i])
+            for k in range(j):
+                acc -= L[i, k] * L[j, k]
+            L[i, j] = acc / L[j, j]
+        for i in range(j):
+            L[i, j] = 0.0
+
+
+@njit(cache=True)
+def _sigma_points(x, P, scale):
+    """The 2n+1 sigma points (rows, nominal states) of (x, P)."""
+    n = P.shape[0]
+    L = np.zeros((n, n))
+    _cholesky(P, L)
+    Xs = np.empty((2 * n + 1, 16))
+    Xs[0] = x
+    d = np.empty(n)
+    t4a = np.empty(4)
+    t4b = np.empty(4)
+    row = np.empty(16)
+    for j in range(n):
+        for i in range(n):
+            d[i] = scale * L[i, j]
+        _retract(x, d, row, t4a, t4b)
+        Xs[1 + j] = row
+        for i in range(n):
+            d[i] = -d[i]
+        _retract(x, d, row, t4a, t4b)
+        Xs[1 + n + j] = row
+    return Xs
+
+
+@njit(cache=True)
+def ukf_predict(x, P, gyro, accel, dt, wm, wc, scale, q_rates):
+    """One unscented propagation over an IMU sample held for ``dt``; returns (x, P)."""
+    n = P.shape[0]
+    m = 2 * n + 1
+    Xs = _sigma_points(x, P, scale)
+    Ys = np.empty((m, 16))
+    row = np.empty(16)
+    for k in range(m):
+        imu_step(Xs[k], gyro, accel, dt, row)
+        Ys[k] = row
+    D = np.empty((m, n))
+    t4a = np.empty(4)
+    t4b = np.empty(4)
+    dk = np.empty(n)
+    for k in range(m):
+        _local(Ys[0], Ys[k], dk, t4a, t4b)
+        D[k] = dk
+    mean = np.zeros(n)
+    for k in range(m):
+        for i in range(n):
+            mean[i] += wm[k] * D[k, i]
+    x_new = np.empty(16)
+    _retract(Ys[0], mean, x_new, t4a, t4b)
+    P_new = np.zeros((n, n))
+    for k in range(m):
+        for i in range(n):
+            di = D[k, i] - mean[i]
+            for j in range(n):
+                P_new[i, j] += wc[k] * di * (D[k, j] - mean[j])
+    for i in range(n):
+        P_new[i, i] += q_rates[i] * dt
+    return x_new, P_new
+
+
+@njit(cache=True)
+def ukf_update(x, P, p_meas, q_meas, wm, wc, scale, R_meas, gate):
+    """Fuse one motion-capture sample (p_WB, q_WB); returns (x, P, code)."""
+    for i in range(3):
+        if not np.isfinite(p_meas[i]):
+            return x, P, -1
+    qn = 0.0
+    for i in range(4):
+        if not np.isfinite(q_meas[i]):
+            return x, P, -1
+        qn += q_meas[i] * q_meas[i]
+    qn = math.sqrt(qn)
+    if qn < 0.5:
+        return x, P, -1
+    n = P.shape[0]
+    m = 2 * n + 1
+    L = np.zeros((n, n))
+    _cholesky(P, L)
+    Xs = _sigma_points(x, P, scale)
+    conj = np.empty(4)
+    conj[0], conj[1], conj[2], conj[3] = x[6], -x[7], -x[8], -x[9]
+    Z = np.empty((m, 6))
+    t4 = np.empty(4)
+    for k in range(m):
+        Z[k, 0:3] = Xs[k, 0:3]
+        _qmul(conj, Xs[k, 6:10], t4)
+        _qlog(t4, Z[k, 3:6])
+    z_mean = np.zeros(6)
+    for k in range(m):
+        for i in range(6):
+            z_mean[i] += wm[k] * Z[k, i]
+    S = R_meas.copy()
+    C = np.zeros((n, 6))
+    # sigma offsets in the error space: 0, +scale L[:, j], -scale L[:, j]
+    for k in range(m):
+        dz = Z[k] - z_mean
+        for i in range(6):
+            for j in range(6):
+                S[i, j] += wc[k] * dz[i] * dz[j]
+        if k == 0:
+            continue
+        j = (k - 1) % n
+        sign = 1.0 if k <= n else -1.0
+        for i in range(n):
+            off = sign * scale * L[i, j]
+            for c in range(6):
+                C[i, c] += wc[k] * off * dz[c]
+    qm = np.empty(4)
+    for i in range(4):
+        qm[i] = q_meas[i] / qn
+    nu = np.empty(6)
+    for i in range(3):
+        nu[i] = p_meas[i] - z_mean[i]
+    _qmul(conj, qm, t4)
+    lg = np.empty(3)
+    _qlog(t4, lg)
+    for i in range(3):
+        nu[3 + i] = lg[i] - z_mean[3 + i]
+    Sinv = np.linalg.inv(S)
+    d2 = 0.0
+    for i in range(6):
+        for j in range(6):
+            d2 += nu[i] * Sinv[i, j] * nu[j]
+    if not (d2 <= gate):
+        return x, P, 0
+    K = C @ Sinv
+    dx = K @ nu
+    x_new = np.empty(16)
+    t4b = np.empty(4)
+    _retract(x, dx, x_new, t4, t4b)
+    P_new = P - K @ S @ K.T
+    P_new = 0.5 * (P_new + P_new.T)
+    return x_new, P_new, 1
+
+
+def warm_up() -> None:
+    """Compile the kernels (or load them from numba's cache)."""
+    n = 15
+    x = np.zeros(16)
+    x[6] = 1.0
+    P = np.eye(n) * 1e-4
+    w = np.full(2 * n + 1, 1.0 / (2 * n + 1))
+    x1, P1 = ukf_predict(x, P, np.zeros(3), np.array([0.0, 0.0, GRAVITY]), 0.002, w, w,
+                         1.0, np.full(n, 1e-6))
+    ukf_update(x1, P1, np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), w, w, 1.0,
+               np.eye(6) * 1e-6, 40.0)
+    out = np.empty(16)
+    imu_step(x, np.zeros(3), np.zeros(3), 0.001, out)
