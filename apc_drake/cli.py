@@ -12,9 +12,16 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
+from apc_drake import threads
 
-from apc_drake.config import ConfigError, load_scenario
+try:
+    threads.configure_environment()   # one thread per process, before NumPy starts
+except ValueError:
+    pass                              # reported by main()
+
+import numpy as np  # noqa: E402
+
+from apc_drake.config import ConfigError, load_scenario  # noqa: E402
 
 
 def _load(args):
@@ -169,6 +176,11 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    try:
+        threads.thread_count()
+    except ValueError as exc:
+        print(f"apc: {exc}", file=sys.stderr)
+        return 2
     try:
         return args.func(args)
     except ConfigError as exc:

@@ -133,7 +133,7 @@ class NmpcConfig:
     """Back-end for the steps where a bound is active: "osqp" (Drake's OsqpSolver) or
     "clarabel" (Drake's ClarabelSolver).  Steps with no active bound are solved exactly
     by a Cholesky factorization either way (see apc_drake.nmpc.qp)."""
-    qp_max_iter: int = 100
+    qp_max_iter: int = 25
     """Iteration cap of OSQP on constrained steps.  OSQP's iterate is the starting point
     of the exact polish (apc_drake.nmpc.qp), which decides whether the step is accurate;
     hitting the cap is not by itself a failure."""

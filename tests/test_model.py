@@ -170,3 +170,17 @@ def test_one_rotation_convention_everywhere(rng):
     np.testing.assert_allclose(R @ [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], atol=1e-15)
     phi = rng.normal(size=(4, 3))
     np.testing.assert_allclose(quat_log(quat_exp(phi * 0.3)), phi * 0.3, atol=1e-12)
+
+
+def test_tool_helper_matches_the_batched_rotation(rng):
+    from apc_drake.hexarotor.tool import plant_state_to_tool_state
+    for _ in range(5):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        p, w_W, v = rng.normal(size=3), rng.normal(size=3), rng.normal(size=3)
+        o = np.array([0.4, 0.05, -0.1])
+        out = plant_state_to_tool_state(np.r_[q, p, w_W, v], o)
+        R = quat_to_rotation(q)
+        np.testing.assert_allclose(out[0:3], p + R @ o, atol=1e-14)
+        np.testing.assert_allclose(out[3:6], v + np.cross(w_W, R @ o), atol=1e-14)
+        np.testing.assert_allclose(out[10:13], R.T @ w_W, atol=1e-14)

@@ -266,15 +266,19 @@ def test_control_is_a_pure_function_of_memory_and_inputs():
     m = ctl.initial_memory()
     for _ in range(3):
         _, m, _ = ctl.control(m, x, refs)
-    snapshot = copy.deepcopy(m)
+    X_before, U_before = np.array(m.X), np.array(m.U)
     u1, m1, _ = ctl.control(m, x, refs)
     u2, m2, _ = NmpcController(ocp, 1 / 250).control(m, x, refs)
     np.testing.assert_array_equal(u1, u2)
     np.testing.assert_array_equal(m1.X, m2.X)
-    np.testing.assert_array_equal(m.X, snapshot.X)
-    assert m.steps == snapshot.steps and m1.steps == m.steps + 1
+    np.testing.assert_array_equal(m.X, X_before)
+    np.testing.assert_array_equal(m.U, U_before)
+    assert m1.steps == m.steps + 1
     with pytest.raises(dc.FrozenInstanceError):
         m.steps = 0
+    with pytest.raises(ValueError):
+        m.X[0, 0] = 1.0                     # the arrays are read-only too
+    assert copy.deepcopy(m) is m            # so Drake's Context copies can share it
 
 
 def test_thrust_dependent_rate_bounds_hold_at_every_node():

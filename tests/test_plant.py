@@ -227,3 +227,26 @@ def test_actuator_matches_analytic_ramp_and_holds_on_nan():
     np.testing.assert_allclose(gammas, expected, atol=1e-12)
     held = _run_actuator(robot, [np.full(6, np.nan)] * 3)
     np.testing.assert_allclose(held[-1], hover_thrusts(robot))
+
+
+def test_primitive_actuators_equal_the_leaf_system(rng):
+    """The Drake-primitive actuators (constant rate bounds) and RotorActuators give the
+    same thrusts under random commands that hit every limit."""
+    from apc_drake.hexarotor.plant import make_rotor_actuators
+    robot = RobotConfig()
+    # long pushes each way (0.5 s at up to 25 N/s: from hover to both thrust limits)
+    blocks = [np.tile(rng.uniform(-60, 60, 6) * sign, (500, 1)) for sign in (1, -1, 1, -1)]
+    commands = np.vstack(blocks + [rng.uniform(-60, 60, size=(500, 6))])
+    leaf = _run_actuator(robot, commands)
+    prim = make_rotor_actuators(robot, 1e-3)
+    assert not isinstance(prim, RotorActuators)
+    simulator = Simulator(prim)
+    context = simulator.get_mutable_context()
+    out = []
+    for k, u in enumerate(commands):
+        prim.get_input_port().FixValue(context, u)
+        simulator.AdvanceTo((k + 0.5) * 1e-3)
+        out.append(prim.get_output_port().Eval(context).copy())
+    np.testing.assert_allclose(np.array(out), leaf, atol=1e-12)
+    model = RobotModel.from_config(robot)
+    assert np.any(np.isclose(leaf, model.thrust_min)) and np.any(np.isclose(leaf, model.thrust_max))

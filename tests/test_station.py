@@ -149,3 +149,21 @@ def test_reset_and_rerun_of_a_context_gives_identical_commands():
     assert np.max(np.abs(commands[0])) > 0.1
     assert nmpc_systems(loop.controller)[0].memory(
         nmpc_systems(loop.controller)[0].GetMyContextFromRoot(ctx)).steps > 100
+
+
+def test_waypoint_trajectory_is_a_smooth_quintic_blend():
+    from apc_drake.scenarios.sources import WaypointTrajectory
+    wps = [[1.0, 0.4, 0.0, 1.0], [2.0, 0.6, 0.1, 1.0], [5.0, 0.6, 0.1, 0.7]]
+    traj = WaypointTrajectory(wps, [0.4, 0.0, 1.0])
+    t = np.linspace(0.0, 6.0, 6001)
+    p, v, a = traj.evaluate(t)
+    np.testing.assert_allclose(p[t <= 1.0], [[0.4, 0.0, 1.0]] * np.sum(t <= 1.0))
+    np.testing.assert_allclose(p[-1], [0.6, 0.1, 0.7])
+    mid = traj.evaluate([1.5])
+    np.testing.assert_allclose(mid[0][0], [0.5, 0.05, 1.0])
+    np.testing.assert_allclose(mid[1][0], 1.875 * np.array([0.2, 0.1, 0.0]) / 1.0)
+    # velocity and acceleration are the derivatives (finite differences) and continuous
+    dt = t[1] - t[0]
+    np.testing.assert_allclose(np.gradient(p, dt, axis=0)[1:-1], v[1:-1], atol=2e-4)
+    np.testing.assert_allclose(np.gradient(v, dt, axis=0)[1:-1], a[1:-1], atol=5e-3)
+    assert np.max(np.abs(np.diff(v, axis=0))) <= np.max(np.abs(a)) * dt * 1.01   # no jumps

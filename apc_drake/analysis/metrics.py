@@ -201,11 +201,13 @@ def estimation_errors(signals: dict) -> dict:
                               signals["imu_bias"])
     n = min(len(est.t), len(truth_plant.t), len(bias.t), len(signals["covariance"].t))
     # a log sample at t holds the estimate of the last update, made for estimate_time;
-    # compare with the truth at that time (the logs share their sample times)
+    # compare with the truth interpolated to that time
     t_est = signals["estimate_time"].data[:n, 0]
-    idx = np.clip(np.searchsorted(truth_plant.t, t_est - 1e-9), 0, len(truth_plant.t) - 1)
-    ps = truth_plant.data[idx]
-    truth = np.hstack([ps[:, 4:7], ps[:, 10:13], ps[:, 0:4], bias.data[idx]])
+    ps = np.column_stack([np.interp(t_est, truth_plant.t, truth_plant.data[:, j])
+                          for j in range(truth_plant.data.shape[1])])
+    ps[:, 0:4] /= np.linalg.norm(ps[:, 0:4], axis=1, keepdims=True)
+    b = np.column_stack([np.interp(t_est, bias.t, bias.data[:, j]) for j in range(6)])
+    truth = np.hstack([ps[:, 4:7], ps[:, 10:13], ps[:, 0:4], b])
     err = local(est.data[:n], truth)
     P = signals["covariance"].data[:n].reshape(n, NE, NE)
     nees = np.einsum("ni,ni->n", err, np.linalg.solve(P, err[..., None])[..., 0])

@@ -79,9 +79,11 @@ class RobotModel:
         J = np.diag(np.asarray(robot.inertia, float))
         wrench = np.array([0.0, 0.0, robot.mass * GRAVITY, 0.0, 0.0, 0.0])
         hover = np.linalg.solve(np.vstack([G_f, G_tau]), wrench)
-        return RobotModel(config=robot, mass=float(robot.mass), J=J, J_inv=np.linalg.inv(J),
-                          o_BE=np.asarray(robot.tool_offset, float), G_f=G_f, G_tau=G_tau,
-                          p_BP=p, z_BP=z, kappa=kappa, X_BP=tuple(X),
+        c = np.ascontiguousarray      # the compiled kernels take C-ordered arrays
+        return RobotModel(config=robot, mass=float(robot.mass), J=c(J),
+                          J_inv=c(np.linalg.inv(J)), o_BE=c(np.asarray(robot.tool_offset, float)),
+                          G_f=c(G_f), G_tau=c(G_tau), p_BP=c(p), z_BP=c(z), kappa=c(kappa),
+                          X_BP=tuple(X),
                           thrust_min=robot.thrust_coefficient * robot.rotor_speed_min ** 2,
                           thrust_max=robot.thrust_coefficient * robot.rotor_speed_max ** 2,
                           hover_thrust=hover)

@@ -35,6 +35,21 @@ def _mm(A, B):
 
 
 @njit(cache=True)
+def _mm_into(A, B, C):
+    """C = A @ B (C preallocated), skipping the zeros of A."""
+    n, k = A.shape
+    m = B.shape[1]
+    for i in range(n):
+        for j in range(m):
+            C[i, j] = 0.0
+        for p in range(k):
+            a = A[i, p]
+            if a != 0.0:
+                for j in range(m):
+                    C[i, j] += a * B[p, j]
+
+
+@njit(cache=True)
 def _mv(A, v):
     n, k = A.shape
     out = np.zeros(n)
@@ -189,6 +204,194 @@ def dynamics(x, u, m, J, J_inv, G_f, G_tau, o, jac, A, da, dwd):
 
 
 @njit(cache=True)
+def _d_rot_times_into(q, v, sign, out):
+    """In-place :func:`_d_rot_times`."""
+    s, r0, r1, r2 = q[0], q[1], q[2], q[3]
+    v0, v1, v2 = v[0], v[1], v[2]
+    out[0, 0] = 2.0 * s * v0 + sign * 2.0 * (r1 * v2 - r2 * v1)
+    out[1, 0] = 2.0 * s * v1 + sign * 2.0 * (r2 * v0 - r0 * v2)
+    out[2, 0] = 2.0 * s * v2 + sign * 2.0 * (r0 * v1 - r1 * v0)
+    rv = r0 * v0 + r1 * v1 + r2 * v2
+    k = -sign * 2.0 * s
+    out[0, 1] = -2.0 * v0 * r0 + 2.0 * r0 * v0 + 2.0 * rv
+    out[0, 2] = -2.0 * v0 * r1 + 2.0 * r0 * v1 - k * v2
+    out[0, 3] = -2.0 * v0 * r2 + 2.0 * r0 * v2 + k * v1
+    out[1, 1] = -2.0 * v1 * r0 + 2.0 * r1 * v0 + k * v2
+    out[1, 2] = -2.0 * v1 * r1 + 2.0 * r1 * v1 + 2.0 * rv
+    out[1, 3] = -2.0 * v1 * r2 + 2.0 * r1 * v2 - k * v0
+    out[2, 1] = -2.0 * v2 * r0 + 2.0 * r2 * v0 - k * v1
+    out[2, 2] = -2.0 * v2 * r1 + 2.0 * r2 * v1 + k * v0
+    out[2, 3] = -2.0 * v2 * r2 + 2.0 * r2 * v2 + 2.0 * rv
+
+
+@njit(cache=True)
+def accelerations_into(x, m, J, J_inv, G_f, G_tau, o, jac, a, wd, da, dwd, R, D34, T3):
+    """Allocation-free eq. 2a/2b: writes a, wd (3) and, with ``jac``, da, dwd (3x22).
+    Scratch: R (3x3), D34 (3x4), T3 (3x3)."""
+    q0, q1, q2, q3 = x[6], x[7], x[8], x[9]
+    w0, w1, w2 = x[10], x[11], x[12]
+    f0, f1, f2 = x[19], x[20], x[21]
+    o0, o1, o2 = o[0], o[1], o[2]
+    d = q0 * q0 - (q1 * q1 + q2 * q2 + q3 * q3)
+    R[0, 0] = d + 2.0 * q1 * q1
+    R[0, 1] = 2.0 * (q1 * q2 - q0 * q3)
+    R[0, 2] = 2.0 * (q1 * q3 + q0 * q2)
+    R[1, 0] = 2.0 * (q2 * q1 + q0 * q3)
+    R[1, 1] = d + 2.0 * q2 * q2
+    R[1, 2] = 2.0 * (q2 * q3 - q0 * q1)
+    R[2, 0] = 2.0 * (q3 * q1 - q0 * q2)
+    R[2, 1] = 2.0 * (q3 * q2 + q0 * q1)
+    R[2, 2] = d + 2.0 * q3 * q3
+    # R^T f
+    g0 = R[0, 0] * f0 + R[1, 0] * f1 + R[2, 0] * f2
+    g1 = R[0, 1] * f0 + R[1, 1] * f1 + R[2, 1] * f2
+    g2 = R[0, 2] * f0 + R[1, 2] * f1 + R[2, 2] * f2
+    Jw0 = J[0, 0] * w0 + J[0, 1] * w1 + J[0, 2] * w2
+    Jw1 = J[1, 0] * w0 + J[1, 1] * w1 + J[1, 2] * w2
+    Jw2 = J[2, 0] * w0 + J[2, 1] * w1 + J[2, 2] * w2
+    # tau = -w x Jw + G_tau gamma + o x R^T f
+    t0 = -(w1 * Jw2 - w2 * Jw1) + (o1 * g2 - o2 * g1)
+    t1 = -(w2 * Jw0 - w0 * Jw2) + (o2 * g0 - o0 * g2)
+    t2 = -(w0 * Jw1 - w1 * Jw0) + (o0 * g1 - o1 * g0)
+    fb0 = 0.0
+    fb1 = 0.0
+    fb2 = 0.0
+    for j in range(6):
+        gj = x[13 + j]
+        t0 += G_tau[0, j] * gj
+        t1 += G_tau[1, j] * gj
+        t2 += G_tau[2, j] * gj
+        fb0 += G_f[0, j] * gj
+        fb1 += G_f[1, j] * gj
+        fb2 += G_f[2, j] * gj
+    wd0 = J_inv[0, 0] * t0 + J_inv[0, 1] * t1 + J_inv[0, 2] * t2
+    wd1 = J_inv[1, 0] * t0 + J_inv[1, 1] * t1 + J_inv[1, 2] * t2
+    wd2 = J_inv[2, 0] * t0 + J_inv[2, 1] * t1 + J_inv[2, 2] * t2
+    wd[0], wd[1], wd[2] = wd0, wd1, wd2
+    # w x o, then a_B = G_f gamma / m + wd x o + w x (w x o)
+    wo0 = w1 * o2 - w2 * o1
+    wo1 = w2 * o0 - w0 * o2
+    wo2 = w0 * o1 - w1 * o0
+    aB0 = fb0 / m + (wd1 * o2 - wd2 * o1) + (w1 * wo2 - w2 * wo1)
+    aB1 = fb1 / m + (wd2 * o0 - wd0 * o2) + (w2 * wo0 - w0 * wo2)
+    aB2 = fb2 / m + (wd0 * o1 - wd1 * o0) + (w0 * wo1 - w1 * wo0)
+    a[0] = R[0, 0] * aB0 + R[0, 1] * aB1 + R[0, 2] * aB2 + f0 / m
+    a[1] = R[1, 0] * aB0 + R[1, 1] * aB1 + R[1, 2] * aB2 + f1 / m
+    a[2] = R[2, 0] * aB0 + R[2, 1] * aB1 + R[2, 2] * aB2 + f2 / m - GRAVITY
+    if not jac:
+        return
+    # JSo = J_inv [o]x  (T3)
+    for i in range(3):
+        T3[i, 0] = J_inv[i, 1] * o2 - J_inv[i, 2] * o1
+        T3[i, 1] = -J_inv[i, 0] * o2 + J_inv[i, 2] * o0
+        T3[i, 2] = J_inv[i, 0] * o1 - J_inv[i, 1] * o0
+    for i in range(3):
+        for j in range(22):
+            dwd[i, j] = 0.0
+    # d wd / dq = JSo d(R^T f)/dq
+    fv = x[19:22]
+    _d_rot_times_into(x[6:10], fv, -1.0, D34)
+    for i in range(3):
+        for j in range(4):
+            dwd[i, 6 + j] = T3[i, 0] * D34[0, j] + T3[i, 1] * D34[1, j] + T3[i, 2] * D34[2, j]
+    # d wd / dw = J_inv ([Jw]x - [w]x J)
+    for j in range(3):
+        # column j of [Jw]x - [w]x J
+        if j == 0:
+            c0, c1, c2 = 0.0, Jw2, -Jw1
+        elif j == 1:
+            c0, c1, c2 = -Jw2, 0.0, Jw0
+        else:
+            c0, c1, c2 = Jw1, -Jw0, 0.0
+        e0, e1, e2 = J[0, j], J[1, j], J[2, j]
+        c0 -= w1 * e2 - w2 * e1
+        c1 -= w2 * e0 - w0 * e2
+        c2 -= w0 * e1 - w1 * e0
+        for i in range(3):
+            dwd[i, 10 + j] = J_inv[i, 0] * c0 + J_inv[i, 1] * c1 + J_inv[i, 2] * c2
+    for i in range(3):
+        for j in range(6):
+            dwd[i, 13 + j] = (J_inv[i, 0] * G_tau[0, j] + J_inv[i, 1] * G_tau[1, j]
+                              + J_inv[i, 2] * G_tau[2, j])
+        # d wd / df = JSo R^T
+        for j in range(3):
+            dwd[i, 19 + j] = T3[i, 0] * R[j, 0] + T3[i, 1] * R[j, 1] + T3[i, 2] * R[j, 2]
+    # daB = -[o]x dwd, plus the w and gamma terms; then da = R daB + d(R aB)/dq + I/m on f
+    wdoto = w0 * o0 + w1 * o1 + w2 * o2
+    for j in range(22):
+        c0, c1, c2 = dwd[0, j], dwd[1, j], dwd[2, j]
+        # -[o]x c = c x o
+        b0 = c1 * o2 - c2 * o1
+        b1 = c2 * o0 - c0 * o2
+        b2 = c0 * o1 - c1 * o0
+        if 10 <= j < 13:
+            k = j - 10
+            wk, ok = w0 if k == 0 else (w1 if k == 1 else w2), o0 if k == 0 else (o1 if k == 1 else o2)
+            # blk = w o^T - 2 o w^T + (w.o) I, column k
+            b0 += w0 * ok - 2.0 * o0 * wk
+            b1 += w1 * ok - 2.0 * o1 * wk
+            b2 += w2 * ok - 2.0 * o2 * wk
+            if k == 0:
+                b0 += wdoto
+            elif k == 1:
+                b1 += wdoto
+            else:
+                b2 += wdoto
+        elif 13 <= j < 19:
+            b0 += G_f[0, j - 13] / m
+            b1 += G_f[1, j - 13] / m
+            b2 += G_f[2, j - 13] / m
+        da[0, j] = R[0, 0] * b0 + R[0, 1] * b1 + R[0, 2] * b2
+        da[1, j] = R[1, 0] * b0 + R[1, 1] * b1 + R[1, 2] * b2
+        da[2, j] = R[2, 0] * b0 + R[2, 1] * b1 + R[2, 2] * b2
+    T3[0, 0], T3[0, 1], T3[0, 2] = aB0, aB1, aB2       # reuse as the a_B vector
+    _d_rot_times_into(x[6:10], T3[0], 1.0, D34)
+    for i in range(3):
+        for j in range(4):
+            da[i, 6 + j] += D34[i, j]
+        da[i, 19 + i] += 1.0 / m
+
+
+@njit(cache=True)
+def dynamics_into(x, u, m, J, J_inv, G_f, G_tau, o, jac, xdot, A, da, dwd, a, wd, R, D34,
+                  T3):
+    """Allocation-free :func:`dynamics`: writes xdot (22) and, with ``jac``, A (22x22)."""
+    accelerations_into(x, m, J, J_inv, G_f, G_tau, o, jac, a, wd, da, dwd, R, D34, T3)
+    s, r0, r1, r2 = x[6], x[7], x[8], x[9]
+    w0, w1, w2 = x[10], x[11], x[12]
+    for i in range(3):
+        xdot[i] = x[3 + i]
+        xdot[3 + i] = a[i]
+        xdot[10 + i] = wd[i]
+        xdot[19 + i] = 0.0                                        # eq. 4
+    xdot[6] = -0.5 * (r0 * w0 + r1 * w1 + r2 * w2)                # eq. 2c
+    xdot[7] = 0.5 * (s * w0 + r1 * w2 - r2 * w1)
+    xdot[8] = 0.5 * (s * w1 + r2 * w0 - r0 * w2)
+    xdot[9] = 0.5 * (s * w2 + r0 * w1 - r1 * w0)
+    for i in range(6):
+        xdot[13 + i] = u[i]                                       # eq. 3
+    if not jac:
+        return
+    for i in range(22):
+        for j in range(22):
+            A[i, j] = 0.0
+    for i in range(3):
+        A[i, 3 + i] = 1.0
+        for j in range(22):
+            A[3 + i, j] = da[i, j]
+            A[10 + i, j] = dwd[i, j]
+    A[6, 7], A[6, 8], A[6, 9] = -0.5 * w0, -0.5 * w1, -0.5 * w2
+    A[6, 10], A[6, 11], A[6, 12] = -0.5 * r0, -0.5 * r1, -0.5 * r2
+    A[7, 6], A[8, 6], A[9, 6] = 0.5 * w0, 0.5 * w1, 0.5 * w2
+    A[7, 8], A[7, 9] = 0.5 * w2, -0.5 * w1
+    A[8, 7], A[8, 9] = -0.5 * w2, 0.5 * w0
+    A[9, 7], A[9, 8] = 0.5 * w1, -0.5 * w0
+    A[7, 10], A[7, 11], A[7, 12] = 0.5 * s, -0.5 * r2, 0.5 * r1
+    A[8, 10], A[8, 11], A[8, 12] = 0.5 * r2, 0.5 * s, -0.5 * r0
+    A[9, 10], A[9, 11], A[9, 12] = -0.5 * r1, 0.5 * r0, 0.5 * s
+
+
+@njit(cache=True)
 def rk4_steps(Xs, Us, h, m, J, J_inv, G_f, G_tau, o, jac, Xn, Ax, Bu):
     """One RK4 step (input held) per row, then quaternion renormalization.
 
@@ -196,43 +399,114 @@ def rk4_steps(Xs, Us, h, m, J, J_inv, G_f, G_tau, o, jac, Xn, Ax, Bu):
     including the derivative of the normalization.
     """
     n = Xs.shape[0]
-    I = np.eye(22)
-    Bc = np.zeros((22, 6))
-    for i in range(6):
-        Bc[13 + i, i] = 1.0
+    D2 = np.empty((22, 22))
+    D3 = np.empty((22, 22))
+    D4 = np.empty((22, 22))
+    Ak = np.empty((22, 22))
+    E2 = np.empty((22, 6))
+    E3 = np.empty((22, 6))
+    E4 = np.empty((22, 6))
+    Bk = np.empty((22, 6))
+    Nq = np.empty((4, 4))
+    col = np.empty(4)
     A1 = np.empty((22, 22))
     A2 = np.empty((22, 22))
     A3 = np.empty((22, 22))
     A4 = np.empty((22, 22))
     da = np.empty((3, 22))
     dwd = np.empty((3, 22))
+    k1 = np.empty(22)
+    k2 = np.empty(22)
+    k3 = np.empty(22)
+    k4 = np.empty(22)
+    xs = np.empty(22)
+    xn = np.empty(22)
+    av = np.empty(3)
+    wv = np.empty(3)
+    Rm = np.empty((3, 3))
+    D34 = np.empty((3, 4))
+    T3 = np.empty((3, 3))
+    qh = np.empty(4)
     for k in range(n):
-        x = Xs[k].copy()
-        u = Us[k].copy()
-        k1 = dynamics(x, u, m, J, J_inv, G_f, G_tau, o, jac, A1, da, dwd)
-        k2 = dynamics(x + 0.5 * h * k1, u, m, J, J_inv, G_f, G_tau, o, jac, A2, da, dwd)
-        k3 = dynamics(x + 0.5 * h * k2, u, m, J, J_inv, G_f, G_tau, o, jac, A3, da, dwd)
-        k4 = dynamics(x + h * k3, u, m, J, J_inv, G_f, G_tau, o, jac, A4, da, dwd)
-        xn = x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-        q = xn[6:10].copy()
-        nq = np.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-        qh = q / nq
-        xn[6:10] = qh
-        Xn[k] = xn
+        x = Xs[k]
+        u = Us[k]
+        dynamics_into(x, u, m, J, J_inv, G_f, G_tau, o, jac, k1, A1, da, dwd, av, wv, Rm, D34, T3)
+        for i in range(22):
+            xs[i] = x[i] + 0.5 * h * k1[i]
+        dynamics_into(xs, u, m, J, J_inv, G_f, G_tau, o, jac, k2, A2, da, dwd, av, wv, Rm, D34, T3)
+        for i in range(22):
+            xs[i] = x[i] + 0.5 * h * k2[i]
+        dynamics_into(xs, u, m, J, J_inv, G_f, G_tau, o, jac, k3, A3, da, dwd, av, wv, Rm, D34, T3)
+        for i in range(22):
+            xs[i] = x[i] + h * k3[i]
+        dynamics_into(xs, u, m, J, J_inv, G_f, G_tau, o, jac, k4, A4, da, dwd, av, wv, Rm, D34, T3)
+        for i in range(22):
+            xn[i] = x[i] + h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+        nq = np.sqrt(xn[6] * xn[6] + xn[7] * xn[7] + xn[8] * xn[8] + xn[9] * xn[9])
+        for i in range(4):
+            qh[i] = xn[6 + i] / nq
+            xn[6 + i] = qh[i]
+        for i in range(22):
+            Xn[k, i] = xn[i]
         if jac:
-            dk1x = A1
-            dk2x = _mm(A2, I + 0.5 * h * dk1x)
-            dk3x = _mm(A3, I + 0.5 * h * dk2x)
-            dk4x = _mm(A4, I + h * dk3x)
-            dk1u = Bc
-            dk2u = 0.5 * h * _mm(A2, dk1u) + Bc
-            dk3u = 0.5 * h * _mm(A3, dk2u) + Bc
-            dk4u = h * _mm(A4, dk3u) + Bc
-            Ak = I + h / 6.0 * (dk1x + 2.0 * dk2x + 2.0 * dk3x + dk4x)
-            Bk = h / 6.0 * (dk1u + 2.0 * dk2u + 2.0 * dk3u + dk4u)
-            Nq = (np.eye(4) - np.outer(qh, qh)) / nq   # d(q/|q|)/dq
-            Ak[6:10, :] = _mm(Nq, Ak[6:10, :])
-            Bk[6:10, :] = _mm(Nq, Bk[6:10, :])
+            # dk2x = A2 (I + h/2 dk1x), dk3x = A3 (I + h/2 dk2x), dk4x = A4 (I + h dk3x)
+            _mm_into(A2, A1, D2)
+            for i in range(22):
+                for j in range(22):
+                    D2[i, j] = A2[i, j] + 0.5 * h * D2[i, j]
+            _mm_into(A3, D2, D3)
+            for i in range(22):
+                for j in range(22):
+                    D3[i, j] = A3[i, j] + 0.5 * h * D3[i, j]
+            _mm_into(A4, D3, D4)
+            for i in range(22):
+                for j in range(22):
+                    D4[i, j] = A4[i, j] + h * D4[i, j]
+                    Ak[i, j] = h / 6.0 * (A1[i, j] + 2.0 * D2[i, j] + 2.0 * D3[i, j] + D4[i, j])
+                Ak[i, i] += 1.0
+            # inputs only drive the thrusts: A @ Bc = A[:, 13:19]
+            for i in range(22):
+                for j in range(6):
+                    E2[i, j] = 0.5 * h * A2[i, 13 + j]
+            for j in range(6):
+                E2[13 + j, j] += 1.0
+            _mm_into(A3, E2, E3)
+            for i in range(22):
+                for j in range(6):
+                    E3[i, j] *= 0.5 * h
+            for j in range(6):
+                E3[13 + j, j] += 1.0
+            _mm_into(A4, E3, E4)
+            for i in range(22):
+                for j in range(6):
+                    E4[i, j] *= h
+            for j in range(6):
+                E4[13 + j, j] += 1.0
+            for i in range(22):
+                for j in range(6):
+                    Bk[i, j] = h / 6.0 * (2.0 * E2[i, j] + 2.0 * E3[i, j] + E4[i, j])
+            for j in range(6):
+                Bk[13 + j, j] += h / 6.0          # dk1u = Bc
+            # the normalization q / |q|: rows 6..9 times (I - qh qh') / |q|
+            for i in range(4):
+                for j in range(4):
+                    Nq[i, j] = ((1.0 if i == j else 0.0) - qh[i] * qh[j]) / nq
+            for j in range(22):
+                for i in range(4):
+                    col[i] = Ak[6 + i, j]
+                for i in range(4):
+                    acc = 0.0
+                    for p in range(4):
+                        acc += Nq[i, p] * col[p]
+                    Ak[6 + i, j] = acc
+            for j in range(6):
+                for i in range(4):
+                    col[i] = Bk[6 + i, j]
+                for i in range(4):
+                    acc = 0.0
+                    for p in range(4):
+                        acc += Nq[i, p] * col[p]
+                    Bk[6 + i, j] = acc
             Ax[k] = Ak
             Bu[k] = Bk
 

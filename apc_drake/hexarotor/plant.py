@@ -35,6 +35,8 @@ from pydrake.multibody.plant import (AddMultibodyPlant, ExternallyAppliedSpatial
                                      ExternallyAppliedSpatialForceMultiplexer,
                                      MultibodyPlantConfig, Propeller)
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
+from pydrake.systems.primitives import (Adder, ConstantVectorSource, Gain, Saturation,
+                                        ZeroOrderHold)
 
 from apc_drake.config import ConfigError, RobotConfig, WallConfig
 from apc_drake.hexarotor.allocation import NUM_ROTORS, RobotModel, propeller_infos
@@ -155,6 +157,49 @@ class RotorActuators(LeafSystem):
         discrete_state.get_mutable_vector(self._gamma).SetFromVector(gamma_next)
 
 
+def make_rotor_actuators(robot: RobotConfig | RobotModel, period: float, initial_thrust=None,
+                         delay_steps: int = 0):
+    """The rotor actuators.  With constant thrust-rate bounds and no delay, the same update
+    as :class:`RotorActuators`, ``gamma+ = clip(gamma + period clip(u, lo, hi), g_min,
+    g_max)``, built from Drake primitives (a ``ZeroOrderHold`` holding the thrust offset
+    from its initial value, ``Saturation``, ``Gain``, ``Adder``) so that no Python runs at
+    the plant rate; otherwise (thrust-dependent bounds from rotor acceleration limits, or
+    a control-path delay) the :class:`RotorActuators` LeafSystem.  A non-finite command
+    reaches the thrust in the primitive version (the run monitor then reports a
+    non-finite state); the controllers never send one.  Ports as :class:`RotorActuators`."""
+    model = robot if isinstance(robot, RobotModel) else RobotModel.from_config(robot)
+    if model.config.rotor_acceleration_limits or delay_steps:
+        return RotorActuators(model, period, initial_thrust, delay_steps)
+    gamma0 = np.clip(model.hover_thrust if initial_thrust is None else
+                     np.asarray(initial_thrust, float), model.thrust_min, model.thrust_max)
+    lo, hi = (np.full(NUM_ROTORS, float(v)) for v in model.config.thrust_rate_limits)
+    builder = DiagramBuilder()
+    held = builder.AddNamedSystem("thrust_offset", ZeroOrderHold(period, NUM_ROTORS))
+    initial = builder.AddNamedSystem("initial_thrust", ConstantVectorSource(gamma0))
+    negated = builder.AddNamedSystem("minus_initial_thrust", ConstantVectorSource(-gamma0))
+    thrust = builder.AddNamedSystem("thrust", Adder(2, NUM_ROTORS))
+    builder.Connect(held.get_output_port(), thrust.get_input_port(0))
+    builder.Connect(initial.get_output_port(), thrust.get_input_port(1))
+    rate = builder.AddNamedSystem("rate_limits", Saturation(lo, hi))
+    builder.ExportInput(rate.get_input_port(), "thrust_rate_command")
+    step = builder.AddNamedSystem("step", Gain(float(period), NUM_ROTORS))
+    builder.Connect(rate.get_output_port(), step.get_input_port())
+    advanced = builder.AddNamedSystem("advanced", Adder(2, NUM_ROTORS))
+    builder.Connect(thrust.get_output_port(), advanced.get_input_port(0))
+    builder.Connect(step.get_output_port(), advanced.get_input_port(1))
+    limits = builder.AddNamedSystem("thrust_limits", Saturation(
+        np.full(NUM_ROTORS, model.thrust_min), np.full(NUM_ROTORS, model.thrust_max)))
+    builder.Connect(advanced.get_output_port(), limits.get_input_port())
+    offset = builder.AddNamedSystem("next_offset", Adder(2, NUM_ROTORS))
+    builder.Connect(limits.get_output_port(), offset.get_input_port(0))
+    builder.Connect(negated.get_output_port(), offset.get_input_port(1))
+    builder.Connect(offset.get_output_port(), held.get_input_port())
+    builder.ExportOutput(thrust.get_output_port(), "thrust")
+    diagram = builder.Build()
+    diagram.set_name("rotor_actuators")
+    return diagram
+
+
 class ToolForceApplier(LeafSystem):
     """A force at the tool tip E, given in W, as an ``ExternallyAppliedSpatialForce``.
 
@@ -177,12 +222,15 @@ class ToolForceApplier(LeafSystem):
             "spatial_forces", lambda: Value([ExternallyAppliedSpatialForce()]), self._calc)
 
     def _calc(self, context, output):
-        f = self.get_input_port(0).Eval(context)
+        f = np.asarray(self.get_input_port(0).Eval(context), float)
         applied = ExternallyAppliedSpatialForce()
         applied.body_index = self._body_index
-        applied.p_BoBq_B = np.zeros(3)
-        applied.F_Bq_W = SpatialForce(np.zeros(3), np.asarray(f, float))
+        applied.p_BoBq_B = _ZERO3
+        applied.F_Bq_W = SpatialForce(_ZERO3, f)
         output.set_value([applied])
+
+
+_ZERO3 = np.zeros(3)
 
 
 class FtSensorWrench(LeafSystem):
@@ -222,7 +270,7 @@ class HexarotorPlant:
     tool_tip: object
     ft_joint: object
     propeller: Propeller
-    actuators: RotorActuators
+    actuators: object        # RotorActuators or its Drake-primitive equivalent
     force_applier: ToolForceApplier
     ft_wrench: FtSensorWrench
     model: RobotModel
@@ -265,7 +313,7 @@ def add_hexarotor_plant(builder: DiagramBuilder, robot: RobotConfig,
     propeller = builder.AddNamedSystem("propellers", Propeller(propeller_infos(model,
                                                                                 body.index())))
     period = plant.time_step() if plant.time_step() > 0 else 1e-3
-    actuators = builder.AddNamedSystem("rotor_actuators", RotorActuators(
+    actuators = builder.AddNamedSystem("rotor_actuators", make_rotor_actuators(
         model, period, initial_thrust, delay_steps=int(round(control_delay / period))))
     applier = builder.AddNamedSystem("tool_force_applier", ToolForceApplier(tool_tip.index()))
     mux = builder.AddNamedSystem("applied_force_mux", ExternallyAppliedSpatialForceMultiplexer(2))

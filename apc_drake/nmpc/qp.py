@@ -43,11 +43,21 @@ import enum
 
 import numpy as np
 import scipy.linalg
+import scipy.linalg.blas
+import scipy.linalg.lapack
 from pydrake.solvers import (ClarabelSolver, MathematicalProgram, OsqpSolver, SolutionResult,
                              SolverOptions)
 
 from apc_drake.nmpc import active_set
 
+FAST_PATH_MAX_RATIO = 1e6
+"""Largest ratio of the Cholesky factor's diagonal entries for the fast factorization
+(see :meth:`CondensedQpSolver._factor`); beyond it, QR."""
+REFINEMENT_STEPS = 2
+"""Most refinement steps of the semi-normal equations on the fast path: each multiplies
+the error by about cond(M)^2 eps, below 1e-2 on the fast path; they stop once a step
+changes the solution by less than 1e-7 relative (one step on the recorded QPs, which
+then agree with QR to 1e-7)."""
 MAX_ACTIVE_SET_ITERATIONS = 1000
 """Iterations of the compiled active-set method per round."""
 
@@ -93,7 +103,7 @@ class QpSolution:
 BACKENDS = {"osqp": OsqpSolver, "clarabel": ClarabelSolver}
 """Drake solvers for the constrained steps, by ``nmpc.qp_solver`` name."""
 
-_OSQP_DEFAULTS = {"eps_abs": 1e-4, "eps_rel": 1e-4, "max_iter": 100, "polishing": 0,
+_OSQP_DEFAULTS = {"eps_abs": 1e-4, "eps_rel": 1e-4, "max_iter": 25, "polishing": 0,
                   "verbose": 0, "check_termination": 5}
 _CLARABEL_DEFAULTS = {"max_iter": 200, "tol_gap_abs": 1e-9, "tol_gap_rel": 1e-9,
                       "tol_feas": 1e-9}
@@ -118,6 +128,7 @@ class CondensedQpSolver:
         self.n, self.m_t = n, m
         # all inequality rows stacked: [A_t; I]
         self.A = np.vstack([self.A_t, np.eye(n)])
+        self._diag = np.diag_indices(n)
         self.prog = MathematicalProgram()
         self.du = self.prog.NewContinuousVariables(n, "du")
         self._cost = self.prog.AddQuadraticCost(np.eye(n), np.zeros(n), self.du, is_convex=True)
@@ -140,7 +151,7 @@ class CondensedQpSolver:
         for key, value in values.items():
             self.options.SetOption(sid, key, value)
         self.stats = {"unconstrained": 0, "hot_start": 0, "active_set": 0, "failed": 0,
-                      "backend_not_solved": 0, "stable_refinement": 0}
+                      "backend_not_solved": 0, "stable_refinement": 0, "fast_factor": 0}
         """Counts of solves by path: ``unconstrained`` (exact Cholesky), ``hot_start``
         (the previous working set verified), ``active_set`` (OSQP, then the verified
         active-set refinement), ``failed`` (any status that is not ok);
@@ -148,12 +159,14 @@ class CondensedQpSolver:
         "solved" (iteration cap, "solved inaccurate", ...) before the refinement."""
 
     # ------------------------------------------------------------------ public
-    def solve(self, M, c, lo_t, hi_t, lo_u, hi_u, working=()) -> QpSolution:
+    def solve(self, M, c, lo_t, hi_t, lo_u, hi_u, working=(), identity_tail: float | None = None
+              ) -> QpSolution:
         """Solve the QP with objective ``||M du + c||^2`` (so ``H = M'M``, ``g = M'c``)
         and the bounds ``lo_t <= A_t du <= hi_t``, ``lo_u <= du <= hi_u``.
 
         ``working`` is the hot start: the ``QpSolution.working`` of the previous step's
-        QP (pairs ``(row, side)``, side +1 upper, -1 lower).  The solver keeps no memory
+        QP (pairs ``(row, side)``, side +1 upper, -1 lower).  ``identity_tail = s`` says
+        that the last n rows of ``M`` are ``s I`` (the input cost; saves work).  The solver keeps no memory
         between calls (the controller does), so the same data give the same result.
 
         The Hessian is never formed for the exact paths: a QR factorization of
@@ -165,21 +178,16 @@ class CondensedQpSolver:
         if not (np.all(np.isfinite(M)) and np.all(np.isfinite(c))):
             self.stats["failed"] += 1
             return QpSolution(None, QpStatus.NON_FINITE)
-        lo = np.r_[lo_t, lo_u]
-        hi = np.r_[hi_t, hi_u]
+        lo = np.concatenate((lo_t, lo_u))
+        hi = np.concatenate((hi_t, hi_u))
         if np.any(lo > hi + PRIMAL_TOL) or np.any(np.isnan(lo)) or np.any(np.isnan(hi)):
             self.stats["failed"] += 1
             return QpSolution(None, QpStatus.INFEASIBLE)
-        Raug = scipy.linalg.qr(np.column_stack([M, c]), mode="r", check_finite=False)[0]
-        n = self.n
-        R = np.ascontiguousarray(Raug[:n, :n])
-        gt = np.ascontiguousarray(Raug[:n, n])
-        diag = np.abs(np.diag(R))
-        if diag.min() <= 1e-13 * diag.max():
+        R, gt, du, fast = self._factor(M, c, identity_tail=identity_tail)
+        if du is None:
             self.stats["failed"] += 1
             return QpSolution(None, QpStatus.NOT_CONVEX)
         # 1. the exact unconstrained minimizer
-        du = -scipy.linalg.solve_triangular(R, gt, check_finite=False)
         self._unconstrained = du
         Adu = self.A @ du
         if np.all(Adu >= lo - PRIMAL_TOL) and np.all(Adu <= hi + PRIMAL_TOL):
@@ -187,12 +195,24 @@ class CondensedQpSolver:
             return QpSolution(du, QpStatus.OK_UNCONSTRAINED)
         # 2. hot start: the working set of the previous constrained step, solved exactly
         self._M, self._c, self._lo, self._hi = M, c, lo, hi
+        self._fast_R, self._fast_gt = (R, gt) if fast else (None, None)
         previous = dict(working)
         if previous:
+            if fast:
+                # well conditioned: the subproblem in z = R du with the Cholesky factor
+                du, lam = _eqp_zspace(R, gt, self.A, lo, hi, previous)
+                if du is not None and self._kkt_signs(du, previous, lam):
+                    self.stats["hot_start"] += 1
+                    return QpSolution(du, QpStatus.OK_CONSTRAINED, 0, 0, _pairs(previous))
             du, _, verdict = self._verified_eqp(previous)
             if verdict == _VERIFIED:
                 self.stats["hot_start"] += 1
                 return QpSolution(du, QpStatus.OK_CONSTRAINED, 0, 0, _pairs(previous))
+        if fast:               # the constrained path works with the QR factor
+            R, gt, _, _ = self._qr(M, c)
+            if R is None:
+                self.stats["failed"] += 1
+                return QpSolution(None, QpStatus.NOT_CONVEX)
         # 3. OSQP on the persistent program
         self._cost.evaluator().UpdateCoefficients(R.T @ R, R.T @ gt, 0.0, is_convex=True)
         self._thrust.evaluator().set_bounds(lo_t, hi_t)
@@ -219,15 +239,59 @@ class CondensedQpSolver:
         self.stats["active_set" if sol.status.ok else "failed"] += 1
         return sol
 
+    def _factor(self, M, c, fast: bool = True, identity_tail: float | None = None):
+        """(R, gt, du, fast): the Cholesky factor ``R`` of ``H = M'M``, ``gt = R^-T M'c``,
+        the unconstrained minimizer, and whether the fast path gave them; du is None if H
+        is numerically singular.
+
+        Fast path: ``H`` by a symmetric rank-k update and its Cholesky factorization, the
+        minimizer by the semi-normal equations with :data:`REFINEMENT_STEPS` steps of
+        refinement on ``M`` (measured on recorded QPs: within 1e-7 of the QR solution at
+        a fifth of its cost).  When the factor's diagonal spans more than :data:`FAST_PATH_MAX_RATIO`
+        (cond(M) near 1e7 and above, as at a wall impact) or the factorization fails,
+        the QR factorization of ``[M | c]`` is used instead; so is it for the factor a
+        constrained step needs."""
+        n = self.n
+        if not fast:
+            return self._qr(M, c)
+        # H = M'M; when the last n rows of M are s * I (the input cost), s^2 I is cheaper
+        if identity_tail is not None:
+            H = scipy.linalg.blas.dsyrk(1.0, M[:-n], trans=1, lower=0)
+            H[self._diag] += identity_tail ** 2
+        else:
+            H = scipy.linalg.blas.dsyrk(1.0, M, trans=1, lower=0)
+        Rc, info = scipy.linalg.lapack.dpotrf(H, lower=0, clean=1)
+        if info == 0:
+            d = np.abs(np.diag(Rc))
+            if d.min() > 0.0 and d.max() <= FAST_PATH_MAX_RATIO * d.min():
+                g = M.T @ c
+                du = -scipy.linalg.lapack.dpotrs(Rc, g, lower=0)[0]
+                for _ in range(REFINEMENT_STEPS):
+                    step = scipy.linalg.lapack.dpotrs(Rc, M.T @ (M @ du + c), lower=0)[0]
+                    du = du - step
+                    if np.max(np.abs(step)) <= 1e-7 * max(1.0, float(np.max(np.abs(du)))):
+                        break
+                gt = scipy.linalg.lapack.dtrtrs(Rc, g, lower=0, trans=1)[0]
+                self.stats["fast_factor"] += 1
+                return Rc, gt, du, True
+        return self._qr(M, c)
+
+    def _qr(self, M, c):
+        n = self.n
+        Raug = scipy.linalg.qr(np.column_stack([M, c]), mode="r", check_finite=False)[0]
+        R = np.ascontiguousarray(Raug[:n, :n])
+        gt = np.ascontiguousarray(Raug[:n, n])
+        diag = np.abs(np.diag(R))
+        if diag.min() <= 1e-13 * diag.max():
+            return None, None, None, False
+        return R, gt, -scipy.linalg.solve_triangular(R, gt, check_finite=False), False
+
     def _refine(self, R, gt, du_osqp, y, iterations, previous: dict):
-        """OSQP's active set verified exactly, else the compiled primal active-set method
-        from OSQP's point made feasible; every candidate is verified by
-        :meth:`_verified_eqp`.  ``previous``: the previous step's working set."""
+        """The compiled primal active-set method from OSQP's point made feasible, seeded
+        with OSQP's active set and ``previous`` (the previous step's working set); its
+        result is verified by :meth:`_verified_eqp`."""
         A, lo, hi = self.A, self._lo, self._hi
         guess = _active_set(A @ du_osqp, y, lo, hi)
-        du, _, verdict = self._verified_eqp(guess)
-        if verdict == _VERIFIED:
-            return QpSolution(du, QpStatus.OK_CONSTRAINED, iterations, 0, _pairs(guess))
         N = self.n // self.nu
         x0, feasible = active_set.feasible_point(np.ascontiguousarray(du_osqp), lo, hi, N,
                                                  self.nu, self.h)
@@ -262,14 +326,22 @@ class CondensedQpSolver:
                               _pairs(working))
         return QpSolution(x0, QpStatus.INACCURATE, iterations, its + more)
 
-    def _stable_active_set(self, x, working: dict, max_iter: int = 100):
+    def _stable_active_set(self, x, working: dict, max_iter: int = 300):
         """The primal active-set method of :mod:`apc_drake.nmpc.active_set` with every
         subproblem solved by :meth:`_verified_eqp` (numpy).  ``x`` feasible, ``working``
         tight at ``x``.  Returns (du, working, iterations, verified)."""
         A, lo, hi = self.A, self._lo, self._hi
         working = dict(working)
         leaving = None
+        seen = set()
         for it in range(1, max_iter + 1):
+            key = frozenset(working.items())
+            if key in seen and leaving is None:
+                # the same working set again without a drop in between: rounding has
+                # made the method cycle (seen only on QPs near the limit of double
+                # precision); stop rather than spin
+                return x, working, it, False
+            seen.add(key)
             if working:
                 du, worst, verdict = self._verified_eqp(working, check_feasible=False)
                 if verdict == _DEPENDENT:
@@ -308,6 +380,14 @@ class CondensedQpSolver:
                 working[i] = 1 if Ap[i] > 0 else -1
         return x, working, max_iter, False
 
+    def _kkt_signs(self, du, working: dict, lam) -> bool:
+        """Every bound holds at ``du`` and every multiplier of the working rows pushes
+        the right way (stationarity holds by construction of the subproblem)."""
+        if not (np.all(np.isfinite(du)) and self._feasible(du)):
+            return False
+        signed = lam * np.array([working[i] for i in sorted(working)], float)
+        return bool(signed.min() >= -DUAL_TOL * max(1.0, float(np.max(np.abs(lam)))))
+
     def _feasible(self, x) -> bool:
         Ax = self.A @ x
         tol = PRIMAL_TOL * np.maximum(1.0, np.maximum(np.abs(self._lo), np.abs(self._hi)))
@@ -339,8 +419,11 @@ class CondensedQpSolver:
         Q1, Q2 = Q[:, :m], Q[:, m:]
         x_p = Q1 @ scipy.linalg.solve_triangular(R1, b, trans="T", check_finite=False)
         if m < n:
-            MZ = M @ Q2
-            y = np.linalg.lstsq(MZ, -(M @ x_p + c), rcond=None)[0]
+            Qz, Rz = scipy.linalg.qr(M @ Q2, mode="economic", check_finite=False)
+            dz = np.abs(np.diag(Rz))
+            if dz.min() <= 1e-14 * dz.max():
+                return None, None, _DEPENDENT
+            y = scipy.linalg.solve_triangular(Rz, -(Qz.T @ (M @ x_p + c)), check_finite=False)
             du = x_p + Q2 @ y
         else:
             du = x_p
@@ -362,6 +445,25 @@ class CondensedQpSolver:
 
 
 _VERIFIED, _WRONG_SIGN, _INFEASIBLE_POINT, _NOT_STATIONARY, _DEPENDENT = range(5)
+
+
+def _eqp_zspace(R, gt, A, lo, hi, working: dict):
+    """The QP with the ``working`` rows at their bounds, solved in ``z = R du`` with the
+    Cholesky factor (cheap; accurate when ``R`` is well conditioned).  Returns (du,
+    multipliers in the order of ``sorted(working)``) or (None, None)."""
+    rows = sorted(working)
+    b = np.array([hi[i] if working[i] > 0 else lo[i] for i in rows])
+    if not np.all(np.isfinite(b)):
+        return None, None
+    W = scipy.linalg.solve_triangular(R, A[rows].T, trans="T", check_finite=False).T
+    S = W @ W.T
+    try:
+        lam = scipy.linalg.cho_solve(scipy.linalg.cho_factor(S, check_finite=False),
+                                     -b - W @ gt, check_finite=False)
+    except np.linalg.LinAlgError:
+        return None, None
+    du = -scipy.linalg.solve_triangular(R, gt + W.T @ lam, check_finite=False)
+    return du, lam
 
 
 def _pairs(working: dict) -> tuple:

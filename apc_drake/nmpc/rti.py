@@ -86,6 +86,7 @@ class RtiSolver:
             settings = {"max_iter": int(cfg.qp_max_iter)}
         self.qp = CondensedQpSolver(N, nu, h, cfg.qp_solver, settings)
         self.input_weight = float(cfg.input_weight)
+        self._tail = np.sqrt(self.input_weight) * np.eye(self.nU)
         self.qp_observer = None
         """When set, a callable that receives every QP of this solver as a dict (``M``,
         ``c``, the bounds, the solution ``du`` and its ``status``) - for tests and
@@ -98,8 +99,10 @@ class RtiSolver:
                                       np.ascontiguousarray(C), np.ascontiguousarray(r), ocp.nu)
         # objective || M du + c ||^2: the weighted residuals and the input cost
         s = np.sqrt(self.input_weight)
-        M = np.vstack([L, s * np.eye(L.shape[1])])
-        c_ls = np.r_[l, s * Ug.reshape(-1)]
+        M = np.empty((L.shape[0] + L.shape[1], L.shape[1]))
+        M[:L.shape[0]] = L
+        M[L.shape[0]:] = self._tail
+        c_ls = np.concatenate((l, s * Ug.reshape(-1)))
         tmin, tmax = ocp.thrust_bounds()
         gam = Xg[1:, X.gamma] + c[1:, X.gamma]
         lo, hi = ocp.rate_bounds(Xg[:-1, X.gamma])
@@ -126,7 +129,8 @@ class RtiSolver:
         M, c_ls, lo_t, hi_t, lo_u, hi_u, S, c = self._condense(x0, Xg, Ug, Fx, A, B, C, r)
         t2 = time.perf_counter()
         # --- QP
-        sol = self.qp.solve(M, c_ls, lo_t, hi_t, lo_u, hi_u, working)
+        sol = self.qp.solve(M, c_ls, lo_t, hi_t, lo_u, hi_u, working,
+                            identity_tail=np.sqrt(self.input_weight))
         t3 = time.perf_counter()
         if self.qp_observer is not None:
             self.qp_observer(dict(M=M, c=c_ls, lo_t=lo_t, hi_t=hi_t, lo_u=lo_u, hi_u=hi_u,
@@ -191,6 +195,17 @@ class NmpcMemory:
     inaccurate: int
     consecutive_failures: int
     steps: int
+
+    def __post_init__(self):
+        for name in ("X", "U", "chi", "command"):
+            value = getattr(self, name)
+            if value is not None:
+                value.setflags(write=False)      # immutable, so it can be shared
+
+    def __deepcopy__(self, memo):
+        # Drake copies abstract state when it copies a Context; this value never changes
+        # after construction (frozen fields, read-only arrays), so sharing it is a copy
+        return self
 
 
 @dc.dataclass(frozen=True)
@@ -261,7 +276,7 @@ class NmpcController:
         x0[X.q] /= np.linalg.norm(x0[X.q])
         chi_force = None
         if ocp.use_impedance:
-            x0 = np.r_[x0, chi]
+            x0 = np.concatenate((x0, chi))
             chi_force = (chi.copy(), x0[X.f].copy())
         if m.X is None:
             Xg, Ug = initial_guess(ocp, x0)

@@ -58,10 +58,11 @@ def reference_source(scenario: Scenario) -> ReferenceSource:
 
 
 def build_closed_loop(scenario: Scenario, prediction_log_period: float = 0.1,
-                      meshcat=None) -> ClosedLoop:
+                      meshcat=None, log_signals: bool = True) -> ClosedLoop:
     """Build the diagram of ``scenario``; loggers record the signals in :data:`LOG_SIGNALS`
-    that the scenario has.  With a ``pydrake.geometry.Meshcat`` the station draws itself
-    there (``ApplyVisualizationConfig``)."""
+    that the scenario has (none with ``log_signals=False``).  With a
+    ``pydrake.geometry.Meshcat`` the station draws itself there
+    (``ApplyVisualizationConfig``)."""
     builder = DiagramBuilder()
     station = builder.AddNamedSystem("station", make_hexarotor_station(scenario, meshcat))
     force = builder.AddNamedSystem("external_force", make_force_source(scenario.external_force))
@@ -78,6 +79,8 @@ def build_closed_loop(scenario: Scenario, prediction_log_period: float = 0.1,
     log_period = scenario.simulation.publish_period
 
     def log(name, port, period_s):
+        if not log_signals:
+            return
         logger = LogVectorOutput(port, builder, period_s)
         logger.set_name(f"log_{name}")
         loggers[name] = logger
@@ -110,7 +113,7 @@ def build_closed_loop(scenario: Scenario, prediction_log_period: float = 0.1,
     if uses_estimation(scenario):
         for name in ("estimated_state", "body_estimate", "covariance", "estimate_time",
                      "estimator_status", "plant_state", "imu_bias"):
-            log(name, station.GetOutputPort(name), period)
+            log(name, station.GetOutputPort(name), log_period)
         log("measured_force", station.GetOutputPort("measured_force"), log_period)
     diagram = builder.Build()
     diagram.set_name(f"closed_loop_{scenario.name}")

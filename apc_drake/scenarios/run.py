@@ -20,17 +20,23 @@ from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
 from pydrake.systems.framework import EventStatus
 
 from apc_drake import io as aio
+from apc_drake import threads
 from apc_drake.analysis.metrics import (compute_metrics, contact_metrics, estimation_metrics,
                                         solve_time_table)
 from apc_drake.analysis.plots import plot_run
 from apc_drake.analysis.signals import Signal, load_signals, save_signals  # noqa: F401
-from apc_drake.config import Scenario, dump_scenario, validate
+from apc_drake.config import (ImpedanceConfig, ImuConfig, MocapConfig, NmpcConfig, RobotConfig,
+                              Scenario, UkfConfig, dump_scenario, validate)
 from apc_drake.control.blocks import SOLVER_STATUS_FIELDS, TIMING_FIELDS, nmpc_systems
 from apc_drake.hexarotor import kernels
 from apc_drake.hexarotor.allocation import RobotModel
 from apc_drake.nmpc import active_set
+from apc_drake.nmpc.ocp import OcpModel, hover_reference
+from apc_drake.nmpc.rti import NmpcController
 from apc_drake.scenarios.build import build_closed_loop
-from apc_drake.sensing.estimator import ESTIMATOR_STATUS_FIELDS
+from apc_drake.sensing import ukf_kernels
+from apc_drake.sensing.estimator import ESTIMATOR_STATUS_FIELDS, initial_nominal_state
+from apc_drake.sensing.ukf import Ukf
 
 STATE_COLUMNS = ["p_WE_x", "p_WE_y", "p_WE_z", "v_WE_x", "v_WE_y", "v_WE_z",
                  "q_w", "q_x", "q_y", "q_z", "w_x", "w_y", "w_z"]
@@ -90,12 +96,38 @@ def check_scenario(scenario: Scenario) -> Scenario:
 
 
 def warm_up() -> None:
-    """Compile (or load from numba's cache) every compiled kernel before a run."""
+    """Compile (or load from numba's cache) every compiled kernel before a run, for every
+    signature the loop uses: the kernels' own warm-ups, then a few steps of both NMPCs
+    (unconstrained and constrained QPs) and of the UKF through the same code paths as a
+    run (``tests/test_compile.py`` checks that a run compiles nothing after this)."""
     kernels.warm_up()
     active_set.warm_up()
+    ukf_kernels.warm_up()
+    robot = RobotConfig()
+    model = RobotModel.from_config(robot)
+    nmpc = NmpcConfig()
+    for use_impedance in (True, False):
+        ocp = OcpModel(robot, nmpc, ImpedanceConfig(), use_impedance)
+        controller = NmpcController(ocp, 1.0 / nmpc.rate)
+        memory = controller.initial_memory()
+        x = np.zeros(22)
+        x[0:3] = [0.4, 0.0, 1.0]
+        x[6] = 1.0
+        x[13:19] = model.hover_thrust
+        refs = hover_reference(x[0:3], ocp.N + 1)
+        for offset in (0.0, 0.0, 0.5, 0.5):      # unconstrained, then rate bounds active
+            x[0] = 0.4 + offset
+            _, memory, _ = controller.control(memory, x, refs)
+    ukf = Ukf(UkfConfig(), ImuConfig(), MocapConfig(), initial_nominal_state([0, 0, 1], 0.0))
+    ukf.predict([(0.002, np.zeros(3), np.array([0.0, 0.0, 9.81]))])
+    ukf.update_mocap(np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0, 0.0]))
+    propagated = np.empty(16)
+    ukf_kernels.imu_step(np.array(ukf.x), np.zeros(3), np.zeros(3), 0.001, propagated)
 
 
 COS_MAX_TILT = np.cos(np.deg2rad(60.0))
+CRASH_CHECK_PERIOD = 0.005
+"""Seconds between two crash checks of the run monitor."""
 
 
 def _crash_reason(plant_state: np.ndarray, floor: float) -> str | None:
@@ -158,8 +190,13 @@ def run(scenario: Scenario, out_dir: str | Path | None = None, progress: bool = 
     next_report = [0.1 * duration]
     t_wall0 = time.perf_counter()
 
+    check = {"next": 0.0}
+
     def monitor(root_context):
         t = root_context.get_time()
+        if t < check["next"] and t < duration - 1e-9:
+            return EventStatus.Succeeded()
+        check["next"] = t + CRASH_CHECK_PERIOD
         plant_context = plant.GetMyContextFromRoot(root_context)
         state = plant.GetPositionsAndVelocities(plant_context)
         reason = _crash_reason(state, floor=0.05)
@@ -179,8 +216,9 @@ def run(scenario: Scenario, out_dir: str | Path | None = None, progress: bool = 
     simulator.set_monitor(monitor)
     if record is not None:
         meshcat.StartRecording(frames_per_second=30.0, set_visualizations_while_recording=False)
-    simulator.Initialize()
-    simulator.AdvanceTo(duration)
+    with threads.limited():
+        simulator.Initialize()
+        simulator.AdvanceTo(duration)
     if record is not None:
         meshcat.StopRecording()
         meshcat.PublishRecording()

@@ -26,27 +26,30 @@ class WaypointTrajectory:
         self.p = wp[:, 1:]
 
     def evaluate(self, times):
+        """(position, velocity, acceleration) at ``times`` (arrays of shape (n, 3))."""
         times = np.atleast_1d(np.asarray(times, float))
+        idx = np.searchsorted(self.t, times, side="right")  # waypoint index after t
+        n_wp = len(self.t)
         p = np.empty((times.size, 3))
         v = np.zeros((times.size, 3))
         a = np.zeros((times.size, 3))
-        idx = np.searchsorted(self.t, times, side="right")  # waypoint index after t
-        for n, (t, i) in enumerate(zip(times, idx)):
-            if i == 0:
-                p[n] = self.p[0]
-            elif i >= len(self.t):
-                p[n] = self.p[-1]
-            else:
-                t0, t1 = self.t[i - 1], self.t[i]
-                T = t1 - t0
-                tau = (t - t0) / T
-                s = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
-                ds = (30 * tau**2 - 60 * tau**3 + 30 * tau**4) / T
-                dds = (60 * tau - 180 * tau**2 + 120 * tau**3) / T**2
-                d = self.p[i] - self.p[i - 1]
-                p[n] = self.p[i - 1] + s * d
-                v[n] = ds * d
-                a[n] = dds * d
+        before = idx == 0
+        after = idx >= n_wp
+        p[before] = self.p[0]
+        p[after] = self.p[-1]
+        inside = ~(before | after)
+        if np.any(inside):
+            i = idx[inside]
+            t0, t1 = self.t[i - 1], self.t[i]
+            T = t1 - t0
+            tau = (times[inside] - t0) / T
+            s = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
+            ds = (30 * tau**2 - 60 * tau**3 + 30 * tau**4) / T
+            dds = (60 * tau - 180 * tau**2 + 120 * tau**3) / T**2
+            d = self.p[i] - self.p[i - 1]
+            p[inside] = self.p[i - 1] + s[:, None] * d
+            v[inside] = ds[:, None] * d
+            a[inside] = dds[:, None] * d
         return p, v, a
 
 

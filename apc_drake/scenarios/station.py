@@ -28,7 +28,8 @@ Outputs: ``estimated_state`` (13, ``[p_WE, v_WE, q_WB, w_WB_B]``) and ``measured
 motion capture) and the force path's filtered FT reading; with ``estimation: perfect``
 the station has no sensors and these two ports carry the truth.  ``true_state`` (13) is
 the plant's state in the same terms, ``true_force`` (3) the total environment force on
-the tool tip (contact plus ``external_force``), ``thrust`` (6, N) the rotor thrusts,
+the tool tip (contact plus ``external_force``; without the wall there is nothing to touch
+and it is ``external_force`` itself), ``thrust`` (6, N) the rotor thrusts,
 ``plant_state`` the MultibodyPlant state, ``contact_results`` and ``query_object`` for
 visualizers.  With a ``meshcat``, Drake's ``ApplyVisualizationConfig`` (the scenario's
 ``visualization``) draws the plant, the wall and the contact forces in it.
@@ -38,6 +39,7 @@ from __future__ import annotations
 
 import numpy as np
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
+from pydrake.systems.primitives import PassThrough
 from pydrake.visualization import ApplyVisualizationConfig
 
 from apc_drake.config import Scenario, uses_estimation
@@ -93,10 +95,16 @@ def make_hexarotor_station(scenario: Scenario, meshcat=None):
     force_in = builder.ExportInput(hx.force_applier.get_input_port(), "external_force")
     true_state = builder.AddNamedSystem("true_state", TrueState(robot.tool_offset))
     builder.Connect(plant.get_state_output_port(), true_state.get_input_port())
-    true_force = builder.AddNamedSystem("true_force", ToolContactForce(hx.tool_tip.index()))
-    builder.Connect(plant.get_contact_results_output_port(),
-                    true_force.GetInputPort("contact_results"))
-    builder.ConnectInput(force_in, true_force.GetInputPort("external_force"))
+    if scenario.wall.enabled:
+        true_force = builder.AddNamedSystem("true_force",
+                                            ToolContactForce(hx.tool_tip.index()))
+        builder.Connect(plant.get_contact_results_output_port(),
+                        true_force.GetInputPort("contact_results"))
+        builder.ConnectInput(force_in, true_force.GetInputPort("external_force"))
+    else:
+        # nothing to touch without the wall: the environment's force is the applied one
+        true_force = builder.AddNamedSystem("true_force", PassThrough(3))
+        builder.ConnectInput(force_in, true_force.get_input_port())
 
     if uses_estimation(scenario):
         se = scenario.sensors

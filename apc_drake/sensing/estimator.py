@@ -52,83 +52,66 @@ class UkfEstimator(LeafSystem):
     def __init__(self, ukf: UkfConfig, imu: ImuConfig, mocap: MocapConfig, x0, o_BE):
         super().__init__()
         self.filter = Ukf(ukf, imu, mocap, x0)
+        f = self.filter
+        self._constants = (f.wm, f.wc, float(f._scale), f._q_rates, f.R_mocap, float(f.GATE))
         self.o_BE = np.asarray(o_BE, float)
         self.period = 1.0 / imu.rate
         self.DeclareVectorInputPort("imu_measurement", 6)
         self.DeclareVectorInputPort("mocap_sample", 9)
-        self._x = self.DeclareDiscreteState(self.filter.x)
-        self._P = self.DeclareDiscreteState(self.filter.P.ravel())
-        # [time of the filter state, t_taken of the last fused mocap sample,
-        #  the held IMU sample: gyro (3), specific force (3)]; until the first sample the
-        #  held reading is that of hover at rest
-        self._aux = self.DeclareDiscreteState(np.r_[0.0, -np.inf, np.zeros(3), 0.0, 0.0,
-                                                    GRAVITY])
-        self._stats = self.DeclareDiscreteState(len(ESTIMATOR_STATUS_FIELDS))
+        # one state vector (ukf_kernels.STATE_SIZE): x, P, [t_filter, t_mocap, held IMU
+        # sample (gyro, specific force)], counts; until the first sample the held reading
+        # is that of hover at rest
+        s0 = np.zeros(ukf_kernels.STATE_SIZE)
+        s0[0:16] = f.x
+        s0[16:241] = f.P.ravel()
+        s0[242] = -np.inf
+        s0[248] = GRAVITY
+        self._s = self.DeclareDiscreteState(s0)
         self.DeclarePeriodicDiscreteUpdateEvent(self.period, 0.0, self._update)
-        deps = {self.discrete_state_ticket(self._x), self.discrete_state_ticket(self._aux),
-                self.time_ticket()}
+        deps = {self.discrete_state_ticket(self._s), self.time_ticket()}
         self.DeclareVectorOutputPort("estimated_state", ESTIMATED_STATE_SIZE,
                                      self._calc_estimate, prerequisites_of_calc=deps)
-        self.DeclareStateOutputPort("covariance", self._P)
-        self.DeclareStateOutputPort("estimator_status", self._stats)
-        self.DeclareStateOutputPort("body_state", self._x)
+        state_dep = {self.discrete_state_ticket(self._s)}
+        self.DeclareVectorOutputPort("covariance", NE * NE, self._calc_covariance,
+                                     prerequisites_of_calc=state_dep)
+        self.DeclareVectorOutputPort("estimator_status", len(ESTIMATOR_STATUS_FIELDS),
+                                     self._calc_status, prerequisites_of_calc=state_dep)
+        self.DeclareVectorOutputPort("body_state", NX, self._calc_body,
+                                     prerequisites_of_calc=state_dep)
         self.DeclareVectorOutputPort("estimate_time", 1, self._calc_time,
-                                     prerequisites_of_calc={self.discrete_state_ticket(self._aux)})
+                                     prerequisites_of_calc=state_dep)
+
+    def _state(self, context) -> np.ndarray:
+        return context.get_discrete_state(self._s).get_value()
 
     def _calc_time(self, context, output):
-        output.SetFromVector(context.get_discrete_state(self._aux).get_value()[:1])
+        output.SetFromVector(self._state(context)[241:242])
+
+    def _calc_covariance(self, context, output):
+        output.SetFromVector(self._state(context)[16:241])
+
+    def _calc_status(self, context, output):
+        output.SetFromVector(self._state(context)[249:253])
+
+    def _calc_body(self, context, output):
+        output.SetFromVector(self._state(context)[0:16])
 
     def _update(self, context, state):
-        f = self.filter
-        f.x = context.get_discrete_state(self._x).get_value().copy()
-        f.P = context.get_discrete_state(self._P).get_value().reshape(NE, NE).copy()
-        aux = context.get_discrete_state(self._aux).get_value().copy()
-        (f.stats.imu_samples, f.stats.imu_rejected, f.stats.mocap_updates,
-         f.stats.mocap_rejected) = (int(v) for v in context.get_discrete_state(
-             self._stats).get_value())
-        t = context.get_time()
-        t_filter, t_mocap = aux[0], aux[1]
-        held = aux[2:8]
-        sample = np.asarray(self.get_input_port(0).Eval(context), float)
-        if t > t_filter:           # the sample held since the previous tick
-            f.stats.imu_samples += 1
-            if np.all(np.isfinite(sample)):
-                held = sample
-            else:
-                f.stats.imu_rejected += 1
-        m = np.asarray(self.get_input_port(1).Eval(context), float)
-        new_mocap = m[0] > 0.5 and m[1] > t_mocap
-        if new_mocap and t_filter <= m[1] <= t:
-            if m[1] > t_filter:
-                f.predict([(m[1] - t_filter, held[0:3], held[3:6])])
-                t_filter = m[1]
-            f.update_mocap(m[2:5], m[5:9])
-            t_mocap = m[1]
-        elif new_mocap:
-            if t > t_filter:
-                f.predict([(t - t_filter, held[0:3], held[3:6])])
-                t_filter = t
-            f.update_mocap(m[2:5], m[5:9])
-            t_mocap = m[1]
-        if t > t_filter:
-            f.predict([(t - t_filter, held[0:3], held[3:6])])
-            t_filter = t
-        state.get_mutable_vector(self._x).SetFromVector(f.x)
-        state.get_mutable_vector(self._P).SetFromVector(f.P.ravel())
-        state.get_mutable_vector(self._aux).SetFromVector(np.r_[t_filter, t_mocap, held])
-        st = f.stats
-        state.get_mutable_vector(self._stats).SetFromVector(
-            [st.imu_samples, st.imu_rejected, st.mocap_updates, st.mocap_rejected])
+        s = np.array(self._state(context), float)
+        sample = np.array(self.get_input_port(0).Eval(context), float)
+        mocap = np.array(self.get_input_port(1).Eval(context), float)
+        state.get_mutable_vector(self._s).SetFromVector(ukf_kernels.ukf_tick(
+            s, float(context.get_time()), sample, mocap, *self._constants))
 
     def _calc_estimate(self, context, output):
-        x = context.get_discrete_state(self._x).get_value()
-        aux = context.get_discrete_state(self._aux).get_value()
-        dt = context.get_time() - aux[0]
-        gyro, accel = aux[2:5], aux[5:8]
+        s = self._state(context)
+        x = s[0:16]
+        gyro, accel = s[243:246], s[246:249]
+        dt = context.get_time() - s[241]
         if dt > 0.0:
             propagated = np.empty(NX)
-            ukf_kernels.imu_step(np.asarray(x, float), np.asarray(gyro, float),
-                                 np.asarray(accel, float), float(dt), propagated)
+            ukf_kernels.imu_step(np.array(x, float), np.array(gyro, float),
+                                 np.array(accel, float), float(dt), propagated)
             x = propagated
         output.SetFromVector(tool_state(x[0:3], x[3:6], x[6:10], gyro - x[10:13], self.o_BE))
 

@@ -135,14 +135,15 @@ class Ukf:
         returns the number used."""
         used = 0
         for dt, gyro, accel in samples:
-            gyro = np.asarray(gyro, float)
-            accel = np.asarray(accel, float)
+            gyro = np.array(gyro, float)      # fresh C-ordered copies for the kernels
+            accel = np.array(accel, float)
             if not (np.isfinite(dt) and dt > 0 and np.all(np.isfinite(gyro))
                     and np.all(np.isfinite(accel))):
                 self.stats.imu_rejected += 1
                 continue
             if compiled:
-                self.x, self.P = ukf_kernels.ukf_predict(self.x, self.P, gyro, accel,
+                self.x, self.P = ukf_kernels.ukf_predict(np.array(self.x, float),
+                                                         np.array(self.P, float), gyro, accel,
                                                          float(dt), self.wm, self.wc,
                                                          float(self._scale), self._q_rates)
             else:
@@ -163,11 +164,12 @@ class Ukf:
                      compiled: bool = True) -> bool:
         """Fuse one motion-capture sample (p_WB, q_WB).  Rejects non-finite or outlying
         samples (counted) and returns whether the sample was used."""
-        p_meas = np.asarray(p_meas, float)
-        q_meas = np.asarray(q_meas, float)
+        p_meas = np.array(p_meas, float)
+        q_meas = np.array(q_meas, float)
         if compiled:
             self.x, self.P, code = ukf_kernels.ukf_update(
-                self.x, self.P, p_meas, q_meas, self.wm, self.wc, float(self._scale),
+                np.array(self.x, float), np.array(self.P, float), p_meas, q_meas, self.wm,
+                self.wc, float(self._scale),
                 self.R_mocap, float(self.GATE))
             used = code == 1
         else:

@@ -281,3 +281,67 @@ def warm_up() -> None:
                np.eye(6) * 1e-6, 40.0)
     out = np.empty(16)
     imu_step(x, np.zeros(3), np.zeros(3), 0.001, out)
+    state = np.zeros(STATE_SIZE)
+    state[0:16] = x
+    state[16:241] = P.ravel()
+    state[242] = -np.inf
+    mocap = np.array([1.0, 0.001, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+    ukf_tick(state, 0.002, np.array([0.0, 0.0, 0.0, 0.0, 0.0, GRAVITY]), mocap, w, w, 1.0,
+             np.full(n, 1e-6), np.eye(6) * 1e-6, 40.0)
+
+
+STATE_SIZE = 16 + 225 + 8 + 4
+"""Layout of the estimator's one state vector: nominal state x (16), covariance P (15x15
+row-major), aux = [t_filter, t_mocap, held gyro (3), held accel (3)], counts
+[imu_samples, imu_rejected, mocap_updates, mocap_rejected]."""
+
+
+@njit(cache=True)
+def ukf_tick(s, t, sample, mocap, wm, wc, scale, q_rates, R_meas, gate):
+    """One periodic update of the estimator block (see
+    :class:`apc_drake.sensing.estimator.UkfEstimator`) on its state vector ``s``
+    (:data:`STATE_SIZE`); returns the new vector."""
+    out = s.copy()
+    x = s[0:16].copy()
+    P = s[16:241].copy().reshape(15, 15)
+    t_filter, t_mocap = s[241], s[242]
+    held = s[243:249].copy()
+    if t > t_filter:
+        out[249] += 1.0
+        finite = True
+        for i in range(6):
+            if not np.isfinite(sample[i]):
+                finite = False
+        if finite:
+            held[:] = sample
+        else:
+            out[250] += 1.0
+    new_mocap = mocap[0] > 0.5 and mocap[1] > t_mocap
+    if new_mocap:
+        t_m = mocap[1]
+        if t_filter <= t_m <= t:
+            if t_m > t_filter:
+                x, P = ukf_predict(x, P, held[0:3].copy(), held[3:6].copy(), t_m - t_filter,
+                                   wm, wc, scale, q_rates)
+                t_filter = t_m
+        elif t > t_filter:
+            x, P = ukf_predict(x, P, held[0:3].copy(), held[3:6].copy(), t - t_filter, wm,
+                               wc, scale, q_rates)
+            t_filter = t
+        x, P, code = ukf_update(x, P, mocap[2:5].copy(), mocap[5:9].copy(), wm, wc, scale,
+                                R_meas, gate)
+        if code == 1:
+            out[251] += 1.0
+        else:
+            out[252] += 1.0
+        t_mocap = t_m
+    if t > t_filter:
+        x, P = ukf_predict(x, P, held[0:3].copy(), held[3:6].copy(), t - t_filter, wm, wc,
+                           scale, q_rates)
+        t_filter = t
+    out[0:16] = x
+    out[16:241] = P.ravel()
+    out[241] = t_filter
+    out[242] = t_mocap
+    out[243:249] = held
+    return out

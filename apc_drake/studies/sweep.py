@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 from apc_drake import io as aio
+from apc_drake import threads
 from apc_drake.analysis.plots import plot_sweep_figures
 from apc_drake.config import ImpedanceConfig, Scenario, dump_scenario, load_scenario, validate
 from apc_drake.scenarios.run import run
@@ -73,7 +74,8 @@ def run_sweep(base: Scenario, out_dir, jobs: int = 2, progress: bool = True) -> 
     results = {}
     t0 = time.perf_counter()
     ctx = multiprocessing.get_context("spawn")
-    with cf.ProcessPoolExecutor(max_workers=max(1, jobs), mp_context=ctx) as pool:
+    with cf.ProcessPoolExecutor(max_workers=max(1, jobs), mp_context=ctx,
+                                initializer=threads.configure_environment) as pool:
         futures = [pool.submit(_run_cell, item) for item in todo]
         for n, future in enumerate(cf.as_completed(futures), 1):
             cell, metrics, wall = future.result()
