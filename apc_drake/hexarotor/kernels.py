@@ -396,7 +396,8 @@ def rk4_steps(Xs, Us, h, m, J, J_inv, G_f, G_tau, o, jac, Xn, Ax, Bu):
     """One RK4 step (input held) per row, then quaternion renormalization.
 
     Fills Xn (n,22) and, with ``jac``, Ax (n,22,22) = dXn/dx and Bu (n,22,6) = dXn/du,
-    including the derivative of the normalization.
+    including the derivative of the normalization.  Ax and Bu may be larger (n,nx,nx),
+    (n,nx,6) with nx >= 22: then only their robot block is written.
     """
     n = Xs.shape[0]
     D2 = np.empty((22, 22))
@@ -507,8 +508,8 @@ def rk4_steps(Xs, Us, h, m, J, J_inv, G_f, G_tau, o, jac, Xn, Ax, Bu):
                     for p in range(4):
                         acc += Nq[i, p] * col[p]
                     Bk[6 + i, j] = acc
-            Ax[k] = Ak
-            Bu[k] = Bk
+            Ax[k, :22, :22] = Ak
+            Bu[k, :22, :] = Bk
 
 
 @njit(cache=True)

@@ -257,7 +257,7 @@ class FtSensorWrench(LeafSystem):
 
     def _calc(self, context, output):
         F = self.get_input_port(0).Eval(context)[self._joint_index]
-        output.SetFromVector(np.r_[F.rotational(), F.translational()])
+        output.SetFromVector(F.get_coeffs())      # [torque; force]
 
 
 @dc.dataclass

@@ -100,21 +100,32 @@ class OcpModel:
             Xn[:, self.chi] = Xs[:, self.chi] @ self.Phi.T + Xs[:, X.f] @ self.Gamma.T
         return Xn
 
-    def step_and_jacobians(self, Xs: np.ndarray, Us: np.ndarray):
-        """Step and its exact Jacobians: returns (Xn (n,nx), A (n,nx,nx), B (n,nx,6))."""
+    def jacobian_buffers(self):
+        """Arrays for :meth:`step_and_jacobians` ``out=``: (Xn (N,nx), A (N,nx,nx),
+        B (N,nx,6)) with the constant impedance blocks (eq. 5) filled in once."""
+        N, nx = self.N, self.nx
+        A = np.zeros((N, nx, nx))
+        B = np.zeros((N, nx, NU))
+        if self.use_impedance:
+            A[:, self.chi, self.chi] = self.Phi
+            A[:, self.chi, X.f] = self.Gamma
+        return np.empty((N, nx)), A, B
+
+    def step_and_jacobians(self, Xs: np.ndarray, Us: np.ndarray, out=None):
+        """Step and its exact Jacobians: returns (Xn (n,nx), A (n,nx,nx), B (n,nx,6)).
+        With ``out`` (from :meth:`jacobian_buffers`, n = N) the results are written into
+        those arrays, which are returned (and overwritten by the next call)."""
         n = Xs.shape[0]
-        Xr, Ar, Br = self._rk4_robot(Xs[:, :X.size], Us, jacobian=True)
-        if not self.use_impedance:
-            return Xr, Ar, Br
-        Xn = np.empty_like(Xs)
-        Xn[:, :X.size] = Xr
-        Xn[:, self.chi] = Xs[:, self.chi] @ self.Phi.T + Xs[:, X.f] @ self.Gamma.T
-        A = np.zeros((n, self.nx, self.nx))
-        A[:, :X.size, :X.size] = Ar
-        A[:, self.chi, self.chi] = self.Phi
-        A[:, self.chi, X.f] = self.Gamma
-        B = np.zeros((n, self.nx, NU))
-        B[:, :X.size] = Br
+        Xn, A, B = out if out is not None else self.jacobian_buffers()
+        if n != A.shape[0]:
+            raise ValueError(f"step_and_jacobians: {n} nodes but buffers for {A.shape[0]}")
+        P = self.P
+        Xr = np.empty((n, X.size)) if self.use_impedance else Xn
+        kernels.rk4_steps(np.ascontiguousarray(Xs[:, :X.size]), np.ascontiguousarray(Us),
+                          self.h, P.mass, P.J, P.J_inv, P.G_f, P.G_tau, P.o_BE, True, Xr, A, B)
+        if self.use_impedance:
+            Xn[:, :X.size] = Xr
+            Xn[:, self.chi] = Xs[:, self.chi] @ self.Phi.T + Xs[:, X.f] @ self.Gamma.T
         return Xn, A, B
 
     # ------------------------------------------------------------------ residuals

@@ -175,22 +175,27 @@ class CondensedQpSolver:
         solve stays accurate where ``M'M`` would lose half the digits (measured: at a
         wall impact ``cond(H)`` exceeds 1e20 and ``M'M`` is not numerically positive
         definite).  Never raises on numerical trouble: the status says what happened."""
-        if not (np.all(np.isfinite(M)) and np.all(np.isfinite(c))):
-            self.stats["failed"] += 1
-            return QpSolution(None, QpStatus.NON_FINITE)
         lo = np.concatenate((lo_t, lo_u))
         hi = np.concatenate((hi_t, hi_u))
-        if np.any(lo > hi + PRIMAL_TOL) or np.any(np.isnan(lo)) or np.any(np.isnan(hi)):
+        if not np.all(lo <= hi + PRIMAL_TOL):      # crossed bounds, or NaN
             self.stats["failed"] += 1
             return QpSolution(None, QpStatus.INFEASIBLE)
-        R, gt, du, fast = self._factor(M, c, identity_tail=identity_tail)
+        with np.errstate(all="ignore"):
+            R, gt, du, fast = self._factor(M, c, identity_tail=identity_tail)
+        if du is not None and not np.all(np.isfinite(du)):
+            # non-finite data (a NaN in M or c spreads to the solution)
+            self.stats["failed"] += 1
+            return QpSolution(None, QpStatus.NON_FINITE)
         if du is None:
+            if not (np.all(np.isfinite(M)) and np.all(np.isfinite(c))):
+                self.stats["failed"] += 1
+                return QpSolution(None, QpStatus.NON_FINITE)
             self.stats["failed"] += 1
             return QpSolution(None, QpStatus.NOT_CONVEX)
         # 1. the exact unconstrained minimizer
         self._unconstrained = du
         Adu = self.A @ du
-        if np.all(Adu >= lo - PRIMAL_TOL) and np.all(Adu <= hi + PRIMAL_TOL):
+        if np.all((Adu >= lo - PRIMAL_TOL) & (Adu <= hi + PRIMAL_TOL)):
             self.stats["unconstrained"] += 1
             return QpSolution(du, QpStatus.OK_UNCONSTRAINED)
         # 2. hot start: the working set of the previous constrained step, solved exactly
@@ -269,7 +274,7 @@ class CondensedQpSolver:
                 for _ in range(REFINEMENT_STEPS):
                     step = scipy.linalg.lapack.dpotrs(Rc, M.T @ (M @ du + c), lower=0)[0]
                     du = du - step
-                    if np.max(np.abs(step)) <= 1e-7 * max(1.0, float(np.max(np.abs(du)))):
+                    if np.abs(step).max() <= 1e-7 * max(1.0, np.abs(du).max()):
                         break
                 gt = scipy.linalg.lapack.dtrtrs(Rc, g, lower=0, trans=1)[0]
                 self.stats["fast_factor"] += 1

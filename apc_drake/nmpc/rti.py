@@ -87,6 +87,7 @@ class RtiSolver:
         self.qp = CondensedQpSolver(N, nu, h, cfg.qp_solver, settings)
         self.input_weight = float(cfg.input_weight)
         self._tail = np.sqrt(self.input_weight) * np.eye(self.nU)
+        self._buffers = ocp.jacobian_buffers()
         self.qp_observer = None
         """When set, a callable that receives every QP of this solver as a dict (``M``,
         ``c``, the bounds, the solution ``du`` and its ``status``) - for tests and
@@ -118,7 +119,7 @@ class RtiSolver:
         N, nu = ocp.N, ocp.nu
         t0 = time.perf_counter()
         # --- linearization: all shooting nodes at once
-        Fx, A, B = ocp.step_and_jacobians(Xg[:-1], Ug)
+        Fx, A, B = ocp.step_and_jacobians(Xg[:-1], Ug, out=self._buffers)
         r, C = ocp.residuals(Xg, refs, jacobian=True)
         rows = ocp.active_rows
         sw = np.sqrt(ocp.weights[rows])
@@ -141,7 +142,7 @@ class RtiSolver:
             du = sol.du
             Xn = Xg + c + S @ du
             q = Xn[:, X.q]
-            Xn[:, X.q] = q / np.linalg.norm(q, axis=1, keepdims=True)
+            Xn[:, X.q] = q / np.sqrt(np.einsum("ij,ij->i", q, q))[:, None]
             Un = Ug + du.reshape(N, nu)
         else:
             Xn, Un = Xg, Ug
@@ -153,12 +154,15 @@ class RtiSolver:
 def shift(ocp: OcpModel, Xs: np.ndarray, Us: np.ndarray, dt: float):
     """The trajectory advanced by ``dt`` (< h): interpolate nodes, extend the last one."""
     a = dt / ocp.h
-    Xn_end = ocp.step(Xs[-1:], Us[-1:])[0]
-    Xnext = np.vstack([Xs[1:], Xn_end[None]])
+    Xnext = np.empty_like(Xs)
+    Xnext[:-1] = Xs[1:]
+    Xnext[-1] = ocp.step(Xs[-1:], Us[-1:])[0]
     Xsh = (1.0 - a) * Xs + a * Xnext
     q = Xsh[:, X.q]
-    Xsh[:, X.q] = q / np.linalg.norm(q, axis=1, keepdims=True)
-    Ush = np.vstack([(1.0 - a) * Us[:-1] + a * Us[1:], Us[-1:]])
+    Xsh[:, X.q] = q / np.sqrt(np.einsum("ij,ij->i", q, q))[:, None]
+    Ush = np.empty_like(Us)
+    Ush[:-1] = (1.0 - a) * Us[:-1] + a * Us[1:]
+    Ush[-1] = Us[-1]
     return Xsh, Ush
 
 

@@ -57,10 +57,12 @@ class MocapSampler(LeafSystem):
             return
         x = np.asarray(self.get_input_port(0).Eval(context))
         n = np.asarray(self.get_input_port(1).Eval(context))
-        q = x[0:4] / np.linalg.norm(x[0:4])
-        p = x[4:7] + self.cfg.position_noise * n[0:3]
-        q = quat_multiply(q, quat_exp(math.radians(self.cfg.attitude_noise) * n[3:6]))
-        state.get_mutable_vector(self._sample).SetFromVector(np.r_[1.0, t, p, q])
+        out = np.empty(SAMPLE_SIZE)
+        out[0], out[1] = 1.0, t
+        out[2:5] = x[4:7] + self.cfg.position_noise * n[0:3]
+        q = x[0:4] / math.sqrt(float(x[0:4] @ x[0:4]))
+        out[5:9] = quat_multiply(q, quat_exp(math.radians(self.cfg.attitude_noise) * n[3:6]))
+        state.get_mutable_vector(self._sample).SetFromVector(out)
 
 
 def latency_steps(mocap: MocapConfig) -> int:
