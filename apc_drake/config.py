@@ -255,10 +255,10 @@ class FtConfig:
 
 @dc.dataclass
 class UkfConfig:
-    """The Unscented Kalman Filter fusing IMU and motion capture."""
+    """The Unscented Kalman Filter fusing IMU and motion capture.  It predicts at the IMU
+    rate (``sensors.imu.rate``) and corrects at each motion-capture sample, so it has no
+    rate of its own."""
 
-    rate: float = 250.0
-    """Update rate (Hz)."""
     alpha: float = 1.0
     """Sigma-point spread (scaled unscented transform)."""
     beta: float = 2.0
@@ -438,7 +438,7 @@ def validate(s: Scenario) -> Scenario:
         last_t = wp[0]
     se = s.sensors
     for name in ("imu.rate", "imu.gyro_noise_density", "imu.accel_noise_density",
-                 "mocap.rate", "ft.rate", "ft.cutoff", "ukf.rate"):
+                 "mocap.rate", "ft.rate", "ft.cutoff"):
         group, field = name.split(".")
         _positive(f"sensors.{name}", getattr(getattr(se, group), field))
     for name in ("imu.gyro_bias_random_walk", "imu.accel_bias_random_walk",

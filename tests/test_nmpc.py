@@ -313,3 +313,76 @@ def test_thrust_dependent_rate_bounds_hold_at_every_node():
     # 30 Hz/s at the hover speed (64.4 Hz) is 2 c_t w dw/dt = 4.5 N/s
     np.testing.assert_allclose(model.thrust_rate_bounds(hover_thrusts(robot))[1],
                                2 * 11.75e-4 * np.sqrt(hover_thrusts(robot) / 11.75e-4) * 30.0)
+
+
+# ----------------------------------------------------------------------------- kernels
+@pytest.mark.parametrize("use_impedance", [True, False])
+def test_condensing_kernels_match_the_dense_recursion(use_impedance):
+    """condense_into and forward_update (which never form S) against the textbook dense
+    condensing: S_{k+1} = A_k S_k + [0 .. B_k .. 0], c_{k+1} = A_k c_k + g_k, the
+    residual rows sw * (r_k + C_k (c_k + S_k du)), the states Xg + c + S du."""
+    from apc_drake.hexarotor import kernels
+    rng = np.random.default_rng(3)
+    ocp = OcpModel(ROBOT, NmpcConfig(), ImpedanceConfig(), use_impedance)
+    N, nx, nu = ocp.N, ocp.nx, ocp.nu
+    A = rng.normal(size=(N, nx, nx)) * 0.3
+    A[:, :, 5] = 0.0                                    # exact zeros are skipped: keep some
+    B = rng.normal(size=(N, nx, nu))
+    Xg = rng.normal(size=(N + 1, nx))
+    Ug = rng.normal(size=(N, nu))
+    Fx = Xg[1:] + 0.01 * rng.normal(size=(N, nx))
+    e0 = 0.01 * rng.normal(size=nx)
+    C = rng.normal(size=(N + 1, 18, nx))
+    r = rng.normal(size=(N + 1, 18))
+    rows = np.array([0, 1, 2, 3, 4, 5, 9, 10, 11, 12, 13, 14])
+    sw = rng.uniform(0.5, 2.0, size=rows.size)
+    m = rows.size
+    # the dense reference
+    S = np.zeros((N + 1, nx, N * nu))
+    c = np.zeros((N + 1, nx))
+    c[0] = e0
+    for k in range(N):
+        S[k + 1] = A[k] @ S[k]
+        S[k + 1][:, k * nu:(k + 1) * nu] = B[k]
+        c[k + 1] = A[k] @ c[k] + Fx[k] - Xg[k + 1]
+    L_ref = np.vstack([sw[:, None] * (C[k][rows] @ S[k]) for k in range(N + 1)])
+    l_ref = np.concatenate([sw * (r[k][rows] + C[k][rows] @ c[k]) for k in range(N + 1)])
+    # the kernels
+    M = np.zeros(((N + 1) * m, N * nu))
+    cvec = np.zeros((N + 1) * m)
+    cfree = np.empty((N + 1, nx))
+    kernels.condense_into(A, B, Fx, Xg, e0, C, r, rows, sw, nu, np.empty((2, nx, N * nu)),
+                          cfree, M, cvec)
+    np.testing.assert_allclose(cfree, c, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(M, L_ref, rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(cvec, l_ref, rtol=1e-10, atol=1e-10)
+    du = rng.normal(size=N * nu)
+    Xn, Un = np.empty_like(Xg), np.empty_like(Ug)
+    kernels.forward_update(A, B, Fx, Xg, Ug, e0, du, X.q.start, Xn, Un)
+    X_ref = Xg + c + S @ du
+    X_ref[:, X.q] /= np.linalg.norm(X_ref[:, X.q], axis=1, keepdims=True)
+    np.testing.assert_allclose(Xn, X_ref, rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(Un, Ug + du.reshape(N, nu), rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize("use_impedance", [True, False])
+def test_shift_matches_interpolation_and_one_model_step(use_impedance):
+    """The compiled shift against its definition: nodes moved a fraction toward the next,
+    the last toward one step of the prediction model (OcpModel.step), then normalized."""
+    from apc_drake.nmpc.rti import shift
+    rng = np.random.default_rng(5)
+    ocp = OcpModel(ROBOT, NmpcConfig(), ImpedanceConfig(), use_impedance)
+    x0 = hover_state(offset=(0.05, -0.02, 0.01), force=(-2.0, 0.5, 0.0))
+    if use_impedance:
+        x0 = np.concatenate((x0, 0.01 * rng.normal(size=6)))
+    Xs = np.tile(x0, (ocp.N + 1, 1)) + 0.01 * rng.normal(size=(ocp.N + 1, ocp.nx))
+    Us = rng.normal(size=(ocp.N, ocp.nu))
+    dt = 0.004
+    a = dt / ocp.h
+    nxt = np.vstack([Xs[1:], ocp.step(Xs[-1:], Us[-1:])])
+    X_ref = (1 - a) * Xs + a * nxt
+    X_ref[:, X.q] /= np.linalg.norm(X_ref[:, X.q], axis=1, keepdims=True)
+    U_ref = np.vstack([(1 - a) * Us[:-1] + a * Us[1:], Us[-1:]])
+    Xsh, Ush = shift(ocp, Xs, Us, dt)
+    np.testing.assert_allclose(Xsh, X_ref, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(Ush, U_ref, rtol=0, atol=1e-15)

@@ -85,10 +85,10 @@ class NmpcSystem(LeafSystem):
         self.controller = NmpcController(self.ocp, self.period)
         N = self.ocp.N
         self._ref_size = (N + 1) * REF.size
-        self.DeclareVectorInputPort("estimated_state", ESTIMATED_STATE_SIZE)
-        self.DeclareVectorInputPort("thrust", 6)
-        self.DeclareVectorInputPort("contact_force", 3)
-        self.DeclareVectorInputPort("reference", self._ref_size)
+        self._ports = (self.DeclareVectorInputPort("estimated_state", ESTIMATED_STATE_SIZE),
+                       self.DeclareVectorInputPort("thrust", 6),
+                       self.DeclareVectorInputPort("contact_force", 3),
+                       self.DeclareVectorInputPort("reference", self._ref_size))
         self._mem = self.DeclareAbstractState(AbstractValue.Make(
             self.controller.initial_memory()))
         self.DeclarePeriodicUnrestrictedUpdateEvent(self.period, self.offset, self._update)
@@ -116,12 +116,11 @@ class NmpcSystem(LeafSystem):
 
     def _update(self, context, state):
         m = self.memory(context)
-        est = self.get_input_port(0).Eval(context)
         x = np.empty(X.size)
-        x[:X.gamma.start] = est
-        x[X.gamma] = self.get_input_port(1).Eval(context)
-        x[X.f] = self.get_input_port(2).Eval(context)
-        refs = np.asarray(self.get_input_port(3).Eval(context)).reshape(self.ocp.N + 1, REF.size)
+        x[:X.gamma.start] = self._ports[0].Eval(context)
+        x[X.gamma] = self._ports[1].Eval(context)
+        x[X.f] = self._ports[2].Eval(context)
+        refs = self._ports[3].Eval(context).reshape(self.ocp.N + 1, REF.size)
         _, new, info = self.controller.control(m, x, refs)
         state.get_mutable_abstract_state(self._mem).set_value(new)
         self._timings.append((context.get_time(), 1e3 * info.t_linearize,

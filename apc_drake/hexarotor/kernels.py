@@ -19,7 +19,7 @@ from numba import njit
 GRAVITY = 9.81  # duplicated from config for the compiled code; a test checks they agree
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _mm(A, B):
     """A @ B by explicit loops (BLAS call overhead dominates for these tiny blocks)."""
     n, k = A.shape
@@ -34,7 +34,7 @@ def _mm(A, B):
     return C
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _mm_into(A, B, C):
     """C = A @ B (C preallocated), skipping the zeros of A."""
     n, k = A.shape
@@ -49,7 +49,7 @@ def _mm_into(A, B, C):
                     C[i, j] += a * B[p, j]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _mv(A, v):
     n, k = A.shape
     out = np.zeros(n)
@@ -61,7 +61,7 @@ def _mv(A, v):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _skew(v):
     S = np.zeros((3, 3))
     S[0, 1] = -v[2]
@@ -73,13 +73,13 @@ def _skew(v):
     return S
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _cross(a, b):
     return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
                      a[0] * b[1] - a[1] * b[0]])
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _rot(q):
     s, x, y, z = q[0], q[1], q[2], q[3]
     d = s * s - (x * x + y * y + z * z)
@@ -96,7 +96,7 @@ def _rot(q):
     return R
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _d_rot_times(q, v, sign):
     """d(R(q) v)/dq (sign=+1) or d(R(q)^T v)/dq (sign=-1), 3x4."""
     s, r0, r1, r2 = q[0], q[1], q[2], q[3]
@@ -125,7 +125,7 @@ def _d_rot_times(q, v, sign):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def accelerations(x, m, J, J_inv, G_f, G_tau, o, jac, da, dwd):
     """eq. 2a, 2b at one state.  Returns (a, w_dot); with ``jac`` fills da, dwd (3x22)."""
     q = x[6:10]
@@ -167,7 +167,7 @@ def accelerations(x, m, J, J_inv, G_f, G_tau, o, jac, da, dwd):
     return a, w_dot
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def dynamics(x, u, m, J, J_inv, G_f, G_tau, o, jac, A, da, dwd):
     """xdot = f(x, u) (eq. 2-4); with ``jac`` fills A = df/dx (22x22).  ``da``, ``dwd``
     (3x22) are scratch for the acceleration Jacobians."""
@@ -203,7 +203,7 @@ def dynamics(x, u, m, J, J_inv, G_f, G_tau, o, jac, A, da, dwd):
     return xdot
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _d_rot_times_into(q, v, sign, out):
     """In-place :func:`_d_rot_times`."""
     s, r0, r1, r2 = q[0], q[1], q[2], q[3]
@@ -224,7 +224,7 @@ def _d_rot_times_into(q, v, sign, out):
     out[2, 3] = -2.0 * v2 * r2 + 2.0 * r2 * v2 + 2.0 * rv
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def accelerations_into(x, m, J, J_inv, G_f, G_tau, o, jac, a, wd, da, dwd, R, D34, T3):
     """Allocation-free eq. 2a/2b: writes a, wd (3) and, with ``jac``, da, dwd (3x22).
     Scratch: R (3x3), D34 (3x4), T3 (3x3)."""
@@ -352,7 +352,7 @@ def accelerations_into(x, m, J, J_inv, G_f, G_tau, o, jac, a, wd, da, dwd, R, D3
         da[i, 19 + i] += 1.0 / m
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def dynamics_into(x, u, m, J, J_inv, G_f, G_tau, o, jac, xdot, A, da, dwd, a, wd, R, D34,
                   T3):
     """Allocation-free :func:`dynamics`: writes xdot (22) and, with ``jac``, A (22x22)."""
@@ -391,7 +391,7 @@ def dynamics_into(x, u, m, J, J_inv, G_f, G_tau, o, jac, xdot, A, da, dwd, a, wd
     A[9, 10], A[9, 11], A[9, 12] = -0.5 * r1, 0.5 * r0, 0.5 * s
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def rk4_steps(Xs, Us, h, m, J, J_inv, G_f, G_tau, o, jac, Xn, Ax, Bu):
     """One RK4 step (input held) per row, then quaternion renormalization.
 
@@ -512,7 +512,7 @@ def rk4_steps(Xs, Us, h, m, J, J_inv, G_f, G_tau, o, jac, Xn, Ax, Bu):
             Bu[k, :22, :] = Bk
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def accelerations_batch(Xs, m, J, J_inv, G_f, G_tau, o, jac, a_out, wd_out, da_out, dwd_out):
     """eq. 2a/2b for every row; fills a_out, wd_out (n,3) and, with ``jac``, (n,3,22)."""
     da = np.empty((3, 22))
@@ -526,55 +526,153 @@ def accelerations_batch(Xs, m, J, J_inv, G_f, G_tau, o, jac, a_out, wd_out, da_o
             dwd_out[k] = dwd
 
 
-@njit(cache=True)
-def condense(A, B, gaps, e0, C, r, nu):
+@njit(cache=True, error_model="numpy")
+def condense_into(A, B, Fx, Xg, e0, C, r, rows, sw, nu, S2, cfree, M, cvec):
     """Condense the linearized multiple-shooting problem onto the input deviations.
 
-    With dX_0 = e0 and dX_{k+1} = A_k dX_k + B_k du_k + gaps_k, every state deviation
-    is dX_k = c_k + S_k du.  Returns (S (N+1, nx, N nu), c (N+1, nx), L, l) where the
-    stacked weighted residual is l + L du (L = C_k S_k row blocks, l = r_k + C_k c_k).
+    With dX_0 = e0 and dX_{k+1} = A_k dX_k + B_k du_k + g_k (gaps g_k = Fx_k - Xg_{k+1}),
+    every state deviation is dX_k = c_k + S_k du.  Writes the free response c_k into
+    ``cfree`` (N+1, nx) and the weighted residual rows of every node,
+    ``sw_i (r_k + C_k dX_k)[rows_i] = cvec + M du``, into the first (N+1) m rows of ``M``
+    and ``cvec`` (m = rows.size).  Row block k of ``M`` is nonzero only in its first
+    k nu columns; the other entries are never written (the caller zeroes ``M`` once).
+    ``S2`` (2, nx, N nu) is workspace: S_k is kept for the current node only.
     """
     N = A.shape[0]
     nx = A.shape[1]
-    nU = N * nu
-    m = C.shape[1]
-    S = np.zeros((N + 1, nx, nU))
-    c = np.empty((N + 1, nx))
-    c[0] = e0
-    for k in range(N):
+    m = rows.size
+    for i in range(nx):
+        cfree[0, i] = e0[i]
+    cur = 0
+    for k in range(N + 1):
         cols = k * nu
+        S = S2[cur]
+        # the residual rows of node k
+        for i in range(m):
+            ri = rows[i]
+            w = sw[i]
+            row = k * m + i
+            acc = r[k, ri]
+            for j in range(cols):
+                M[row, j] = 0.0
+            for p in range(nx):
+                cp = C[k, ri, p]
+                if cp != 0.0:
+                    acc += cp * cfree[k, p]
+                    for j in range(cols):
+                        M[row, j] += cp * S[p, j]
+            for j in range(cols):
+                M[row, j] *= w
+            cvec[row] = w * acc
+        if k == N:
+            break
+        # S_{k+1} = A_k S_k, with B_k in the columns of du_k; c_{k+1} = A_k c_k + g_k
+        Sn = S2[1 - cur]
         Ak = A[k]
         for i in range(nx):
+            for j in range(cols):
+                Sn[i, j] = 0.0
+            acc = Fx[k, i] - Xg[k + 1, i]
             for p in range(nx):
                 a = Ak[i, p]
                 if a != 0.0:
+                    acc += a * cfree[k, p]
                     for j in range(cols):
-                        S[k + 1, i, j] += a * S[k, p, j]
-        S[k + 1, :, cols:cols + nu] = B[k]
-        c[k + 1] = gaps[k]
-        for i in range(nx):
-            acc = 0.0
-            for p in range(nx):
-                acc += Ak[i, p] * c[k, p]
-            c[k + 1, i] += acc
-    L = np.zeros(((N + 1) * m, nU))
-    l = np.empty((N + 1) * m)
+                        Sn[i, j] += a * S[p, j]
+            for j in range(nu):
+                Sn[i, cols + j] = B[k, i, j]
+            cfree[k + 1, i] = acc
+        cur = 1 - cur
+
+
+@njit(cache=True, error_model="numpy")
+def forward_update(A, B, Fx, Xg, Ug, e0, du, q0, Xn, Un):
+    """The trajectories after a QP step: dX_0 = e0, dX_{k+1} = A_k dX_k + B_k du_k + g_k
+    (g_k = Fx_k - Xg_{k+1}), Xn = Xg + dX with the quaternion (columns q0..q0+3)
+    renormalized at every node, Un = Ug + du.  The same states as ``Xg + c + S du`` of
+    :func:`condense_into`, without forming S."""
+    N, nx = A.shape[0], A.shape[1]
+    nu = B.shape[2]
+    d = np.empty(nx)
+    dn = np.empty(nx)
+    for i in range(nx):
+        d[i] = e0[i]
     for k in range(N + 1):
-        cols = k * nu
-        for i in range(m):
-            row = k * m + i
-            acc = r[k, i]
+        for i in range(nx):
+            Xn[k, i] = Xg[k, i] + d[i]
+        nq = 0.0
+        for i in range(4):
+            nq += Xn[k, q0 + i] * Xn[k, q0 + i]
+        if nq > 0.0:            # a zero or NaN quaternion is left for the caller to reject
+            nq = np.sqrt(nq)
+            for i in range(4):
+                Xn[k, q0 + i] /= nq
+        if k == N:
+            break
+        for i in range(nx):
+            acc = Fx[k, i] - Xg[k + 1, i]
             for p in range(nx):
-                cp = C[k, i, p]
-                if cp != 0.0:
-                    acc += cp * c[k, p]
-                    for j in range(cols):
-                        L[row, j] += cp * S[k, p, j]
-            l[row] = acc
-    return S, c, L, l
+                acc += A[k, i, p] * d[p]
+            for j in range(nu):
+                acc += B[k, i, j] * du[k * nu + j]
+            dn[i] = acc
+        for i in range(nx):
+            d[i] = dn[i]
+        for j in range(nu):
+            Un[k, j] = Ug[k, j] + du[k * nu + j]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
+def shift_into(Xs, Us, a, h, m, J, J_inv, G_f, G_tau, o, use_imp, Phi, Gamma, Xsh, Ush):
+    """The warm start advanced by a fraction ``a`` (< 1) of a shooting interval: every
+    node moves toward the next one, the last toward one RK4 step (last input held; the
+    impedance state chi at columns 22..27 with ``Phi``, ``Gamma`` of eq. 5), quaternions
+    renormalized; inputs interpolated, the last one held."""
+    n1, nx = Xs.shape
+    N = n1 - 1
+    last = np.empty((1, 22))
+    ulast = np.empty((1, 6))
+    for i in range(22):
+        last[0, i] = Xs[N, i]
+    for j in range(6):
+        ulast[0, j] = Us[N - 1, j]
+    stepped = np.empty((1, 22))
+    rk4_steps(last, ulast, h, m, J, J_inv, G_f, G_tau, o, False, stepped,
+              np.empty((1, 22, 22)), np.empty((1, 22, 6)))
+    nxt = np.empty(nx)
+    for k in range(n1):
+        if k < N:
+            for i in range(nx):
+                nxt[i] = Xs[k + 1, i]
+        else:
+            for i in range(22):
+                nxt[i] = stepped[0, i]
+            if use_imp:
+                for i in range(6):
+                    acc = 0.0
+                    for j in range(6):
+                        acc += Phi[i, j] * Xs[N, 22 + j]
+                    for j in range(3):
+                        acc += Gamma[i, j] * Xs[N, 19 + j]
+                    nxt[22 + i] = acc
+        for i in range(nx):
+            Xsh[k, i] = (1.0 - a) * Xs[k, i] + a * nxt[i]
+        nq = 0.0
+        for i in range(4):
+            nq += Xsh[k, 6 + i] * Xsh[k, 6 + i]
+        if nq > 0.0:            # a zero or NaN quaternion is left for the caller to reject
+            nq = np.sqrt(nq)
+            for i in range(4):
+                Xsh[k, 6 + i] /= nq
+    for k in range(N):
+        for j in range(Us.shape[1]):
+            if k < N - 1:
+                Ush[k, j] = (1.0 - a) * Us[k, j] + a * Us[k + 1, j]
+            else:
+                Ush[k, j] = Us[k, j]
+
+
+@njit(cache=True, error_model="numpy")
 def residuals(Xs, refs, m, J, J_inv, G_f, G_tau, o, need_acc, use_imp, A_dd, B_dd, jac, r, C):
     """Eq. 8 residual of every node into r (n,18) and, with ``jac``, its Jacobian into C
     (n,18,nx).  Rows: position, velocity, acceleration, attitude, angular velocity,
@@ -662,5 +760,15 @@ def warm_up() -> None:
         r, C = np.empty((3, 18)), np.empty((3, 18, nx))
         residuals(X, refs, 1.0, J, J, G, G, o, True, nx == 28, np.zeros((3, 6)), np.zeros((3, 3)),
                   True, r, C)
-        condense(np.zeros((2, nx, nx)), np.zeros((2, nx, 6)), np.zeros((2, nx)), np.zeros(nx),
-                 np.zeros((3, 12, nx)), np.zeros((3, 12)), 6)
+        A, B = np.zeros((2, nx, nx)), np.zeros((2, nx, 6))
+        Fx, Xg, Ug = np.zeros((2, nx)), np.zeros((3, nx)), np.zeros((2, 6))
+        Fx[:, 6] = Xg[:, 6] = 1.0
+        C, r = np.zeros((3, 18, nx)), np.zeros((3, 18))
+        rows, sw = np.arange(12, dtype=np.int64), np.ones(12)
+        M, cvec = np.zeros((3 * 12 + 12, 12)), np.zeros(3 * 12 + 12)
+        condense_into(A, B, Fx, Xg, np.zeros(nx), C, r, rows, sw, 6, np.zeros((2, nx, 12)),
+                      np.zeros((3, nx)), M, cvec)
+        forward_update(A, B, Fx, Xg, Ug, np.zeros(nx), np.zeros(12), 6, np.empty((3, nx)),
+                       np.empty((2, 6)))
+        shift_into(Xg, Ug, 0.5, 0.1, 1.0, J, J, G, G, o, nx == 28, np.eye(6),
+                   np.zeros((6, 3)), np.empty((3, nx)), np.empty((2, 6)))

@@ -216,18 +216,16 @@ class ToolForceApplier(LeafSystem):
 
     def __init__(self, tool_body_index):
         super().__init__()
-        self._body_index = tool_body_index
-        self.DeclareVectorInputPort("force", 3)
+        self._force_port = self.DeclareVectorInputPort("force", 3)
+        self._applied = ExternallyAppliedSpatialForce()   # reused: set_value copies it
+        self._applied.body_index = tool_body_index
+        self._applied.p_BoBq_B = _ZERO3
         self.DeclareAbstractOutputPort(
             "spatial_forces", lambda: Value([ExternallyAppliedSpatialForce()]), self._calc)
 
     def _calc(self, context, output):
-        f = np.asarray(self.get_input_port(0).Eval(context), float)
-        applied = ExternallyAppliedSpatialForce()
-        applied.body_index = self._body_index
-        applied.p_BoBq_B = _ZERO3
-        applied.F_Bq_W = SpatialForce(_ZERO3, f)
-        output.set_value([applied])
+        self._applied.F_Bq_W = SpatialForce(_ZERO3, self._force_port.Eval(context))
+        output.set_value([self._applied])
 
 
 _ZERO3 = np.zeros(3)
@@ -252,11 +250,11 @@ class FtSensorWrench(LeafSystem):
     def __init__(self, joint_index):
         super().__init__()
         self._joint_index = int(joint_index)
-        self.DeclareAbstractInputPort("reaction_forces", Value([SpatialForce()]))
+        self._port = self.DeclareAbstractInputPort("reaction_forces", Value([SpatialForce()]))
         self.DeclareVectorOutputPort("wrench", 6, self._calc)
 
     def _calc(self, context, output):
-        F = self.get_input_port(0).Eval(context)[self._joint_index]
+        F = self._port.Eval(context)[self._joint_index]
         output.SetFromVector(F.get_coeffs())      # [torque; force]
 
 

@@ -1,7 +1,10 @@
 """SO(3) helpers shared by the whole package: quaternions (Hamilton, w first), rotation
 matrices, the exponential map, the attitude error of eq. 8.
 
-Every function works on a single value or on a batch (leading dimensions), in NumPy.
+Every function works on a single value or on a batch (leading dimensions), in NumPy,
+except the ``*_one`` helpers: the same formulas for one value in scalar arithmetic, for
+the blocks that run every few milliseconds (a batched NumPy call costs ten times more on
+one quaternion).
 The compiled kernels (:mod:`apc_drake.hexarotor.kernels`) carry their own copies of the
 few formulas they need, and the tests check that both agree.
 
@@ -10,6 +13,8 @@ Conventions: ``q_WB`` rotates vectors from B to W (``v_W = R(q_WB) v_B``); rotat
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -103,3 +108,27 @@ def attitude_error_jacobian(q, q_ref):
     L[..., 1:, 0] = r
     L[..., 1:, 1:] = s[..., None, None] * np.eye(3) + skew(r)
     return 2.0 * sign[..., None, None] * L[..., 1:, :]
+
+
+def rotation_matrix_one(q) -> np.ndarray:
+    """``R(q)`` of one unit quaternion, in the form of :func:`quat_to_rotation`."""
+    s, x, y, z = float(q[0]), float(q[1]), float(q[2]), float(q[3])
+    d = s * s - (x * x + y * y + z * z)
+    return np.array([[d + 2 * x * x, 2 * (x * y - s * z), 2 * (x * z + s * y)],
+                     [2 * (y * x + s * z), d + 2 * y * y, 2 * (y * z - s * x)],
+                     [2 * (z * x - s * y), 2 * (z * y + s * x), d + 2 * z * z]])
+
+
+def quat_multiply_exp_one(q, phi) -> np.ndarray:
+    """``q ⊗ exp(phi)`` for one quaternion and one rotation vector (as
+    ``quat_multiply(q, quat_exp(phi))``)."""
+    p0, p1, p2 = float(phi[0]), float(phi[1]), float(phi[2])
+    angle = math.sqrt(p0 * p0 + p1 * p1 + p2 * p2)
+    half = 0.5 * angle
+    k = math.sin(half) / angle if angle > 1e-12 else 0.5
+    b0, b1, b2, b3 = math.cos(half), k * p0, k * p1, k * p2
+    a0, a1, a2, a3 = float(q[0]), float(q[1]), float(q[2]), float(q[3])
+    return np.array([a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3,
+                     a0 * b1 + a1 * b0 + a2 * b3 - a3 * b2,
+                     a0 * b2 - a1 * b3 + a2 * b0 + a3 * b1,
+                     a0 * b3 + a1 * b2 - a2 * b1 + a3 * b0])

@@ -12,6 +12,8 @@ import math
 
 import numpy as np
 
+from apc_drake.hexarotor.rotation import rotation_matrix_one
+
 ESTIMATED_STATE_SIZE = 13
 """Size of the controllers' state input ``[p_WE, v_WE, q_WB, w_WB_B]``."""
 
@@ -22,26 +24,19 @@ def tool_state(p_WB, v_WB, q_WB, w_WB_B, o_BE) -> np.ndarray:
     ``p_WE = p_WB + R o_BE``, ``v_WE = v_WB + (R w_B) x (R o_BE)``; ``q_WB`` is normalized."""
     q = np.asarray(q_WB, float)
     q = q / math.sqrt(float(q @ q))
-    R = _rotation(q)
-    o_W = R @ np.asarray(o_BE, float)
-    w_W = R @ np.asarray(w_WB_B, float)
+    R = rotation_matrix_one(q)
+    o_W = R @ o_BE
+    w_W = R @ w_WB_B
     out = np.empty(ESTIMATED_STATE_SIZE)
-    out[0:3] = np.asarray(p_WB, float) + o_W
-    out[3] = v_WB[0] + w_W[1] * o_W[2] - w_W[2] * o_W[1]
-    out[4] = v_WB[1] + w_W[2] * o_W[0] - w_W[0] * o_W[2]
-    out[5] = v_WB[2] + w_W[0] * o_W[1] - w_W[1] * o_W[0]
+    out[0:3] = p_WB
+    out[0:3] += o_W
+    out[3:6] = v_WB
+    out[3] += w_W[1] * o_W[2] - w_W[2] * o_W[1]
+    out[4] += w_W[2] * o_W[0] - w_W[0] * o_W[2]
+    out[5] += w_W[0] * o_W[1] - w_W[1] * o_W[0]
     out[6:10] = q
     out[10:13] = w_WB_B
     return out
-
-
-def _rotation(q) -> np.ndarray:
-    """R(q) of one unit quaternion (the same form as ``quat_to_rotation``, unbatched)."""
-    s, x, y, z = q
-    d = s * s - (x * x + y * y + z * z)
-    return np.array([[d + 2 * x * x, 2 * (x * y - s * z), 2 * (x * z + s * y)],
-                     [2 * (y * x + s * z), d + 2 * y * y, 2 * (y * z - s * x)],
-                     [2 * (z * x - s * y), 2 * (z * y + s * x), d + 2 * z * z]])
 
 
 def plant_state_to_tool_state(plant_state, o_BE) -> np.ndarray:
@@ -49,7 +44,7 @@ def plant_state_to_tool_state(plant_state, o_BE) -> np.ndarray:
     ``[q_WB (4), p_WB (3), w_WB_W (3), v_WB_W (3)]``."""
     x = np.asarray(plant_state, float)
     q = x[0:4] / math.sqrt(float(x[0:4] @ x[0:4]))
-    w_B = _rotation(q).T @ x[7:10]
+    w_B = rotation_matrix_one(q).T @ x[7:10]
     return tool_state(x[4:7], x[10:13], q, w_B, o_BE)
 
 

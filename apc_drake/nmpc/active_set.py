@@ -27,7 +27,7 @@ STATUS_DEPENDENT = 2
 """The initial working set was not independent (rows were dropped) - informational."""
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _a_times(x, N, nu, h, out):
     """out = A x for A = [h kron(tril(ones(N,N)), I_nu); I]: cumulative thrust, then x."""
     n = N * nu
@@ -40,7 +40,7 @@ def _a_times(x, N, nu, h, out):
         out[n + j] = x[j]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _row(r, N, nu, h, out):
     """Row r of A as a dense vector."""
     n = N * nu
@@ -53,7 +53,7 @@ def _row(r, N, nu, h, out):
         out[r - n] = 1.0
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _solve_upper_t(R, b, out):
     """Solve R' y = b for upper-triangular R (forward substitution)."""
     n = R.shape[0]
@@ -64,7 +64,7 @@ def _solve_upper_t(R, b, out):
         out[i] = acc / R[i, i]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _solve_upper(R, b, out):
     """Solve R y = b for upper-triangular R (back substitution)."""
     n = R.shape[0]
@@ -75,7 +75,7 @@ def _solve_upper(R, b, out):
         out[i] = acc / R[i, i]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _givens(a, b):
     if b == 0.0:
         return 1.0, 0.0
@@ -83,7 +83,7 @@ def _givens(a, b):
     return a / r, b / r
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _add_row(J, T, m, w, tol):
     """Append z-space row w to the factorization (J, T[:m, :m]).  Returns False (and
     leaves the factorization unchanged) if w is dependent on the current rows."""
@@ -110,7 +110,7 @@ def _add_row(J, T, m, w, tol):
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _remove_row(J, T, m, k):
     """Remove working row k (0 <= k < m) from the factorization (J, T[:m, :m])."""
     n = J.shape[0]
@@ -135,7 +135,7 @@ def _remove_row(J, T, m, k):
             J[r, j + 1] = -s * a + c * b
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def primal_active_set(R, g, lo, hi, N, nu, h, x0, rows0, sides0, max_iter, tol_p, tol_d):
     """Primal active-set method; see the module docstring.
 
@@ -266,7 +266,7 @@ def primal_active_set(R, g, lo, hi, N, nu, h, x0, rows0, sides0, max_iter, tol_p
     return x, rows[:m].copy(), sides[:m].copy(), lam[:m].copy(), it, STATUS_ITERATION_LIMIT
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def feasible_point(x, lo, hi, N, nu, h):
     """A point satisfying every bound, close to ``x``: node by node, each rate is clipped
     to its bounds and to what keeps the next node's thrust inside its bounds (the thrust

@@ -128,7 +128,7 @@ class CondensedQpSolver:
         self.n, self.m_t = n, m
         # all inequality rows stacked: [A_t; I]
         self.A = np.vstack([self.A_t, np.eye(n)])
-        self._diag = np.diag_indices(n)
+        self._identity = np.asfortranarray(np.eye(n))
         self.prog = MathematicalProgram()
         self.du = self.prog.NewContinuousVariables(n, "du")
         self._cost = self.prog.AddQuadraticCost(np.eye(n), np.zeros(n), self.du, is_convex=True)
@@ -177,12 +177,12 @@ class CondensedQpSolver:
         definite).  Never raises on numerical trouble: the status says what happened."""
         lo = np.concatenate((lo_t, lo_u))
         hi = np.concatenate((hi_t, hi_u))
-        if not np.all(lo <= hi + PRIMAL_TOL):      # crossed bounds, or NaN
+        if not (lo <= hi + PRIMAL_TOL).all():      # crossed bounds, or NaN
             self.stats["failed"] += 1
             return QpSolution(None, QpStatus.INFEASIBLE)
         with np.errstate(all="ignore"):
             R, gt, du, fast = self._factor(M, c, identity_tail=identity_tail)
-        if du is not None and not np.all(np.isfinite(du)):
+        if du is not None and not np.isfinite(du).all():
             # non-finite data (a NaN in M or c spreads to the solution)
             self.stats["failed"] += 1
             return QpSolution(None, QpStatus.NON_FINITE)
@@ -195,12 +195,13 @@ class CondensedQpSolver:
         # 1. the exact unconstrained minimizer
         self._unconstrained = du
         Adu = self.A @ du
-        if np.all((Adu >= lo - PRIMAL_TOL) & (Adu <= hi + PRIMAL_TOL)):
+        if ((Adu >= lo - PRIMAL_TOL) & (Adu <= hi + PRIMAL_TOL)).all():
             self.stats["unconstrained"] += 1
             return QpSolution(du, QpStatus.OK_UNCONSTRAINED)
         # 2. hot start: the working set of the previous constrained step, solved exactly
         self._M, self._c, self._lo, self._hi = M, c, lo, hi
-        self._fast_R, self._fast_gt = (R, gt) if fast else (None, None)
+        if fast:                   # gt = R^-T g, needed from here on
+            gt = scipy.linalg.lapack.dtrtrs(R, gt, lower=0, trans=1)[0]
         previous = dict(working)
         if previous:
             if fast:
@@ -245,9 +246,10 @@ class CondensedQpSolver:
         return sol
 
     def _factor(self, M, c, fast: bool = True, identity_tail: float | None = None):
-        """(R, gt, du, fast): the Cholesky factor ``R`` of ``H = M'M``, ``gt = R^-T M'c``,
-        the unconstrained minimizer, and whether the fast path gave them; du is None if H
-        is numerically singular.
+        """(R, gt, du, fast): the Cholesky factor ``R`` of ``H = M'M``, ``gt = R^-T M'c``
+        (on the fast path ``g = M'c`` itself: the caller applies ``R^-T`` when it needs
+        it), the unconstrained minimizer, and whether the fast path gave them; du is None
+        if H is numerically singular.
 
         Fast path: ``H`` by a symmetric rank-k update and its Cholesky factorization, the
         minimizer by the semi-normal equations with :data:`REFINEMENT_STEPS` steps of
@@ -260,15 +262,17 @@ class CondensedQpSolver:
         if not fast:
             return self._qr(M, c)
         # H = M'M; when the last n rows of M are s * I (the input cost), s^2 I is cheaper
+        # (M' is Fortran-ordered when M is C-ordered: BLAS reads it without a copy)
         if identity_tail is not None:
-            H = scipy.linalg.blas.dsyrk(1.0, M[:-n], trans=1, lower=0)
-            H[self._diag] += identity_tail ** 2
+            H = scipy.linalg.blas.dsyrk(1.0, M[:-n].T, beta=identity_tail ** 2,
+                                        c=self._identity, trans=0, lower=0)
         else:
-            H = scipy.linalg.blas.dsyrk(1.0, M, trans=1, lower=0)
+            H = scipy.linalg.blas.dsyrk(1.0, M.T, trans=0, lower=0)
         Rc, info = scipy.linalg.lapack.dpotrf(H, lower=0, clean=1)
         if info == 0:
-            d = np.abs(np.diag(Rc))
-            if d.min() > 0.0 and d.max() <= FAST_PATH_MAX_RATIO * d.min():
+            d = Rc.diagonal()            # positive when dpotrf succeeds
+            dmin = d.min()
+            if dmin > 0.0 and d.max() <= FAST_PATH_MAX_RATIO * dmin:
                 g = M.T @ c
                 du = -scipy.linalg.lapack.dpotrs(Rc, g, lower=0)[0]
                 for _ in range(REFINEMENT_STEPS):
@@ -276,9 +280,8 @@ class CondensedQpSolver:
                     du = du - step
                     if np.abs(step).max() <= 1e-7 * max(1.0, np.abs(du).max()):
                         break
-                gt = scipy.linalg.lapack.dtrtrs(Rc, g, lower=0, trans=1)[0]
                 self.stats["fast_factor"] += 1
-                return Rc, gt, du, True
+                return Rc, g, du, True
         return self._qr(M, c)
 
     def _qr(self, M, c):

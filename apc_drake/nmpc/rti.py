@@ -86,29 +86,50 @@ class RtiSolver:
             settings = {"max_iter": int(cfg.qp_max_iter)}
         self.qp = CondensedQpSolver(N, nu, h, cfg.qp_solver, settings)
         self.input_weight = float(cfg.input_weight)
-        self._tail = np.sqrt(self.input_weight) * np.eye(self.nU)
+        self._sqrt_input_weight = np.sqrt(self.input_weight)
         self._buffers = ocp.jacobian_buffers()
+        rows = ocp.active_rows
+        self._rows = np.ascontiguousarray(rows, dtype=np.int64)
+        self._sw = np.ascontiguousarray(np.sqrt(ocp.weights[rows]))
+        m = rows.size
+        n_res = (N + 1) * m
+        # the QP data, rewritten in place every step: M's zero blocks (row block k of
+        # the residuals is zero beyond its first k nu columns) and its input-cost rows
+        # s I are written once here
+        self._M = np.zeros((n_res + self.nU, self.nU))
+        self._M[n_res:] = self._sqrt_input_weight * np.eye(self.nU)
+        self._c = np.zeros(n_res + self.nU)
+        self._n_res = n_res
+        self._S2 = np.empty((2, ocp.nx, self.nU))
+        self._cfree = np.empty((N + 1, ocp.nx))
+        robot = ocp.robot
+        self._constant_rates = not robot.config.rotor_acceleration_limits
+        if self._constant_rates:
+            lo, hi = ocp.rate_bounds(np.zeros((N, nu)))
+            self._rate_lo, self._rate_hi = lo.reshape(-1), hi.reshape(-1)
         self.qp_observer = None
         """When set, a callable that receives every QP of this solver as a dict (``M``,
-        ``c``, the bounds, the solution ``du`` and its ``status``) - for tests and
-        studies of the QP path; None in normal runs."""
+        ``c``, the bounds, the solution ``du`` and its ``status``; copies) - for tests
+        and studies of the QP path; None in normal runs."""
 
     def _condense(self, x0, Xg, Ug, Fx, A, B, C, r):
+        """The QP data of the step: (M, c, thrust bounds lo_t, hi_t, rate bounds lo_u,
+        hi_u).  ``M`` and ``c`` are this solver's buffers, valid until the next step."""
         ocp = self.ocp
-        S, c, L, l = kernels.condense(np.ascontiguousarray(A), np.ascontiguousarray(B),
-                                      np.ascontiguousarray(Fx - Xg[1:]), x0 - Xg[0],
-                                      np.ascontiguousarray(C), np.ascontiguousarray(r), ocp.nu)
+        M, c_ls, cfree = self._M, self._c, self._cfree
+        kernels.condense_into(A, B, Fx, Xg, x0 - Xg[0], C, r, self._rows, self._sw, ocp.nu,
+                              self._S2, cfree, M, c_ls)
         # objective || M du + c ||^2: the weighted residuals and the input cost
-        s = np.sqrt(self.input_weight)
-        M = np.empty((L.shape[0] + L.shape[1], L.shape[1]))
-        M[:L.shape[0]] = L
-        M[L.shape[0]:] = self._tail
-        c_ls = np.concatenate((l, s * Ug.reshape(-1)))
+        c_ls[self._n_res:] = Ug.reshape(-1)
+        c_ls[self._n_res:] *= self._sqrt_input_weight
         tmin, tmax = ocp.thrust_bounds()
-        gam = Xg[1:, X.gamma] + c[1:, X.gamma]
-        lo, hi = ocp.rate_bounds(Xg[:-1, X.gamma])
-        return (M, c_ls, (tmin - gam).reshape(-1), (tmax - gam).reshape(-1),
-                (lo - Ug).reshape(-1), (hi - Ug).reshape(-1), S, c)
+        gam = (Xg[1:, X.gamma] + cfree[1:, X.gamma]).reshape(-1)
+        if self._constant_rates:
+            lo, hi = self._rate_lo, self._rate_hi
+        else:
+            lo, hi = (b.reshape(-1) for b in ocp.rate_bounds(Xg[:-1, X.gamma]))
+        u = Ug.reshape(-1)
+        return M, c_ls, tmin - gam, tmax - gam, lo - u, hi - u
 
     def step(self, x0: np.ndarray, refs: np.ndarray, Xg: np.ndarray, Ug: np.ndarray,
              working: tuple = ()) -> QpResult:
@@ -116,34 +137,28 @@ class RtiSolver:
         references ``refs`` (N+1, 19); ``working`` is the QP hot start (the previous
         step's ``QpResult.working``).  Returns the updated trajectories."""
         ocp = self.ocp
-        N, nu = ocp.N, ocp.nu
         t0 = time.perf_counter()
         # --- linearization: all shooting nodes at once
         Fx, A, B = ocp.step_and_jacobians(Xg[:-1], Ug, out=self._buffers)
         r, C = ocp.residuals(Xg, refs, jacobian=True)
-        rows = ocp.active_rows
-        sw = np.sqrt(ocp.weights[rows])
-        r = r[:, rows] * sw
-        C = C[:, rows, :] * sw[:, None]
         t1 = time.perf_counter()
-        # --- condensing: dX_k = c_k + S_k du (compiled kernel), QP data
-        M, c_ls, lo_t, hi_t, lo_u, hi_u, S, c = self._condense(x0, Xg, Ug, Fx, A, B, C, r)
+        # --- condensing (compiled kernel): the weighted residuals as l + L du
+        M, c_ls, lo_t, hi_t, lo_u, hi_u = self._condense(x0, Xg, Ug, Fx, A, B, C, r)
         t2 = time.perf_counter()
         # --- QP
         sol = self.qp.solve(M, c_ls, lo_t, hi_t, lo_u, hi_u, working,
-                            identity_tail=np.sqrt(self.input_weight))
+                            identity_tail=self._sqrt_input_weight)
         t3 = time.perf_counter()
         if self.qp_observer is not None:
-            self.qp_observer(dict(M=M, c=c_ls, lo_t=lo_t, hi_t=hi_t, lo_u=lo_u, hi_u=hi_u,
-                                  du=None if sol.du is None else sol.du.copy(),
+            self.qp_observer(dict(M=M.copy(), c=c_ls.copy(), lo_t=lo_t, hi_t=hi_t, lo_u=lo_u,
+                                  hi_u=hi_u, du=None if sol.du is None else sol.du.copy(),
                                   status=int(sol.status), U=Ug.copy()))
-        usable = sol.du is not None and np.all(np.isfinite(sol.du))
-        if usable and (sol.status.ok or sol.status == QpStatus.INACCURATE):
-            du = sol.du
-            Xn = Xg + c + S @ du
-            q = Xn[:, X.q]
-            Xn[:, X.q] = q / np.sqrt(np.einsum("ij,ij->i", q, q))[:, None]
-            Un = Ug + du.reshape(N, nu)
+        du = sol.du
+        if du is not None and (sol.status.ok or sol.status == QpStatus.INACCURATE) \
+                and np.isfinite(du).all():
+            Xn = np.empty_like(Xg)
+            Un = np.empty_like(Ug)
+            kernels.forward_update(A, B, Fx, Xg, Ug, x0 - Xg[0], du, X.q.start, Xn, Un)
         else:
             Xn, Un = Xg, Ug
         t4 = time.perf_counter()
@@ -152,17 +167,13 @@ class RtiSolver:
 
 
 def shift(ocp: OcpModel, Xs: np.ndarray, Us: np.ndarray, dt: float):
-    """The trajectory advanced by ``dt`` (< h): interpolate nodes, extend the last one."""
-    a = dt / ocp.h
-    Xnext = np.empty_like(Xs)
-    Xnext[:-1] = Xs[1:]
-    Xnext[-1] = ocp.step(Xs[-1:], Us[-1:])[0]
-    Xsh = (1.0 - a) * Xs + a * Xnext
-    q = Xsh[:, X.q]
-    Xsh[:, X.q] = q / np.sqrt(np.einsum("ij,ij->i", q, q))[:, None]
-    Ush = np.empty_like(Us)
-    Ush[:-1] = (1.0 - a) * Us[:-1] + a * Us[1:]
-    Ush[-1] = Us[-1]
+    """The trajectory advanced by ``dt`` (< h): interpolate nodes, extend the last one
+    by one shooting interval (compiled: :func:`apc_drake.hexarotor.kernels.shift_into`)."""
+    P = ocp.P
+    Xsh = np.empty(Xs.shape)
+    Ush = np.empty(Us.shape)
+    kernels.shift_into(Xs, Us, dt / ocp.h, ocp.h, P.mass, P.J, P.J_inv, P.G_f, P.G_tau,
+                       P.o_BE, ocp.use_impedance, ocp.Phi, ocp.Gamma, Xsh, Ush)
     return Xsh, Ush
 
 
@@ -272,24 +283,24 @@ class NmpcController:
             # eq. 6e: chi_0 is what the previous solve predicted for now (its force held)
             chi_prev, f_prev = m.chi_force
             chi = self.Phi_Ts @ chi_prev + self.Gamma_Ts @ f_prev
-        if not (np.all(np.isfinite(x_robot)) and np.all(np.isfinite(refs))):
+        if not (np.isfinite(x_robot).all() and np.isfinite(refs).all()):
             X_, U_ = (None, None) if m.X is None else shift(ocp, m.X, m.U, self.period)
             chi_force = (chi, np.zeros(3)) if ocp.use_impedance else None
             return self._fallback(m, STATUS_INVALID_INPUT, None, X_, U_, chi, chi_force, steps)
-        x0 = np.asarray(x_robot, float).copy()
-        x0[X.q] /= np.linalg.norm(x0[X.q])
+        x0 = np.array(x_robot, float)
+        q = x0[X.q]
+        q /= np.sqrt(q @ q)
         chi_force = None
         if ocp.use_impedance:
             x0 = np.concatenate((x0, chi))
             chi_force = (chi.copy(), x0[X.f].copy())
-        if m.X is None:
-            Xg, Ug = initial_guess(ocp, x0)
-        else:
-            with np.errstate(all="ignore"):
-                Xg, Ug = shift(ocp, m.X, m.U, self.period)
-            if not (np.all(np.isfinite(Xg)) and np.all(np.abs(Xg) < DIVERGED)):
-                Xg, Ug = initial_guess(ocp, x0)   # the warm start diverged: cold start now
         with np.errstate(all="ignore"):
+            if m.X is None:
+                Xg, Ug = initial_guess(ocp, x0)
+            else:
+                Xg, Ug = shift(ocp, m.X, m.U, self.period)
+                if not np.abs(Xg).max() < DIVERGED:     # also False for NaN
+                    Xg, Ug = initial_guess(ocp, x0)   # the warm start diverged: cold start now
             res = self.solver.step(x0, refs, Xg, Ug, m.working)
         if not (res.ok or res.qp_status == QpStatus.INACCURATE):
             Xg[0] = x0
@@ -305,7 +316,11 @@ class NmpcController:
         return u, new, ControlInfo(res.t_linearize, res.t_condense, res.t_solve, res.t_total)
 
     def _command(self, Xs, Us):
-        lo, hi = self.ocp.rate_bounds(Xs[0, X.gamma])
+        solver = self.solver
+        if solver._constant_rates:
+            lo, hi = solver._rate_lo[:self.ocp.nu], solver._rate_hi[:self.ocp.nu]
+        else:
+            lo, hi = self.ocp.rate_bounds(Xs[0, X.gamma])
         return np.clip(Us[0], lo, hi)
 
     def _fallback(self, m, status, res, X_, U_, chi, chi_force, steps):

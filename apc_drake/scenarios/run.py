@@ -9,6 +9,7 @@ as ``<name>_t``, ``<name>`` and ``<name>_columns``), ``metrics.json``,
 from __future__ import annotations
 
 import dataclasses as dc
+import math
 import sys
 import time
 from pathlib import Path
@@ -132,10 +133,11 @@ CRASH_CHECK_PERIOD = 0.005
 
 def _crash_reason(plant_state: np.ndarray, floor: float) -> str | None:
     """Why the robot counts as crashed, from the plant state [q_WB, p_WB, ...], or None."""
-    if not np.all(np.isfinite(plant_state)):
+    if not math.isfinite(float(plant_state @ plant_state)):   # any NaN or inf (or huge)
         return "non-finite state"
-    q = plant_state[0:4] / np.linalg.norm(plant_state[0:4])
-    cos_tilt = 1.0 - 2.0 * (q[1] ** 2 + q[2] ** 2)   # body z against world z
+    q = plant_state[0:4]
+    qq = float(q @ q)
+    cos_tilt = 1.0 - 2.0 * (q[1] ** 2 + q[2] ** 2) / qq   # body z against world z
     if cos_tilt < COS_MAX_TILT:
         return "tilt beyond 60 deg"
     if plant_state[6] < floor:

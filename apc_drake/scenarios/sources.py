@@ -73,10 +73,18 @@ class ReferenceSource(LeafSystem):
         self._offsets = interval * np.arange(num_intervals + 1)
         q = RollPitchYaw(0.0, 0.0, np.deg2rad(config.yaw_deg)).ToQuaternion()
         self._q = np.array([q.w(), q.x(), q.y(), q.z()])
+        self._final = None        # the constant reference after the last waypoint
         self.DeclareVectorOutputPort("reference", (num_intervals + 1) * REF.size, self._calc)
 
     def reference_at(self, t: float) -> np.ndarray:
         """The (N+1, 19) reference array at time t."""
+        if t >= self.trajectory.t[-1]:     # past the last waypoint: the held final pose
+            if self._final is None:
+                self._final = self._evaluate(t)
+            return self._final.copy()
+        return self._evaluate(t)
+
+    def _evaluate(self, t: float) -> np.ndarray:
         p, v, a = self.trajectory.evaluate(t + self._offsets)
         ref = np.zeros((self._offsets.size, REF.size))
         ref[:, REF.p], ref[:, REF.v], ref[:, REF.a] = p, v, a

@@ -56,8 +56,8 @@ class UkfEstimator(LeafSystem):
         self._constants = (f.wm, f.wc, float(f._scale), f._q_rates, f.R_mocap, float(f.GATE))
         self.o_BE = np.asarray(o_BE, float)
         self.period = 1.0 / imu.rate
-        self.DeclareVectorInputPort("imu_measurement", 6)
-        self.DeclareVectorInputPort("mocap_sample", 9)
+        self._imu_port = self.DeclareVectorInputPort("imu_measurement", 6)
+        self._mocap_port = self.DeclareVectorInputPort("mocap_sample", 9)
         # one state vector (ukf_kernels.STATE_SIZE): x, P, [t_filter, t_mocap, held IMU
         # sample (gyro, specific force)], counts; until the first sample the held reading
         # is that of hover at rest
@@ -97,9 +97,10 @@ class UkfEstimator(LeafSystem):
         output.SetFromVector(self._state(context)[0:16])
 
     def _update(self, context, state):
+        # (copies: the kernel is compiled for writable float arrays)
         s = np.array(self._state(context), float)
-        sample = np.array(self.get_input_port(0).Eval(context), float)
-        mocap = np.array(self.get_input_port(1).Eval(context), float)
+        sample = np.array(self._imu_port.Eval(context), float)
+        mocap = np.array(self._mocap_port.Eval(context), float)
         state.get_mutable_vector(self._s).SetFromVector(ukf_kernels.ukf_tick(
             s, float(context.get_time()), sample, mocap, *self._constants))
 

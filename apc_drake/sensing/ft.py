@@ -15,6 +15,8 @@ the tip (quasi-static; E is aligned with B).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import scipy.signal
 from pydrake.common import RandomDistribution
@@ -22,7 +24,7 @@ from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import Adder, LinearSystem, MatrixGain, RandomSource, ZeroOrderHold
 
 from apc_drake.config import GRAVITY, FtConfig
-from apc_drake.hexarotor.rotation import quat_to_rotation
+from apc_drake.hexarotor.rotation import rotation_matrix_one
 from apc_drake.hexarotor.tool import ESTIMATED_STATE_SIZE
 
 
@@ -68,7 +70,7 @@ def deadband(u, width: float, mode: str) -> np.ndarray:
     beyond ``width`` unchanged, ``shifted`` moves them towards zero by ``width``."""
     u = np.asarray(u, float)
     if mode == "hard":
-        return np.where(np.abs(u) > width, u, 0.0)
+        return u * (np.abs(u) > width)
     if mode == "shifted":
         return np.sign(u) * np.maximum(np.abs(u) - width, 0.0)
     raise ValueError(f"deadband mode must be hard or shifted, got {mode!r}")
@@ -98,22 +100,26 @@ class ForcePath(LeafSystem):
         self.width, self.mode = float(ft.deadband), ft.deadband_mode
         deadband(0.0, self.width, self.mode)          # validates the mode
         self.m_tip = float(ft.tool_mass)
-        self.DeclareVectorInputPort("filtered_wrench", 6)
-        self.DeclareVectorInputPort("estimated_state", ESTIMATED_STATE_SIZE)
+        self._wrench_port = self.DeclareVectorInputPort("filtered_wrench", 6)
+        self._state_port = self.DeclareVectorInputPort("estimated_state", ESTIMATED_STATE_SIZE)
         self.DeclareVectorOutputPort("measured_force", 3, self._calc)
 
     def force(self, wrench, q_WB) -> np.ndarray | None:
+        """The contact force in W from one filtered wrench and attitude; None when either
+        is not finite (or the attitude is far from a unit quaternion)."""
         F = np.asarray(wrench, float)[3:6]
         q = np.asarray(q_WB, float)
-        norm = float(np.sqrt(q @ q)) if np.all(np.isfinite(q)) else 0.0
-        if not (np.all(np.isfinite(F)) and norm > 0.5):
+        qq = float(q @ q)
+        if not (qq > 0.25 and np.isfinite(F).all() and math.isfinite(qq)):  # NaN fails too
             return None
-        R = quat_to_rotation(q / norm)
-        weight_E = R.T @ np.array([0.0, 0.0, -self.m_tip * GRAVITY])
-        f_E = -F - weight_E           # the environment's force on the tip, in E
+        R = rotation_matrix_one(q / math.sqrt(qq))
+        # the tip's weight in E is R' [0, 0, -m g] = -m g R[2]: remove it from the reading
+        f_E = (self.m_tip * GRAVITY) * R[2] - F   # the environment's force on the tip, in E
         return R @ deadband(f_E, self.width, self.mode)
 
     def _calc(self, context, output):
-        f = self.force(self.get_input_port(0).Eval(context),
-                       np.asarray(self.get_input_port(1).Eval(context))[6:10])
-        output.SetFromVector(np.zeros(3) if f is None else f)
+        f = self.force(self._wrench_port.Eval(context), self._state_port.Eval(context)[6:10])
+        output.SetFromVector(_ZERO3 if f is None else f)
+
+
+_ZERO3 = np.zeros(3)

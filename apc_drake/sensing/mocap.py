@@ -28,7 +28,7 @@ from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import DiscreteTimeDelay, RandomSource
 
 from apc_drake.config import MocapConfig
-from apc_drake.hexarotor.rotation import quat_exp, quat_multiply
+from apc_drake.hexarotor.rotation import quat_multiply_exp_one
 
 DELAY_STEP = 1e-3
 """Clock of the latency delay line (s)."""
@@ -44,8 +44,10 @@ class MocapSampler(LeafSystem):
         super().__init__()
         self.cfg = mocap
         self._dropouts = [tuple(w) for w in mocap.dropouts]
-        self.DeclareVectorInputPort("plant_state", 13)
-        self.DeclareVectorInputPort("noise", 6)
+        self._position_noise = float(mocap.position_noise)
+        self._attitude_noise = math.radians(mocap.attitude_noise)
+        self._state_port = self.DeclareVectorInputPort("plant_state", 13)
+        self._noise_port = self.DeclareVectorInputPort("noise", 6)
         init = np.zeros(SAMPLE_SIZE)
         self._sample = self.DeclareDiscreteState(init)
         self.DeclarePeriodicDiscreteUpdateEvent(1.0 / mocap.rate, 0.0, self._update)
@@ -55,13 +57,13 @@ class MocapSampler(LeafSystem):
         t = context.get_time()
         if any(a <= t < b for a, b in self._dropouts):
             return
-        x = np.asarray(self.get_input_port(0).Eval(context))
-        n = np.asarray(self.get_input_port(1).Eval(context))
+        x = self._state_port.Eval(context)
+        n = self._noise_port.Eval(context)
         out = np.empty(SAMPLE_SIZE)
         out[0], out[1] = 1.0, t
-        out[2:5] = x[4:7] + self.cfg.position_noise * n[0:3]
+        out[2:5] = x[4:7] + self._position_noise * n[0:3]
         q = x[0:4] / math.sqrt(float(x[0:4] @ x[0:4]))
-        out[5:9] = quat_multiply(q, quat_exp(math.radians(self.cfg.attitude_noise) * n[3:6]))
+        out[5:9] = quat_multiply_exp_one(q, self._attitude_noise * n[3:6])
         state.get_mutable_vector(self._sample).SetFromVector(out)
 
 

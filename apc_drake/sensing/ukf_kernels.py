@@ -19,7 +19,7 @@ from numba import njit
 GRAVITY = 9.81  # duplicated from config for the compiled code; a test checks they agree
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _qmul(a, b, out):
     a0, a1, a2, a3 = a[0], a[1], a[2], a[3]
     b0, b1, b2, b3 = b[0], b[1], b[2], b[3]
@@ -29,7 +29,7 @@ def _qmul(a, b, out):
     out[3] = a0 * b3 + a1 * b2 - a2 * b1 + a3 * b0
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _qexp(phi, out):
     angle = math.sqrt(phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2])
     half = 0.5 * angle
@@ -40,7 +40,7 @@ def _qexp(phi, out):
     out[3] = k * phi[2]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _qlog(q, out):
     s, x, y, z = q[0], q[1], q[2], q[3]
     if s < 0.0:
@@ -52,14 +52,14 @@ def _qlog(q, out):
     out[2] = k * z
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _normalize4(q):
     n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
     for i in range(4):
         q[i] /= n
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _retract(x, d, out, tmp4a, tmp4b):
     for i in range(6):
         out[i] = x[i] + d[i]
@@ -71,7 +71,7 @@ def _retract(x, d, out, tmp4a, tmp4b):
         out[10 + i] = x[10 + i] + d[9 + i]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _local(x, y, out, tmp4a, tmp4b):
     """y ⊟ x."""
     for i in range(6):
@@ -86,7 +86,7 @@ def _local(x, y, out, tmp4a, tmp4b):
         out[9 + i] = y[10 + i] - x[10 + i]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def imu_step(x, gyro, accel, dt, out):
     """Strapdown propagation of one nominal state (16) over one IMU sample into out."""
     w0, w1, w2 = gyro[0] - x[10], gyro[1] - x[11], gyro[2] - x[12]
@@ -115,7 +115,7 @@ def imu_step(x, gyro, accel, dt, out):
     out[10:16] = x[10:16]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _cholesky(P, L):
     """Lower Cholesky factor of a symmetric P into L; a non-positive pivot is replaced by
     1e-12 (the covariance stays usable when rounding makes it slightly indefinite)."""
@@ -134,7 +134,7 @@ def _cholesky(P, L):
             L[i, j] = 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _sigma_points(x, P, scale):
     """The 2n+1 sigma points (rows, nominal states) of (x, P)."""
     n = P.shape[0]
@@ -158,7 +158,7 @@ def _sigma_points(x, P, scale):
     return Xs
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def ukf_predict(x, P, gyro, accel, dt, wm, wc, scale, q_rates):
     """One unscented propagation over an IMU sample held for ``dt``; returns (x, P)."""
     n = P.shape[0]
@@ -193,7 +193,7 @@ def ukf_predict(x, P, gyro, accel, dt, wm, wc, scale, q_rates):
     return x_new, P_new
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def ukf_update(x, P, p_meas, q_meas, wm, wc, scale, R_meas, gate):
     """Fuse one motion-capture sample (p_WB, q_WB); returns (x, P, code)."""
     for i in range(3):
@@ -296,7 +296,7 @@ row-major), aux = [t_filter, t_mocap, held gyro (3), held accel (3)], counts
 [imu_samples, imu_rejected, mocap_updates, mocap_rejected]."""
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def ukf_tick(s, t, sample, mocap, wm, wc, scale, q_rates, R_meas, gate):
     """One periodic update of the estimator block (see
     :class:`apc_drake.sensing.estimator.UkfEstimator`) on its state vector ``s``

@@ -16,6 +16,8 @@ import dataclasses as dc
 import multiprocessing
 import sys
 import time
+
+import numpy as np
 from pathlib import Path
 
 from apc_drake import io as aio
@@ -119,6 +121,14 @@ def summary_rows(results: dict) -> list[dict]:
     return rows
 
 
+def _milli(value) -> str:
+    """A length (m) or speed (m/s) in mm or mm/s, three significant digits."""
+    if value is None or not np.isfinite(value):
+        return "n/a"
+    v = 1e3 * value
+    return f"{v:.0f}" if abs(v) >= 100 else f"{v:.3g}"
+
+
 def write_summary(results: dict, out_dir: Path, wall_time: float) -> None:
     rows = summary_rows(results)
     if not rows:
@@ -126,23 +136,23 @@ def write_summary(results: dict, out_dir: Path, wall_time: float) -> None:
     header = list(rows[0].keys())
     csv = [",".join(header)] + [",".join(str(r[h]) for h in header) for r in rows]
     aio.write_text(out_dir / "summary.csv", "\n".join(csv) + "\n")
-    md = [f"Impedance sweep (w_n = {NATURAL_FREQUENCY:g} rad/s); errors over the force window, "
-          f"SI units; wall time {wall_time:.0f} s.", "",
+    md = [f"Impedance sweep (w_n = {NATURAL_FREQUENCY:g} rad/s); errors over the force window "
+          f"in mm and mm/s (summary.csv: SI units); wall time {wall_time:.0f} s.", "",
           "| mbar/m | zeta | e_p RMS PAC | e_p RMS SoTA | red. % | e_p max PAC | e_p max SoTA "
           "| e_v RMS PAC | e_v RMS SoTA | red. % | e_v max PAC | e_v max SoTA "
           "| e_p own RMS PAC / SoTA | rate-sat. PAC / SoTA | failed+inaccurate QPs PAC / SoTA "
           "| crashed PAC / SoTA |",
           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
+        def mm(key):
+            return _milli(r[f"pac_{key}"]) + " | " + _milli(r[f"sota_{key}"])
         md.append(
             f"| {r['mass_factor']:g} | {r['damping_ratio']:g} "
-            f"| {r['pac_e_p_rms_window']:.4f} | {r['sota_e_p_rms_window']:.4f} "
-            f"| {r['reduction_e_p_rms_window_pct']:.0f} "
-            f"| {r['pac_e_p_max_window']:.4f} | {r['sota_e_p_max_window']:.4f} "
-            f"| {r['pac_e_v_rms_window']:.4f} | {r['sota_e_v_rms_window']:.4f} "
-            f"| {r['reduction_e_v_rms_window_pct']:.0f} "
-            f"| {r['pac_e_v_max_window']:.4f} | {r['sota_e_v_max_window']:.4f} "
-            f"| {r['pac_e_p_own_rms_window']:.4f} / {r['sota_e_p_own_rms_window']:.4f} "
+            f"| {mm('e_p_rms_window')} | {r['reduction_e_p_rms_window_pct']:.0f} "
+            f"| {mm('e_p_max_window')} "
+            f"| {mm('e_v_rms_window')} | {r['reduction_e_v_rms_window_pct']:.0f} "
+            f"| {mm('e_v_max_window')} "
+            f"| {mm('e_p_own_rms_window').replace(' | ', ' / ')} "
             f"| {r['pac_rate_saturated_fraction']:.2f} / {r['sota_rate_saturated_fraction']:.2f} "
             f"| {100 * r['pac_qp_failed_or_inaccurate_fraction']:.2f} % / "
             f"{100 * r['sota_qp_failed_or_inaccurate_fraction']:.2f} % "
