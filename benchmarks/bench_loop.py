@@ -139,6 +139,9 @@ def measure(controller, estimation, seconds):
         rows["IMU, FT sensor, Butterworth, mocap delay (C++)"] = cpp_sensors / seconds
     rows["loggers"] = max(total - unlogged, 0.0) / seconds
     rows["total"] = total / seconds
+    # what no block accounts for: Drake's event dispatch and the crossings into Python
+    rows["other (event dispatch, Python callbacks' framework cost)"] = max(
+        rows["total"] - sum(v for k, v in rows.items() if k != "total"), 0.0)
     return rows
 
 
@@ -157,7 +160,8 @@ def main():
                 results[cfg][k].append(v)
     print(f"Cost per simulated second (s), median of {args.repeat} runs of {args.seconds:g} s "
           f"(free-flight pulse), {threads.thread_count()} thread(s) per process")
-    names = sorted({k for r in results.values() for k in r if k != "total"})
+    names = sorted({k for r in results.values() for k in r if k != "total"},
+                   key=lambda k: (k.startswith("other"), k))
     header = "| block | " + " | ".join(f"{c.upper()} {'sensors' if e == 'true' else 'perfect'}"
                                        for c, e in configs) + " |"
     print(header)

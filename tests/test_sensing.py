@@ -246,3 +246,30 @@ def test_compiled_ukf_equals_the_numpy_reference(rng):
     np.testing.assert_allclose(a.x, b.x, atol=1e-12)
     np.testing.assert_allclose(a.P, b.P, atol=1e-15)
     assert a.stats == b.stats and a.stats.mocap_rejected == 1
+
+
+def test_compiled_estimate_output_matches_numpy_reference():
+    """estimated_state (compiled propagation + tool transform) against imu_step and
+    tool_state in NumPy, between two ticks with a tilted, rotating, biased filter state."""
+    imu, mocap, ukf = ImuConfig(), MocapConfig(), UkfConfig()
+    x0 = np.zeros(16)
+    x0[0:3] = [0.1, -0.2, 1.0]
+    x0[3:6] = [0.3, 0.1, -0.2]
+    q = np.array([0.97, 0.1, -0.15, 0.12])
+    x0[6:10] = q / np.linalg.norm(q)
+    x0[10:13] = [0.01, -0.02, 0.005]
+    x0[13:16] = [0.05, 0.0, -0.03]
+    block = UkfEstimator(ukf, imu, mocap, x0, o_BE=[0.4, 0.05, -0.02])
+    simulator = Simulator(block)
+    ctx = simulator.get_mutable_context()
+    block.GetInputPort("imu_measurement").FixValue(ctx, [0.3, -0.2, 0.5, 0.4, -0.3, 9.9])
+    block.GetInputPort("mocap_sample").FixValue(ctx, np.zeros(9))
+    simulator.AdvanceTo(0.0031)          # 1.1 ms after the tick at 2 ms
+    est = block.GetOutputPort("estimated_state").Eval(ctx)
+    np.testing.assert_allclose(est, block.estimate_reference(ctx), rtol=1e-12, atol=1e-12)
+    # the output is propagated past the last tick (1.1 ms at 0.3 m/s: 0.3 mm), so the
+    # comparison covers the propagation, not only the tool transform
+    s = block.GetMyContextFromRoot(ctx).get_discrete_state(0).get_value()
+    from apc_drake.hexarotor.tool import tool_state
+    static = tool_state(s[0:3], s[3:6], s[6:10], s[243:246] - s[10:13], block.o_BE)
+    assert np.abs(est[0:3] - static[0:3]).max() > 1e-4

@@ -54,7 +54,7 @@ class UkfEstimator(LeafSystem):
         self.filter = Ukf(ukf, imu, mocap, x0)
         f = self.filter
         self._constants = (f.wm, f.wc, float(f._scale), f._q_rates, f.R_mocap, float(f.GATE))
-        self.o_BE = np.asarray(o_BE, float)
+        self.o_BE = np.ascontiguousarray(o_BE, dtype=float)
         self.period = 1.0 / imu.rate
         self._imu_port = self.DeclareVectorInputPort("imu_measurement", 6)
         self._mocap_port = self.DeclareVectorInputPort("mocap_sample", 9)
@@ -105,16 +105,22 @@ class UkfEstimator(LeafSystem):
             s, float(context.get_time()), sample, mocap, *self._constants))
 
     def _calc_estimate(self, context, output):
+        out = np.empty(ESTIMATED_STATE_SIZE)
+        ukf_kernels.estimate_at(self._state(context), float(context.get_time()), self.o_BE, out)
+        output.SetFromVector(out)
+
+    def estimate_reference(self, context) -> np.ndarray:
+        """``estimated_state`` computed in NumPy (:func:`ukf_kernels.imu_step` and
+        :func:`apc_drake.hexarotor.tool.tool_state`), for tests of the compiled output."""
         s = self._state(context)
-        x = s[0:16]
-        gyro, accel = s[243:246], s[246:249]
+        x = np.array(s[0:16], float)
+        gyro, accel = np.array(s[243:246], float), np.array(s[246:249], float)
         dt = context.get_time() - s[241]
         if dt > 0.0:
             propagated = np.empty(NX)
-            ukf_kernels.imu_step(np.array(x, float), np.array(gyro, float),
-                                 np.array(accel, float), float(dt), propagated)
+            ukf_kernels.imu_step(x, gyro, accel, float(dt), propagated)
             x = propagated
-        output.SetFromVector(tool_state(x[0:3], x[3:6], x[6:10], gyro - x[10:13], self.o_BE))
+        return tool_state(x[0:3], x[3:6], x[6:10], gyro - x[10:13], self.o_BE)
 
 
 def initial_nominal_state(initial_position, initial_yaw_deg: float) -> np.ndarray:

@@ -288,6 +288,8 @@ def warm_up() -> None:
     mocap = np.array([1.0, 0.001, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
     ukf_tick(state, 0.002, np.array([0.0, 0.0, 0.0, 0.0, 0.0, GRAVITY]), mocap, w, w, 1.0,
              np.full(n, 1e-6), np.eye(6) * 1e-6, 40.0)
+    state.setflags(write=False)               # as the estimator reads its Context state
+    estimate_at(state, 0.003, np.array([0.4, 0.0, 0.0]), np.empty(13))
 
 
 STATE_SIZE = 16 + 225 + 8 + 4
@@ -345,3 +347,43 @@ def ukf_tick(s, t, sample, mocap, wm, wc, scale, q_rates, R_meas, gate):
     out[242] = t_mocap
     out[243:249] = held
     return out
+
+
+@njit(cache=True, error_model="numpy")
+def estimate_at(s, t, o_BE, out):
+    """The estimator's ``estimated_state`` output (13) at time ``t`` from its state vector
+    ``s``: the nominal state propagated from the last update with the held IMU sample
+    (:func:`imu_step`), then moved to the tool tip as
+    :func:`apc_drake.hexarotor.tool.tool_state` does (``p_WE = p_WB + R o_BE``,
+    ``v_WE = v_WB + (R w_B) x (R o_BE)``, ``w_B`` = held gyro minus bias)."""
+    x = np.empty(16)
+    dt = t - s[241]
+    if dt > 0.0:
+        imu_step(s[0:16], s[243:246], s[246:249], dt, x)
+    else:
+        for i in range(16):
+            x[i] = s[i]
+    q0, q1, q2, q3 = x[6], x[7], x[8], x[9]
+    nq = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
+    q0, q1, q2, q3 = q0 / nq, q1 / nq, q2 / nq, q3 / nq
+    d = q0 * q0 - (q1 * q1 + q2 * q2 + q3 * q3)
+    R = np.empty((3, 3))
+    R[0, 0], R[0, 1], R[0, 2] = d + 2 * q1 * q1, 2 * (q1 * q2 - q0 * q3), 2 * (q1 * q3 + q0 * q2)
+    R[1, 0], R[1, 1], R[1, 2] = 2 * (q2 * q1 + q0 * q3), d + 2 * q2 * q2, 2 * (q2 * q3 - q0 * q1)
+    R[2, 0], R[2, 1], R[2, 2] = 2 * (q3 * q1 - q0 * q2), 2 * (q3 * q2 + q0 * q1), d + 2 * q3 * q3
+    w = np.empty(3)
+    oW = np.empty(3)
+    wW = np.empty(3)
+    for i in range(3):
+        w[i] = s[243 + i] - x[10 + i]
+    for i in range(3):
+        oW[i] = R[i, 0] * o_BE[0] + R[i, 1] * o_BE[1] + R[i, 2] * o_BE[2]
+        wW[i] = R[i, 0] * w[0] + R[i, 1] * w[1] + R[i, 2] * w[2]
+    for i in range(3):
+        out[i] = x[i] + oW[i]
+    out[3] = x[3] + wW[1] * oW[2] - wW[2] * oW[1]
+    out[4] = x[4] + wW[2] * oW[0] - wW[0] * oW[2]
+    out[5] = x[5] + wW[0] * oW[1] - wW[1] * oW[0]
+    out[6], out[7], out[8], out[9] = q0, q1, q2, q3
+    for i in range(3):
+        out[10 + i] = w[i]
