@@ -6,15 +6,16 @@ Both controllers are measured side by side in the same run, in lockstep (alterna
 steps), so machine noise affects both alike.  Prints, per controller, the
 median / p90 / p99 / max of (a) linearization, (b) condensing and QP update, (c) the QP
 solve, (d) the total RTI step, in ms, and OSQP iteration counts, then the PAC/tracking
-ratios.  Single-threaded: the BLAS thread variables are set before NumPy is imported.
+ratios.  Runs as ``apc`` runs: one thread per process (set before NumPy starts) and the
+same warm-up (:func:`apc_drake.scenarios.run.warm_up`, which also loads the compiled
+active-set kernels that only constrained steps use).
 
     python benchmarks/bench_rti.py [--seconds 6] [--solver osqp]
 """
 
-import os
+from apc_drake import threads
 
-for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
-    os.environ[var] = "1"
+threads.configure_environment()
 
 import argparse  # noqa: E402
 import time  # noqa: E402
@@ -26,6 +27,7 @@ from apc_drake.hexarotor.allocation import RobotModel, hover_thrusts  # noqa: E4
 from apc_drake.hexarotor.model import ModelParams, X, rk4_step  # noqa: E402
 from apc_drake.nmpc.ocp import OcpModel, hover_reference  # noqa: E402
 from apc_drake.nmpc.rti import NmpcController  # noqa: E402
+from apc_drake.scenarios.run import warm_up  # noqa: E402
 
 FIELDS = ("t_linearize", "t_condense", "t_solve", "t_total")
 LABELS = {"t_linearize": "(a) linearize", "t_condense": "(b) condense+update",
@@ -166,8 +168,10 @@ def main():
     args = parser.parse_args()
     scenario = Scenario()
     scenario.nmpc = NmpcConfig(qp_solver=args.solver)
-    side_by_side(scenario, 0.1)   # warm-up: numba kernels, the OSQP path
-    results = side_by_side(scenario, args.seconds)
+    warm_up()
+    side_by_side(scenario, 0.1)   # and a few steps of this loop
+    with threads.limited():
+        results = side_by_side(scenario, args.seconds)
     print(f"RTI step timings over {args.seconds:g} s at {scenario.nmpc.rate:g} Hz "
           f"(N = {scenario.nmpc.num_intervals}, QP solver {args.solver}), ms")
     print(f"{'controller':10s} {'quantity':22s} {'median':>8s} {'p90':>8s} {'p99':>8s} {'max':>8s}")

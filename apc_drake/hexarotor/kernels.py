@@ -50,6 +50,21 @@ def _mm_into(A, B, C):
 
 
 @njit(cache=True, error_model="numpy")
+def _mm_rows_into(A, B, C, nr):
+    """The first ``nr`` rows of C = A @ B for A and B whose rows from ``nr`` on are zero
+    (so the inner index stops at ``nr`` too), skipping the zeros of A."""
+    m = B.shape[1]
+    for i in range(nr):
+        for j in range(m):
+            C[i, j] = 0.0
+        for p in range(nr):
+            a = A[i, p]
+            if a != 0.0:
+                for j in range(m):
+                    C[i, j] += a * B[p, j]
+
+
+@njit(cache=True, error_model="numpy")
 def _mv(A, v):
     n, k = A.shape
     out = np.zeros(n)
@@ -428,6 +443,9 @@ def rk4_steps(Xs, Us, h, m, J, J_inv, G_f, G_tau, o, jac, Xn, Ax, Bu):
     D34 = np.empty((3, 4))
     T3 = np.empty((3, 3))
     qh = np.empty(4)
+    for i in range(13, 22):
+        for j in range(22):
+            Ak[i, j] = 1.0 if i == j else 0.0
     for k in range(n):
         x = Xs[k]
         u = Us[k]
@@ -451,16 +469,19 @@ def rk4_steps(Xs, Us, h, m, J, J_inv, G_f, G_tau, o, jac, Xn, Ax, Bu):
             Xn[k, i] = xn[i]
         if jac:
             # dk2x = A2 (I + h/2 dk1x), dk3x = A3 (I + h/2 dk2x), dk4x = A4 (I + h dk3x)
-            _mm_into(A2, A1, D2)
-            for i in range(22):
+            # rows 13..21 of every A (thrust and force derivatives, eq. 3-4) are zero, so
+            # only the first 13 rows (and inner indices) of these products are nonzero;
+            # rows 13..21 of Ak are the identity (set before the loop)
+            _mm_rows_into(A2, A1, D2, 13)
+            for i in range(13):
                 for j in range(22):
                     D2[i, j] = A2[i, j] + 0.5 * h * D2[i, j]
-            _mm_into(A3, D2, D3)
-            for i in range(22):
+            _mm_rows_into(A3, D2, D3, 13)
+            for i in range(13):
                 for j in range(22):
                     D3[i, j] = A3[i, j] + 0.5 * h * D3[i, j]
-            _mm_into(A4, D3, D4)
-            for i in range(22):
+            _mm_rows_into(A4, D3, D4, 13)
+            for i in range(13):
                 for j in range(22):
                     D4[i, j] = A4[i, j] + h * D4[i, j]
                     Ak[i, j] = h / 6.0 * (A1[i, j] + 2.0 * D2[i, j] + 2.0 * D3[i, j] + D4[i, j])

@@ -64,6 +64,19 @@ def build_closed_loop(scenario: Scenario, prediction_log_period: float = 0.1,
     ``pydrake.geometry.Meshcat`` the station draws itself there
     (``ApplyVisualizationConfig``)."""
     builder = DiagramBuilder()
+    loop = add_closed_loop(builder, scenario, prediction_log_period, meshcat, log_signals)
+    diagram = builder.Build()
+    diagram.set_name(f"closed_loop_{scenario.name}")
+    return dc.replace(loop, diagram=diagram)
+
+
+def add_closed_loop(builder: DiagramBuilder, scenario: Scenario,
+                    prediction_log_period: float = 0.1, meshcat=None,
+                    log_signals: bool = True) -> ClosedLoop:
+    """Add the closed loop of ``scenario`` to ``builder`` (as :func:`build_closed_loop`
+    does, without building), so a caller can add its own systems (a monitor, a second
+    controller) before ``builder.Build()``.  The returned ``ClosedLoop`` has
+    ``diagram=None``."""
     station = builder.AddNamedSystem("station", make_hexarotor_station(scenario, meshcat))
     force = builder.AddNamedSystem("external_force", make_force_source(scenario.external_force))
     builder.Connect(force.get_output_port(), station.GetInputPort("external_force"))
@@ -115,7 +128,5 @@ def build_closed_loop(scenario: Scenario, prediction_log_period: float = 0.1,
                      "estimator_status", "plant_state", "imu_bias"):
             log(name, station.GetOutputPort(name), log_period)
         log("measured_force", station.GetOutputPort("measured_force"), log_period)
-    diagram = builder.Build()
-    diagram.set_name(f"closed_loop_{scenario.name}")
-    return ClosedLoop(diagram, scenario, station, station_plant(station), controller,
+    return ClosedLoop(None, scenario, station, station_plant(station), controller,
                       reference, loggers)

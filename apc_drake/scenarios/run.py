@@ -18,7 +18,9 @@ import numpy as np
 from pydrake.common import RandomGenerator
 from pydrake.geometry import Meshcat
 from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
-from pydrake.systems.framework import EventStatus
+from pydrake.common.value import Value
+from pydrake.multibody.plant import ContactResults
+from pydrake.systems.framework import DiagramBuilder, EventStatus, LeafSystem
 
 from apc_drake import io as aio
 from apc_drake import threads
@@ -34,7 +36,7 @@ from apc_drake.hexarotor.allocation import RobotModel
 from apc_drake.nmpc import active_set
 from apc_drake.nmpc.ocp import OcpModel, hover_reference
 from apc_drake.nmpc.rti import NmpcController
-from apc_drake.scenarios.build import build_closed_loop
+from apc_drake.scenarios.build import add_closed_loop
 from apc_drake.sensing import ukf_kernels
 from apc_drake.sensing.estimator import ESTIMATOR_STATUS_FIELDS, initial_nominal_state
 from apc_drake.sensing.ukf import Ukf
@@ -145,12 +147,72 @@ def _crash_reason(plant_state: np.ndarray, floor: float) -> str | None:
     return None
 
 
+class RunMonitor(LeafSystem):
+    """Ends a run when the robot crashes, and prints progress: periodic publish events
+    (every :data:`CRASH_CHECK_PERIOD` s, and at every 10 % of the duration), so the
+    Simulator calls into Python 200 times per simulated second instead of at every step.
+
+    .. pydrake_system::
+
+        name: RunMonitor
+        input_ports:
+        - plant_state
+        - contact_results (only read with a wall)
+
+    A crash (tilt beyond 60 deg, the body below 0.05 m, a non-finite state, or the
+    airframe touching the wall) returns ``EventStatus.ReachedTermination``; the reason and
+    time are kept in :attr:`crash_reason` and :attr:`crash_time`."""
+
+    def __init__(self, scenario: Scenario, body_index, progress: bool):
+        super().__init__()
+        self._label = f"[{scenario.name}/{scenario.controller}]"
+        self._duration = scenario.simulation.duration
+        self._wall = scenario.wall.enabled
+        self._body_index = body_index
+        self._state = self.DeclareVectorInputPort("plant_state", 13)
+        self._contacts = self.DeclareAbstractInputPort("contact_results",
+                                                       Value(ContactResults()))
+        self.DeclarePeriodicPublishEvent(CRASH_CHECK_PERIOD, 0.0, self._check)
+        if progress:
+            self.DeclarePeriodicPublishEvent(0.1 * self._duration, 0.1 * self._duration,
+                                             self._report)
+        self.crash_reason = None
+        self.crash_time = None
+        self._t_wall0 = time.perf_counter()
+
+    def start(self, t_wall0: float) -> None:
+        """Reset before a simulation that starts at wall-clock time ``t_wall0``."""
+        self.crash_reason = self.crash_time = None
+        self._t_wall0 = t_wall0
+
+    def _check(self, context):
+        reason = _crash_reason(self._state.Eval(context), floor=0.05)
+        if reason is None and self._wall:
+            results = self._contacts.Eval(context)
+            for i in range(results.num_point_pair_contacts()):
+                info = results.point_pair_contact_info(i)
+                if self._body_index in (info.bodyA_index(), info.bodyB_index()):
+                    reason = "the airframe touched the wall"
+                    break
+        if reason is None:
+            return EventStatus.Succeeded()
+        self.crash_reason, self.crash_time = reason, context.get_time()
+        return EventStatus.ReachedTermination(self, f"crashed: {reason}")
+
+    def _report(self, context):
+        t = context.get_time()
+        elapsed = time.perf_counter() - self._t_wall0
+        print(f"{self._label} t = {t:6.2f} / {self._duration:g} s  wall {elapsed:6.1f} s  "
+              f"(x{t / max(elapsed, 1e-9):.2f} real time)", file=sys.stderr, flush=True)
+        return EventStatus.Succeeded()
+
+
 def run(scenario: Scenario, out_dir: str | Path | None = None, progress: bool = True,
         plots: bool = True, meshcat=None, record: str | Path | None = None) -> RunResult:
     """Simulate ``scenario``; with ``out_dir`` write the results folder there.
 
-    Progress goes to stderr (one line per 10 % of simulated time).  A ``Simulator``
-    monitor ends the run early when the robot crashes (tilt beyond 60 deg, the body
+    Progress goes to stderr (one line per 10 % of simulated time).  A
+    :class:`RunMonitor` in the diagram ends the run early when the robot crashes (tilt beyond 60 deg, the body
     below 0.05 m, a non-finite state, or the airframe itself touching the wall);
     ``metrics["crashed"]``, ``crash_time`` and ``crash_reason`` then say so.
 
@@ -166,8 +228,19 @@ def run(scenario: Scenario, out_dir: str | Path | None = None, progress: bool = 
               file=sys.stderr, flush=True)
     if record is not None and meshcat is None:
         meshcat = Meshcat()
-    loop = build_closed_loop(scenario, meshcat=meshcat)
-    diagram = loop.diagram
+    builder = DiagramBuilder()
+    loop = add_closed_loop(builder, scenario, meshcat=meshcat)
+    duration = scenario.simulation.duration
+    monitor = builder.AddNamedSystem("run_monitor", RunMonitor(
+        scenario, loop.plant.GetBodyByName("body").index(), progress))
+    builder.Connect(loop.station.GetOutputPort("plant_state"),
+                    monitor.GetInputPort("plant_state"))
+    if scenario.wall.enabled:
+        builder.Connect(loop.station.GetOutputPort("contact_results"),
+                        monitor.GetInputPort("contact_results"))
+    diagram = builder.Build()
+    diagram.set_name(f"closed_loop_{scenario.name}")
+    loop = dc.replace(loop, diagram=diagram)
     simulator = Simulator(diagram)
     ApplySimulatorConfig(scenario.simulator, simulator)
     if meshcat is not None and record is None and scenario.simulator.target_realtime_rate == 0:
@@ -177,45 +250,8 @@ def run(scenario: Scenario, out_dir: str | Path | None = None, progress: bool = 
     controllers = nmpc_systems(loop.controller) if loop.controller is not None else []
     for system in controllers:
         system.clear_timing_log()
-    plant = loop.plant
-    body_index = plant.GetBodyByName("body").index()
-
-    def _body_contact(results):
-        for i in range(results.num_point_pair_contacts()):
-            info = results.point_pair_contact_info(i)
-            if body_index in (info.bodyA_index(), info.bodyB_index()):
-                return "the airframe touched the wall"
-        return None
-
-    duration = scenario.simulation.duration
-    crash = {"reason": None, "time": None}
-    next_report = [0.1 * duration]
     t_wall0 = time.perf_counter()
-
-    check = {"next": 0.0}
-
-    def monitor(root_context):
-        t = root_context.get_time()
-        if t < check["next"] and t < duration - 1e-9:
-            return EventStatus.Succeeded()
-        check["next"] = t + CRASH_CHECK_PERIOD
-        plant_context = plant.GetMyContextFromRoot(root_context)
-        state = plant.GetPositionsAndVelocities(plant_context)
-        reason = _crash_reason(state, floor=0.05)
-        if reason is None and scenario.wall.enabled:
-            reason = _body_contact(plant.get_contact_results_output_port().Eval(plant_context))
-        if reason is not None:
-            crash["reason"], crash["time"] = reason, t
-            return EventStatus.ReachedTermination(diagram, f"crashed: {reason}")
-        if progress and t >= next_report[0] - 1e-9:
-            elapsed = time.perf_counter() - t_wall0
-            print(f"[{scenario.name}/{scenario.controller}] t = {t:6.2f} / {duration:g} s  "
-                  f"wall {elapsed:6.1f} s  (x{t / max(elapsed, 1e-9):.2f} real time)",
-                  file=sys.stderr, flush=True)
-            next_report[0] += 0.1 * duration
-        return EventStatus.Succeeded()
-
-    simulator.set_monitor(monitor)
+    monitor.start(t_wall0)
     if record is not None:
         meshcat.StartRecording(frames_per_second=30.0, set_visualizations_while_recording=False)
     with threads.limited():
@@ -243,11 +279,11 @@ def run(scenario: Scenario, out_dir: str | Path | None = None, progress: bool = 
         metrics.update(contact_metrics(scenario, signals))
     if "body_estimate" in signals:
         metrics.update(estimation_metrics(signals))
-    metrics["crashed"] = crash["reason"] is not None
-    metrics["crash_time"] = crash["time"]
-    metrics["crash_reason"] = crash["reason"]
+    metrics["crashed"] = monitor.crash_reason is not None
+    metrics["crash_time"] = monitor.crash_time
+    metrics["crash_reason"] = monitor.crash_reason
     result = RunResult(scenario, signals, metrics, Path(out_dir) if out_dir else None,
-                       crash["reason"])
+                       monitor.crash_reason)
     if out_dir is not None:
         write_results(result, plots=plots)
     if progress:
