@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import shutil
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -65,13 +66,41 @@ def cmd_run(args) -> int:
 
 
 def cmd_sweep(args) -> int:
-    from apc_drake.studies.sweep import run_sweep
+    from apc_drake.studies.sweep import SweepInterrupted, run_sweep
 
     scenario = _load(args)
     out = args.out or Path("results") / f"sweep_{scenario.name}"
-    run_sweep(scenario, out, jobs=args.jobs, progress=not args.quiet)
+    try:
+        run_sweep(scenario, out, jobs=args.jobs, progress=not args.quiet,
+                  mass_factors=args.mass_factors, damping_ratios=args.damping_ratios)
+    except SweepInterrupted as exc:
+        print(f"apc: {exc} (partial summary in {out})", file=sys.stderr)
+        return 143 if "SIGTERM" in str(exc) else 130
     print(f"sweep results in {out}")
     return 0
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
+    return value
+
+
+def _factors(text: str) -> tuple:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"must be comma-separated positive numbers, got {text!r}") from None
+    if not values or not all(np.isfinite(v) and v > 0 for v in values) or \
+            len(set(values)) != len(values):
+        raise argparse.ArgumentTypeError(
+            f"must be distinct comma-separated positive numbers, got {text!r}")
+    return values
 
 
 def cmd_diagram(args) -> int:
@@ -150,7 +179,12 @@ def build_parser() -> argparse.ArgumentParser:
                                      "ratio) for both controllers, in parallel processes")
     _add_scenario_args(p)
     p.add_argument("--out", type=Path, help="results folder (default results/sweep_NAME)")
-    p.add_argument("--jobs", type=int, default=2, help="parallel processes (default 2)")
+    p.add_argument("--jobs", type=_positive_int, default=2,
+                   help="parallel processes (default 2)")
+    p.add_argument("--mass-factors", type=_factors, default=(0.1, 1.0, 10.0),
+                   metavar="F,F,...", help="apparent mass / robot mass (default 0.1,1,10)")
+    p.add_argument("--damping-ratios", type=_factors, default=(0.5, 1.0, 1.5),
+                   metavar="Z,Z,...", help="damping ratios (default 0.5,1,1.5)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_sweep)
 
@@ -173,7 +207,16 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, turned into an exception so that folders being written are cleaned up."""
+
+
+def _on_sigterm(signum, frame):
+    raise Terminated()
+
+
 def main(argv=None) -> int:
+    signal.signal(signal.SIGTERM, _on_sigterm)
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
@@ -181,14 +224,20 @@ def main(argv=None) -> int:
     except ValueError as exc:
         print(f"apc: {exc}", file=sys.stderr)
         return 2
+    from apc_drake.io import OutputError
+
     try:
         return args.func(args)
     except ConfigError as exc:
         print(f"apc: configuration error: {exc}", file=sys.stderr)
         return 2
-    except FileNotFoundError as exc:
+    except (OutputError, FileNotFoundError, NotADirectoryError, PermissionError) as exc:
         print(f"apc: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt as exc:
+        print("apc: interrupted; results folders being written were left as they were",
+              file=sys.stderr)
+        return 143 if isinstance(exc, Terminated) else 130
 
 
 if __name__ == "__main__":

@@ -14,21 +14,31 @@ Defaults are those of ``shared/design/METHOD.md`` (paper Table I / II, and the
 
 import dataclasses as dc
 import math
+import re
 import typing
 from pathlib import Path
 
 import numpy as np
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 from pydrake.multibody.plant import MultibodyPlantConfig
-from pydrake.systems.analysis import SimulatorConfig
+from pydrake.systems.analysis import GetIntegrationSchemes, SimulatorConfig
 from pydrake.visualization import VisualizationConfig
+
+from apc_drake import yamlcheck
 
 GRAVITY = 9.81
 """Gravitational acceleration used everywhere (m/s^2); matches MultibodyPlant's default."""
 
 
 class ConfigError(ValueError):
-    """A scenario field has a bad value.  The message starts with the field's dotted path."""
+    """A scenario field has a bad value.  The message starts with the field's dotted path
+    (also in :attr:`path`); :func:`load_scenario` adds where the value came from."""
+
+    def __init__(self, message: str, path: str | None = None):
+        super().__init__(message)
+        head = message.split(":", 1)[0]
+        self.path = path if path is not None else (
+            head if re.fullmatch(r"[A-Za-z_][\w.\[\]]*", head) else "")
 
 
 @dc.dataclass
@@ -206,6 +216,9 @@ class ImuConfig:
     """Standard deviation of the initial gyro bias per axis (rad/s)."""
     accel_bias_initial: float = 0.05
     """Standard deviation of the initial accelerometer bias per axis (m/s^2)."""
+    faults: list[list[float]] = dc.field(default_factory=list)
+    """[start, end] windows (s) in which every IMU sample is NaN (a failed sensor or
+    link, for robustness tests); the estimator skips those samples."""
 
 
 @dc.dataclass
@@ -356,11 +369,113 @@ def _length(path: str, value, n: int) -> None:
         raise ConfigError(f"{path}: needs {n} entries, got {len(value)}")
 
 
+NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]{0,99}$")
+"""A scenario name is a plain file name (it names the results folder)."""
+MAX_FILTER_ORDER = 8
+"""Highest Butterworth order: the discrete state-space filter of a higher order at 10 Hz
+on a 1 kHz sample rate has poles within 1e-3 of the unit circle and loses accuracy."""
+MAX_INTERVALS = 200
+"""Largest NMPC horizon in shooting intervals (the dense condensed QP has 6 N
+variables and its factorization costs O(N^3))."""
+MAX_EVENTS = 1.0e8
+"""Most discrete events a run may schedule (sensor, plant, controller and logger ticks
+over the duration): about an hour of simulation at the measured event costs."""
+MAX_MEMORY = 4 * 2**30
+"""Most memory (bytes) a run's logs, delay lines and QP workspaces may need."""
+
+
+def _finite_everywhere(obj, path: str = "") -> None:
+    """Every float anywhere in the scenario tree (dataclasses, lists, Drake configs)
+    is finite."""
+    if isinstance(obj, bool):
+        return
+    if isinstance(obj, float):
+        if not math.isfinite(obj):
+            raise ConfigError(f"{path}: must be finite, got {obj}", path)
+        return
+    if isinstance(obj, (list, tuple)):
+        for i, item in enumerate(obj):
+            _finite_everywhere(item, f"{path}[{i}]")
+        return
+    if dc.is_dataclass(obj):
+        names = [f.name for f in dc.fields(obj)]
+    elif hasattr(type(obj), "__fields__"):
+        names = [f.name for f in type(obj).__fields__]
+    else:
+        return
+    for name in names:
+        _finite_everywhere(getattr(obj, name), f"{path}.{name}" if path else name)
+
+
+def _at_least(path: str, value, low, kind: str = "") -> None:
+    if not value >= low:
+        raise ConfigError(f"{path}: must be >= {low}{kind}, got {value!r}", path)
+
+
+def _one_of(path: str, value, options) -> None:
+    if value not in options:
+        raise ConfigError(f"{path}: must be one of {', '.join(map(str, options))}, got "
+                          f"{value!r}", path)
+
+
+def estimated_cost(s: "Scenario") -> dict:
+    """Rough size of a run, for the resource limits: ``events`` (discrete ticks over the
+    duration), ``memory`` (bytes of logs, delay lines, QP workspaces) and its parts."""
+    sim, se, n = s.simulation, s.sensors, s.nmpc
+    T = sim.duration
+    rates = {"simulation.plant.time_step": 1.0 / sim.plant.time_step,
+             "nmpc.rate": n.rate if s.controller != "none" else 0.0,
+             "simulation.publish_period": 1.0 / sim.publish_period}
+    if uses_estimation(s):
+        rates.update({"sensors.imu.rate": se.imu.rate, "sensors.mocap.rate": se.mocap.rate,
+                      "sensors.ft.rate": se.ft.rate})
+    N = int(n.num_intervals)
+    nU = 6 * N
+    qp = 8.0 * 8 * ((N + 1) * 18 + nU) * nU if s.controller != "none" else 0.0
+    logged_width = 13 + 6 + 3 + 19 * (N + 1) + 9 + (6 + 6 + 5 if s.controller != "none" else 0)
+    if uses_estimation(s):
+        logged_width += 13 + 16 + 225 + 1 + 4 + 13 + 6 + 3
+    logs = 8.0 * T * (logged_width / sim.publish_period
+                      + ((N + 1) * 28 / 0.1 if s.controller != "none" else 0.0))
+    delays = 8.0 * 9 * sim.control_delay / max(sim.plant.time_step, 1e-12)
+    if uses_estimation(s):
+        delays += 8.0 * 9 * se.mocap.latency / 1e-3
+    return {"events": T * sum(rates.values()), "rates": rates,
+            "memory": qp + logs + delays, "qp": qp, "logs": logs, "delays": delays}
+
+
+def _resource_limits(s: "Scenario") -> None:
+    n, sim = s.nmpc, s.simulation
+    if n.num_intervals > MAX_INTERVALS:
+        raise ConfigError(f"nmpc.num_intervals: at most {MAX_INTERVALS} (a {6 * n.num_intervals}"
+                          f"-variable dense QP every control step), got {n.num_intervals}")
+    cost = estimated_cost(s)
+    if cost["events"] > MAX_EVENTS:
+        worst = max(cost["rates"], key=cost["rates"].get)
+        raise ConfigError(
+            f"simulation.duration: {sim.duration:g} s would schedule {cost['events']:.3g} "
+            f"discrete events (the fastest block: {worst} at {cost['rates'][worst]:.4g} Hz); "
+            f"the limit is {MAX_EVENTS:.0e}, about an hour of computing (shorten the "
+            "duration or lower the rates)", "simulation.duration")
+    if cost["memory"] > MAX_MEMORY:
+        part = max(("qp", "logs", "delays"), key=cost.get)
+        field = {"qp": "nmpc.num_intervals", "logs": "simulation.publish_period",
+                 "delays": "sensors.mocap.latency" if uses_estimation(s) and
+                 s.sensors.mocap.latency > sim.control_delay else "simulation.control_delay"}[part]
+        raise ConfigError(f"{field}: the run would need about {cost['memory'] / 2**30:.3g} GiB "
+                          f"({part}: {cost[part] / 2**30:.3g} GiB); the limit is "
+                          f"{MAX_MEMORY / 2**30:g} GiB", field)
+
+
 def validate(s: Scenario) -> Scenario:
     """Check every rule on the scenario; raise :class:`ConfigError` naming the field.
 
     Returns the scenario so calls can be chained.
     """
+    _finite_everywhere(s)
+    if not (isinstance(s.name, str) and NAME_PATTERN.match(s.name)):
+        raise ConfigError(f"name: must be a plain file name (letters, digits, '_', '-', '.', "
+                          f"'+', at most 100, not starting with '.'), got {s.name!r}", "name")
     r = s.robot
     for name in ("mass", "arm_length", "thrust_coefficient", "drag_coefficient",
                  "rotor_speed_min", "rotor_speed_max"):
@@ -420,8 +535,9 @@ def validate(s: Scenario) -> Scenario:
             raise ConfigError(f"nmpc.{name}: must be finite and > 0, got {v}")
     if n.qp_solver not in ("osqp", "clarabel"):
         raise ConfigError(f"nmpc.qp_solver: must be osqp or clarabel, got {n.qp_solver!r}")
-    if n.qp_max_iter < 1:
-        raise ConfigError(f"nmpc.qp_max_iter: must be >= 1, got {n.qp_max_iter}")
+    if not 1 <= n.qp_max_iter <= 100000:
+        raise ConfigError(f"nmpc.qp_max_iter: must be in [1, 100000], got {n.qp_max_iter}")
+    _at_least("nmpc.max_consecutive_failures", n.max_consecutive_failures, 1)
 
     if s.controller not in CONTROLLERS:
         raise ConfigError(f"controller: must be one of {CONTROLLERS}, got {s.controller!r}")
@@ -455,12 +571,26 @@ def validate(s: Scenario) -> Scenario:
     if se.ft.deadband_mode not in ("hard", "shifted"):
         raise ConfigError(f"sensors.ft.deadband_mode: must be hard or shifted, got "
                           f"{se.ft.deadband_mode!r}")
-    if se.ft.order < 1:
-        raise ConfigError(f"sensors.ft.order: must be >= 1, got {se.ft.order}")
+    if not 1 <= se.ft.order <= MAX_FILTER_ORDER:
+        raise ConfigError(f"sensors.ft.order: must be in [1, {MAX_FILTER_ORDER}] (see "
+                          f"apc_drake.config.MAX_FILTER_ORDER), got {se.ft.order}")
     for i, w in enumerate(se.mocap.dropouts):
         if len(w) != 2 or not w[0] < w[1]:
             raise ConfigError(f"sensors.mocap.dropouts[{i}]: needs [start, end] with "
                               f"start < end, got {w!r}")
+    for i, w in enumerate(se.imu.faults):
+        if len(w) != 2 or not 0.0 <= w[0] < w[1]:
+            raise ConfigError(f"sensors.imu.faults[{i}]: needs [start, end] with "
+                              f"0 <= start < end, got {w!r}")
+    u = se.ukf
+    _positive("sensors.ukf.alpha", u.alpha)
+    _at_least("sensors.ukf.beta", u.beta, 0.0)
+    if not u.kappa > -15.0:
+        raise ConfigError(f"sensors.ukf.kappa: must be > -15 (the error state has 15 "
+                          f"dimensions and 15 + kappa must be positive), got {u.kappa}")
+    for name in ("initial_position_std", "initial_velocity_std", "initial_attitude_std",
+                 "process_noise_scale"):
+        _positive(f"sensors.ukf.{name}", getattr(u, name))
     ef = s.external_force
     _length("external_force.force", ef.force, 3)
     if not np.all(np.isfinite(ef.force)):
@@ -477,6 +607,14 @@ def validate(s: Scenario) -> Scenario:
     _positive("simulation.plant.time_step", sim.plant.time_step)
     _positive("simulation.publish_period", sim.publish_period)
     _length("simulation.initial_position", sim.initial_position, 3)
+    _one_of("simulation.plant.discrete_contact_approximation",
+            sim.plant.discrete_contact_approximation, ("sap", "tamsi", "similar", "lagged"))
+    _positive("simulation.plant.penetration_allowance", sim.plant.penetration_allowance)
+    _positive("simulation.plant.stiction_tolerance", sim.plant.stiction_tolerance)
+    _at_least("simulation.plant.sap_near_rigid_threshold", sim.plant.sap_near_rigid_threshold,
+              0.0)
+    _one_of("simulation.plant.contact_surface_representation",
+            sim.plant.contact_surface_representation, ("triangle", "polygon"))
     if sim.plant.contact_model != "point":
         raise ConfigError("simulation.plant.contact_model: only 'point' is supported (the "
                           f"tool-force readout uses point-pair results), got "
@@ -494,11 +632,29 @@ def validate(s: Scenario) -> Scenario:
         raise ConfigError("simulation.plant.time_step: the control period 1/nmpc.rate must be a "
                           f"whole number of plant steps, got {1.0 / n.rate:g} s / "
                           f"{sim.plant.time_step:g} s")
+    if not isinstance(sim.robot_model, str) or not sim.robot_model.strip():
+        raise ConfigError(f"simulation.robot_model: must name an SDFormat file, got "
+                          f"{sim.robot_model!r}")
+    sc = s.simulator
+    _one_of("simulator.integration_scheme", sc.integration_scheme, GetIntegrationSchemes())
+    _positive("simulator.max_step_size", sc.max_step_size)
+    _positive("simulator.accuracy", sc.accuracy)
+    _at_least("simulator.target_realtime_rate", sc.target_realtime_rate, 0.0)
+    if sc.start_time != 0.0:
+        raise ConfigError(f"simulator.start_time: runs start at 0 s (the scenario's times "
+                          f"count from there), got {sc.start_time}")
+    _positive("visualization.publish_period", s.visualization.publish_period)
+    if uses_estimation(s):
+        plant_rate = 1.0 / sim.plant.time_step
+        for name in ("imu.rate", "mocap.rate", "ft.rate"):
+            group, field = name.split(".")
+            rate = getattr(getattr(se, group), field)
+            if rate > plant_rate * (1 + 1e-9):
+                raise ConfigError(f"sensors.{name}: {rate:g} Hz is above the plant rate "
+                                  f"{plant_rate:g} Hz (1 / simulation.plant.time_step): the "
+                                  "sensors sample the plant, which changes once per step")
+    _resource_limits(s)
     return s
-
-
-def _wrap_yaml_error(exc: Exception, source: str) -> ConfigError:
-    return ConfigError(f"{source}: {exc}")
 
 
 def load_scenario(path: str | Path | None = None, overrides: list[str] | None = None,
@@ -506,21 +662,37 @@ def load_scenario(path: str | Path | None = None, overrides: list[str] | None = 
     """Load a scenario from a YAML file (or a YAML string), apply overrides, validate.
 
     Each override is a YAML snippet merged on top, e.g. ``"controller: sota"`` or
-    ``"{impedance: {damping_ratio: 0.5}}"``.  Unknown keys raise :class:`ConfigError`.
+    ``"{impedance: {damping_ratio: 0.5}}"``.  Every problem raises :class:`ConfigError`
+    naming the field and where the value came from (file and line, or the ``--set``
+    snippet): YAML syntax, duplicate or unknown keys, wrong types
+    (:mod:`apc_drake.yamlcheck`), then the rules of :func:`validate`.
     """
+    sources = []
+    if path is not None:
+        try:
+            sources.append(yamlcheck.file_source(path))
+        except yamlcheck.YamlFieldError as exc:
+            raise ConfigError(f"scenario {path}: {exc.problem}", "") from None
+    if data is not None:
+        sources.append(yamlcheck.Source(data, "scenario YAML"))
+    for i, text in enumerate(overrides or [], 1):
+        sources.append(yamlcheck.snippet_source(text, i))
+    provenance = yamlcheck.Provenance()
     scenario = Scenario()
+    for source in sources:
+        try:
+            yamlcheck.check(source, Scenario, provenance)
+            scenario = yaml_load_typed(schema=Scenario, data=source.text, defaults=scenario)
+        except yamlcheck.YamlFieldError as exc:
+            raise ConfigError(str(exc), exc.path) from None
+        except RuntimeError as exc:       # Drake's loader: anything the walk let through
+            raise ConfigError(f"{source.label}: {exc}", "") from None
     try:
-        if path is not None:
-            scenario = yaml_load_typed(schema=Scenario, filename=str(path), defaults=scenario)
-        if data is not None:
-            scenario = yaml_load_typed(schema=Scenario, data=data, defaults=scenario)
-        for text in overrides or []:
-            scenario = yaml_load_typed(schema=Scenario, data=text, defaults=scenario)
-    except FileNotFoundError:
-        raise
-    except RuntimeError as exc:
-        raise _wrap_yaml_error(exc, str(path) if path else "scenario YAML") from None
-    return validate(scenario)
+        return validate(scenario)
+    except ConfigError as exc:
+        where = provenance.source_of(exc.path) if exc.path else None
+        suffix = f" (from {where})" if where else (" (the default value)" if exc.path else "")
+        raise ConfigError(f"{exc}{suffix}", exc.path) from None
 
 
 def dump_scenario(scenario: Scenario) -> str:

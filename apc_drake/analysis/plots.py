@@ -128,7 +128,8 @@ def plot_sweep_figures(out_dir, base, mass_factors, damping_ratios, cell_name) -
     ax[0].set_ylabel("$p_x$ (m)")
     ax[1].set_ylabel(r"$\dot p_x$ (m/s)")
     ax[1].set_xlabel("t (s)")
-    ax[0].legend()
+    if ax[0].get_legend_handles_labels()[0]:
+        ax[0].legend()
     fig.suptitle(r"Fig. 4: free-flight pulse, $\bar m = m$, $\zeta = 1$")
     save_figure(fig, out_dir / "fig4_base.png")
     written.append(out_dir / "fig4_base.png")
@@ -166,10 +167,12 @@ def plot_sweep_figures(out_dir, base, mass_factors, damping_ratios, cell_name) -
         t, fx = actuator_force_x(sig, base.robot)
         ax[1].plot(t, fx, ls, color=colors[c], label=labels[c])
     ax[0].set_ylabel("thrust (N)")
-    ax[0].legend(fontsize=7, ncol=2)
+    if ax[0].get_legend_handles_labels()[0]:
+        ax[0].legend(fontsize=7, ncol=2)
     ax[1].set_ylabel("rotor force along $x_W$ (N)")
     ax[1].set_xlabel("t (s)")
-    ax[1].legend()
+    if ax[1].get_legend_handles_labels()[0]:
+        ax[1].legend()
     fig.suptitle(r"Fig. 6: $\bar m$ = 0.1 m, $\zeta$ = 1.5")
     save_figure(fig, out_dir / "fig6_thrusts.png")
     written.append(out_dir / "fig6_thrusts.png")

@@ -46,7 +46,8 @@ def sweep_report(sweep_dir: Path) -> str:
     pngs = sorted(sweep_dir.glob("*.png"))
     if pngs:
         lines += ["", "## Figures", ""] + [f"![{p.stem}]({p.name})" for p in pngs]
-    cells = sorted(d for d in sweep_dir.iterdir() if (d / "metrics.json").is_file())
+    cells = sorted(d for d in sweep_dir.iterdir()
+                   if (d / "metrics.json").is_file() and aio.is_complete(d))
     if cells:
         lines += ["", "## Runs", ""] + [f"- [{d.name}]({d.name}/report.md)" for d in cells]
     return "\n".join(lines) + "\n"
@@ -56,12 +57,18 @@ def write_report(folder) -> Path:
     """Write ``report.md`` into a run folder (with metrics.json) or a sweep folder (with
     summary.md, and a report for each of its runs).  Returns the page's path."""
     folder = Path(folder)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"{folder}: no such results folder")
     if (folder / "summary.md").is_file():
         for d in folder.iterdir():
-            if (d / "metrics.json").is_file():
+            if (d / "metrics.json").is_file() and aio.is_complete(d):
                 aio.write_text(d / "report.md", run_report(d))
         text = sweep_report(folder)
     elif (folder / "metrics.json").is_file():
+        if not aio.is_complete(folder):
+            raise FileNotFoundError(
+                f"{folder}: not a complete run folder (no {aio.COMPLETE_MARKER} marker: the "
+                "run that wrote it was interrupted, or it predates the marker); run it again")
         text = run_report(folder)
     else:
         raise FileNotFoundError(f"{folder}: neither a run folder (metrics.json) nor a sweep "

@@ -103,6 +103,31 @@ def check_model_matches(robot: RobotConfig, props: dict, source: str) -> None:
                           "file; edit the file (or simulation.robot_model) or the robot section")
 
 
+def check_robot_model(robot: RobotConfig, robot_model_url: str) -> None:
+    """Load the SDFormat model alone and check it against ``robot`` before any diagram
+    is built: a URL that does not resolve, a file that does not parse, missing
+    ``body`` / ``tool_tip`` / ``ft_sensor``, or mass properties that disagree with the
+    robot section raise :class:`ConfigError` naming ``simulation.robot_model`` or the
+    robot field."""
+    from pydrake.multibody.plant import MultibodyPlant
+
+    plant = MultibodyPlant(0.0)
+    try:
+        (model,) = make_parser(plant).AddModels(url=robot_model_url)
+        body = plant.GetBodyByName("body", model)
+        tool_tip = plant.GetBodyByName("tool_tip", model)
+        ft_joint = plant.GetJointByName("ft_sensor", model)
+        plant.Finalize()
+    except (RuntimeError, ValueError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ConfigError(f"simulation.robot_model: cannot use {robot_model_url!r} (it needs "
+                          f"links body and tool_tip and the fixed joint ft_sensor): {first}",
+                          "simulation.robot_model") from None
+    props = model_mass_properties(plant, plant.CreateDefaultContext(), body, tool_tip,
+                                  ft_joint)
+    check_model_matches(robot, props, robot_model_url)
+
+
 class RotorActuators(LeafSystem):
     """Integrates commanded thrust rates into rotor thrusts, with limits.
 

@@ -8,6 +8,7 @@ as ``<name>_t``, ``<name>`` and ``<name>_columns``), ``metrics.json``,
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses as dc
 import math
 import sys
@@ -28,11 +29,13 @@ from apc_drake.analysis.metrics import (compute_metrics, contact_metrics, estima
                                         solve_time_table)
 from apc_drake.analysis.plots import plot_run
 from apc_drake.analysis.signals import Signal, load_signals, save_signals  # noqa: F401
-from apc_drake.config import (ImpedanceConfig, ImuConfig, MocapConfig, NmpcConfig, RobotConfig,
-                              Scenario, UkfConfig, dump_scenario, validate)
+from apc_drake.config import (ConfigError, ImpedanceConfig, ImuConfig, MocapConfig, NmpcConfig,
+                              RobotConfig, Scenario, UkfConfig, dump_scenario, validate)
 from apc_drake.control.blocks import SOLVER_STATUS_FIELDS, TIMING_FIELDS, nmpc_systems
 from apc_drake.hexarotor import kernels
 from apc_drake.hexarotor.allocation import RobotModel
+from apc_drake.hexarotor.plant import check_robot_model
+from apc_drake.hexarotor.tool import initial_tool_position
 from apc_drake.nmpc import active_set
 from apc_drake.nmpc.ocp import OcpModel, hover_reference
 from apc_drake.nmpc.rti import NmpcController
@@ -90,12 +93,31 @@ class RunResult:
 
 
 def check_scenario(scenario: Scenario) -> Scenario:
-    """Every check that can be made before building: the config rules
-    (:func:`apc_drake.config.validate`) and the robot's physics (the thrust limits must
-    hover it).  Raises :class:`apc_drake.config.ConfigError` naming the field."""
+    """Every check that can be made before simulating: the config rules
+    (:func:`apc_drake.config.validate`), the robot's physics (the thrust limits must
+    hover it), the SDFormat model against the robot section
+    (:func:`apc_drake.hexarotor.plant.check_robot_model`) and, with a wall, that the
+    robot starts in front of it.  Raises :class:`apc_drake.config.ConfigError` naming
+    the field."""
     validate(scenario)
     RobotModel.from_config(scenario.robot).check_hover()
+    check_robot_model(scenario.robot, scenario.simulation.robot_model)
+    if scenario.wall.enabled:
+        sim = scenario.simulation
+        face = scenario.wall.face_x
+        tip = initial_tool_position(sim.initial_position, sim.initial_yaw_deg,
+                                    scenario.robot.tool_offset)
+        for what, x in (("tool tip", tip[0]), ("body origin", sim.initial_position[0])):
+            if face <= x <= face + WALL_THICKNESS:
+                raise ConfigError(
+                    f"wall.face_x: the {what} starts at x = {x:.4g} m, inside the wall "
+                    f"({face:g} to {face + WALL_THICKNESS:g} m); move the wall or "
+                    "simulation.initial_position", "wall.face_x")
     return scenario
+
+
+WALL_THICKNESS = 0.1
+"""Thickness of the wall slab in ``models/wall.sdf`` (m)."""
 
 
 def warm_up() -> None:
@@ -218,8 +240,33 @@ def run(scenario: Scenario, out_dir: str | Path | None = None, progress: bool = 
 
     ``meshcat`` (a ``pydrake.geometry.Meshcat``) shows the run live; ``record`` saves a
     self-contained Meshcat recording (``StaticHtml``) to that HTML file.
+
+    Everything that can fail before the simulation is checked first: the scenario
+    (:func:`check_scenario`), that ``out_dir`` and ``record`` can be written, and the
+    folder's lock (:class:`apc_drake.io.ResultsFolder`: a second run into the same
+    folder is refused).  The folder is written as a whole: a temporary sibling is filled,
+    marked complete and swapped in, so ``out_dir`` holds either the previous run or this
+    one, never a mix, also when the run is interrupted.
     """
     check_scenario(scenario)
+    if record is not None:
+        aio.check_output_file(record)
+    with contextlib.ExitStack() as stack:
+        folder = None
+        if out_dir is not None:
+            folder = aio.ResultsFolder(out_dir)
+            tmp = stack.enter_context(folder)
+        result = _simulate(scenario, progress, meshcat, record)
+        if folder is not None:
+            write_results(result, tmp, plots=plots)
+            folder.commit({"scenario": scenario.name, "controller": scenario.controller,
+                           "crashed": result.metrics["crashed"]})
+            result.out_dir = Path(out_dir)
+    return result
+
+
+def _simulate(scenario: Scenario, progress: bool, meshcat, record) -> RunResult:
+    """Build, simulate and measure ``scenario`` (no results folder)."""
     t_compile = time.perf_counter()
     warm_up()
     if progress and time.perf_counter() - t_compile > 1.0:
@@ -282,10 +329,7 @@ def run(scenario: Scenario, out_dir: str | Path | None = None, progress: bool = 
     metrics["crashed"] = monitor.crash_reason is not None
     metrics["crash_time"] = monitor.crash_time
     metrics["crash_reason"] = monitor.crash_reason
-    result = RunResult(scenario, signals, metrics, Path(out_dir) if out_dir else None,
-                       monitor.crash_reason)
-    if out_dir is not None:
-        write_results(result, plots=plots)
+    result = RunResult(scenario, signals, metrics, None, monitor.crash_reason)
     if progress:
         print(f"[{scenario.name}/{scenario.controller}] done: {sim_time:.2f} s simulated in "
               f"{wall:.1f} s (x{metrics['realtime_factor']:.2f} real time)",
@@ -303,8 +347,10 @@ def format_solve_times(table: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_results(result: RunResult, plots: bool = True) -> None:
-    out = result.out_dir
+def write_results(result: RunResult, out: Path, plots: bool = True) -> None:
+    """The files of a results folder, written into ``out`` (run() passes the temporary
+    folder it then swaps in)."""
+    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     aio.write_text(out / "scenario.yaml", dump_scenario(result.scenario))
     save_signals(out / "signals.npz", result.signals)

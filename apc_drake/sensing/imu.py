@@ -19,7 +19,8 @@ draw with standard deviation ``*_bias_initial`` and does a random walk with incr
 of standard deviation ``*_bias_random_walk * sqrt(1 / rate)`` per sample (a discrete
 ``LinearSystem`` integrating Gaussian samples).  ``bias`` (6) is the true bias, for the
 estimator's metrics.  All noise comes from ``RandomSource`` blocks, so it is part of the
-Context's random state (``SetRandomContext``).
+Context's random state (``SetRandomContext``).  With ``imu.faults`` windows a
+:class:`SensorFaults` block makes the measurement NaN inside them.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ import math
 import numpy as np
 from pydrake.common import RandomDistribution
 from pydrake.math import RigidTransform
-from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import (Adder, LinearSystem, MatrixGain, Multiplexer,
                                         RandomSource, ZeroOrderHold)
 from pydrake.systems.sensors import Accelerometer, Gyroscope
@@ -38,6 +39,34 @@ from apc_drake.config import ImuConfig
 
 CONSTANT = 1e9
 """Sampling interval (s) of a RandomSource meant to draw once (initial biases)."""
+
+
+class SensorFaults(LeafSystem):
+    """Passes a sampled signal through, or NaN in every entry inside the fault windows
+    ``[start, end)`` (s): a failed sensor or link.  Added only when windows are given.
+
+    .. pydrake_system::
+
+        name: SensorFaults
+        input_ports:
+        - u
+        output_ports:
+        - y
+    """
+
+    def __init__(self, size: int, windows):
+        super().__init__()
+        self._windows = [(float(a), float(b)) for a, b in windows]
+        self._nan = np.full(size, np.nan)
+        self._u = self.DeclareVectorInputPort("u", size)
+        self.DeclareVectorOutputPort("y", size, self._calc)
+
+    def _calc(self, context, output):
+        t = context.get_time()
+        if any(a <= t < b for a, b in self._windows):
+            output.SetFromVector(self._nan)
+        else:
+            output.SetFromVector(self._u.Eval(context))
 
 
 def make_imu(imu: ImuConfig, body, gravity_W) -> "Diagram":
@@ -87,7 +116,12 @@ def make_imu(imu: ImuConfig, body, gravity_W) -> "Diagram":
     builder.Connect(sample.get_output_port(), out.get_input_port(0))
     builder.Connect(bias_sample.get_output_port(), out.get_input_port(1))
     builder.Connect(white_gain.get_output_port(), out.get_input_port(2))
-    builder.ExportOutput(out.get_output_port(), "measurement")
+    measured = out.get_output_port()
+    if imu.faults:
+        faults = builder.AddNamedSystem("faults", SensorFaults(6, imu.faults))
+        builder.Connect(measured, faults.get_input_port())
+        measured = faults.get_output_port()
+    builder.ExportOutput(measured, "measurement")
     builder.ExportOutput(bias_sample.get_output_port(), "bias")
     diagram = builder.Build()
     diagram.set_name("imu")

@@ -1,0 +1,216 @@
+"""Field-by-field checks of scenario YAML before Drake's typed loader reads it.
+
+Drake's ``yaml_load_typed`` does the loading; this module reads the same text into
+PyYAML's node tree first (no values are constructed) and walks it against the scenario
+schema, so that every problem is reported with the dotted field path and where it came
+from (file and line, or which ``--set`` snippet):
+
+* YAML syntax errors, empty documents and snippets;
+* duplicate keys (Drake's loader would keep the last one silently);
+* unknown fields, with the known ones listed;
+* the wrong kind of node (a number where a section is expected, a list where a number
+  is, null);
+* scalars that are not a number, an integer, a boolean or a string as the field needs
+  (quoted numbers count as strings).
+
+It also records, for every field a source sets, which source set it last
+(:class:`Provenance`), so a semantic error found later by ``validate`` can say where the
+offending value came from.  Non-finite numbers (``.nan``, ``.inf``) pass here: the
+validation rejects them with the field's rule.
+"""
+
+from __future__ import annotations
+
+import dataclasses as dc
+import re
+import typing
+from pathlib import Path
+
+import yaml
+
+
+class YamlFieldError(ValueError):
+    """One problem in the scenario YAML: ``path`` (dotted field path, "" for the
+    document), ``problem`` and ``where`` (file and line, or the --set snippet)."""
+
+    def __init__(self, path: str, problem: str, where: str):
+        self.path, self.problem, self.where = path, problem, where
+        prefix = f"{path}: " if path else ""
+        super().__init__(f"{prefix}{problem} ({where})")
+
+
+_FLOAT = re.compile(r"^[-+]?(\.[0-9]+|[0-9]+(\.[0-9]*)?)([eE][-+]?[0-9]+)?$")
+_SPECIAL_FLOAT = re.compile(r"^[-+]?\.(inf|Inf|INF)$|^\.(nan|NaN|NAN)$")
+_INT = re.compile(r"^[-+]?[0-9]+$")
+_BOOL = {"true", "false", "True", "False", "TRUE", "FALSE"}
+_NULL = {"", "~", "null", "Null", "NULL"}
+
+
+@dc.dataclass
+class Source:
+    """One YAML text: ``label`` says where it came from in messages."""
+
+    text: str
+    label: str
+    first_line: int = 1          # for a file: line numbers are reported as they are
+
+    def where(self, node) -> str:
+        if node is None or self.label.startswith("--set"):
+            return self.label
+        return f"{self.label}, line {node.start_mark.line + self.first_line}"
+
+
+class Provenance(dict):
+    """Dotted field path -> description of the source that set it last."""
+
+    def source_of(self, path: str) -> str | None:
+        """Where ``path`` (or the nearest enclosing field that a source set) came from."""
+        p = path
+        while p:
+            if p in self:
+                return self[p]
+            p = p.rsplit(".", 1)[0] if "." in p else (p.split("[", 1)[0] if "[" in p else "")
+        return None
+
+
+def file_source(path) -> Source:
+    """The YAML file ``path`` as a :class:`Source`, or a :class:`YamlFieldError` saying
+    why it cannot be read."""
+    p = Path(path)
+    if not p.exists():
+        raise YamlFieldError("", "no such file", str(path))
+    if p.is_dir():
+        raise YamlFieldError("", "is a directory, not a scenario YAML file", str(path))
+    try:
+        text = p.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise YamlFieldError("", f"cannot be read: {exc}", str(path)) from None
+    return Source(text, str(path))
+
+
+def snippet_source(text: str, index: int) -> Source:
+    shown = text if len(text) <= 80 else text[:77] + "..."
+    return Source(text, f"--set #{index} {shown!r}")
+
+
+def check(source: Source, schema, provenance: Provenance | None = None) -> None:
+    """Walk ``source`` against the dataclass ``schema``; raise :class:`YamlFieldError`
+    on the first problem, record what it sets into ``provenance``."""
+    if not source.text.strip():
+        raise YamlFieldError("", "is empty (give a YAML mapping, e.g. 'controller: pac')",
+                             source.label)
+    try:
+        node = yaml.compose(source.text, Loader=yaml.SafeLoader)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        line = f", line {mark.line + 1}" if mark is not None and not \
+            source.label.startswith("--set") else ""
+        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        raise YamlFieldError("", f"is not valid YAML: {problem}", source.label + line) from None
+    if node is None:
+        raise YamlFieldError("", "is empty (give a YAML mapping, e.g. 'controller: pac')",
+                             source.label)
+    _walk(node, schema, "", source, provenance if provenance is not None else Provenance())
+
+
+# --------------------------------------------------------------------------- the walk
+def _fields(schema) -> dict:
+    """{name: type} of a dataclass or of a pydrake config class (``__fields__``)."""
+    if dc.is_dataclass(schema):
+        hints = typing.get_type_hints(schema)
+        return {f.name: hints[f.name] for f in dc.fields(schema)}
+    fields = getattr(schema, "__fields__", None)
+    if fields is not None:
+        return {f.name: f.type for f in fields}
+    return {}
+
+
+def _is_section(tp) -> bool:
+    return dc.is_dataclass(tp) or (isinstance(tp, type) and hasattr(tp, "__fields__"))
+
+
+def _kind(node) -> str:
+    if isinstance(node, yaml.MappingNode):
+        return "a mapping"
+    if isinstance(node, yaml.SequenceNode):
+        return "a list"
+    if _is_null(node):
+        return "empty (null)"
+    return f"{node.value!r}"
+
+
+def _is_null(node) -> bool:
+    return isinstance(node, yaml.ScalarNode) and node.style is None and node.value in _NULL
+
+
+def _walk(node, tp, path: str, source: Source, provenance: Provenance) -> None:
+    where = source.where(node)
+    if _is_section(tp):
+        if not isinstance(node, yaml.MappingNode):
+            name = path or "the scenario"
+            raise YamlFieldError(path, f"must be a mapping of the fields of {name} "
+                                       f"(e.g. {{{next(iter(_fields(tp)), 'key')}: ...}}), "
+                                       f"got {_kind(node)}", where)
+        fields = _fields(tp)
+        seen = {}
+        for key_node, value_node in node.value:
+            if not isinstance(key_node, yaml.ScalarNode):
+                raise YamlFieldError(path, "has a key that is not a name", where)
+            key = key_node.value
+            full = f"{path}.{key}" if path else key
+            if key in seen:
+                raise YamlFieldError(full, f"is given twice (also {seen[key]})",
+                                     source.where(key_node))
+            seen[key] = source.where(key_node)
+            if key not in fields:
+                known = ", ".join(sorted(fields))
+                raise YamlFieldError(full, f"unknown field (known in {path or 'the scenario'}:"
+                                           f" {known})", source.where(key_node))
+            _walk(value_node, fields[key], full, source, provenance)
+        if path:
+            provenance[path] = where
+        return
+    provenance[path] = where
+    origin = typing.get_origin(tp)
+    if origin is list:
+        (item,) = typing.get_args(tp) or (typing.Any,)
+        if not isinstance(node, yaml.SequenceNode):
+            raise YamlFieldError(path, f"must be a list, got {_kind(node)}", where)
+        for i, child in enumerate(node.value):
+            _walk(child, item, f"{path}[{i}]", source, provenance)
+        return
+    if origin is typing.Union:
+        options = [t for t in typing.get_args(tp) if t is not type(None)]
+        errors = []
+        for option in options:
+            try:
+                _walk(node, option, path, source, provenance)
+                return
+            except YamlFieldError as exc:
+                errors.append(exc.problem)
+        raise YamlFieldError(path, " or ".join(errors), where)
+    if tp not in (float, int, bool, str):
+        return            # other types (Drake's Rgba and the like): left to Drake's loader
+    if not isinstance(node, yaml.ScalarNode):
+        raise YamlFieldError(path, f"must be {_expected(tp)}, got {_kind(node)}", where)
+    if _is_null(node):
+        raise YamlFieldError(path, f"must be {_expected(tp)}, got an empty value (null)",
+                             where)
+    # (PyYAML resolves YAML 1.1 tags, "1e7" included as a string; Drake's loader reads the
+    # text, so the decision is made on the text itself, quoted or not)
+    quoted = node.style in ("'", '"')
+    value = node.value
+    if tp is float:
+        if quoted or not (_FLOAT.match(value) or _SPECIAL_FLOAT.match(value)):
+            raise YamlFieldError(path, f"must be a number, got {value!r}", where)
+    elif tp is int:
+        if quoted or not _INT.match(value):
+            raise YamlFieldError(path, f"must be an integer, got {value!r}", where)
+    elif tp is bool:
+        if quoted or value not in _BOOL:
+            raise YamlFieldError(path, f"must be true or false, got {value!r}", where)
+
+
+def _expected(tp) -> str:
+    return {float: "a number", int: "an integer", bool: "true or false",
+            str: "a string"}.get(tp, "a value")
