@@ -26,7 +26,9 @@ from apc_drake.config import ConfigError, load_scenario  # noqa: E402
 
 
 def _load(args):
-    return load_scenario(args.scenario, overrides=args.set)
+    from apc_drake.scenarios.run import check_scenario
+
+    return load_scenario(args.scenario, overrides=args.set, checks=check_scenario)
 
 
 def _add_scenario_args(p):
@@ -62,6 +64,8 @@ def cmd_run(args) -> int:
             continue
         v = m.get(k)
         print(f"  {k:28s} {v:.6g}" if isinstance(v, float) else f"  {k:28s} {v}")
+    for line in m.get("warnings", []):
+        print(f"apc: warning: {line}", file=sys.stderr)
     return 0
 
 

@@ -282,6 +282,24 @@ class UkfConfig:
     """deg."""
     process_noise_scale: float = 1.0
     """Multiplies the IMU noise densities in the process noise."""
+    imu_outage_accel_density: float = 2.0
+    """While the IMU sample is stale (non-finite samples: the last finite one is held),
+    the process noise of the velocity grows by this density squared (m/s^2/sqrt(Hz)), so
+    that the covariance covers what the held sample misses (2.0: 0.63 m/s after 0.1 s)
+    and the motion-capture gate keeps accepting the samples that correct it."""
+    imu_outage_gyro_density: float = 0.5
+    """The same for the attitude (rad/s/sqrt(Hz); 0.5: 9 deg after 0.1 s)."""
+    max_consecutive_rejections: int = 10
+    """After this many motion-capture samples in a row rejected by the gate (10: 67 ms at
+    150 Hz) the filter re-initializes its pose from the next sample: position and attitude
+    set to it, the covariance back to its initial value with the velocity standard
+    deviation raised to ``reset_velocity_std`` (counted in ``estimator_status.resets``).
+    0 never re-initializes."""
+    reset_velocity_std: float = 0.5
+    """Velocity standard deviation (m/s) after a re-initialization."""
+    degraded_after: float = 0.1
+    """``estimator_status.degraded`` is 1 while the IMU sample is stale or the last fused
+    motion-capture sample is older than this (s)."""
 
 
 @dc.dataclass
@@ -589,8 +607,16 @@ def validate(s: Scenario) -> Scenario:
         raise ConfigError(f"sensors.ukf.kappa: must be > -15 (the error state has 15 "
                           f"dimensions and 15 + kappa must be positive), got {u.kappa}")
     for name in ("initial_position_std", "initial_velocity_std", "initial_attitude_std",
-                 "process_noise_scale"):
+                 "process_noise_scale", "reset_velocity_std", "degraded_after"):
         _positive(f"sensors.ukf.{name}", getattr(u, name))
+    for name in ("imu_outage_accel_density", "imu_outage_gyro_density"):
+        _at_least(f"sensors.ukf.{name}", getattr(u, name), 0.0)
+    if not (isinstance(u.max_consecutive_rejections, int)
+            and 0 <= u.max_consecutive_rejections <= 10**6):
+        raise ConfigError(f"sensors.ukf.max_consecutive_rejections: must be an integer in "
+                          f"[0, 1e6] (0: never re-initialize), got "
+                          f"{u.max_consecutive_rejections!r}",
+                          "sensors.ukf.max_consecutive_rejections")
     ef = s.external_force
     _length("external_force.force", ef.force, 3)
     if not np.all(np.isfinite(ef.force)):
@@ -658,14 +684,17 @@ def validate(s: Scenario) -> Scenario:
 
 
 def load_scenario(path: str | Path | None = None, overrides: list[str] | None = None,
-                  data: str | None = None) -> Scenario:
+                  data: str | None = None, checks=None) -> Scenario:
     """Load a scenario from a YAML file (or a YAML string), apply overrides, validate.
 
     Each override is a YAML snippet merged on top, e.g. ``"controller: sota"`` or
     ``"{impedance: {damping_ratio: 0.5}}"``.  Every problem raises :class:`ConfigError`
     naming the field and where the value came from (file and line, or the ``--set``
     snippet): YAML syntax, duplicate or unknown keys, wrong types
-    (:mod:`apc_drake.yamlcheck`), then the rules of :func:`validate`.
+    (:mod:`apc_drake.yamlcheck`), then the rules of :func:`validate`, then ``checks``
+    (a function of the validated scenario that raises :class:`ConfigError`, such as
+    :func:`apc_drake.scenarios.run.check_scenario`, whose build-time checks then name
+    their sources too).
     """
     sources = []
     if path is not None:
@@ -688,7 +717,8 @@ def load_scenario(path: str | Path | None = None, overrides: list[str] | None = 
         except RuntimeError as exc:       # Drake's loader: anything the walk let through
             raise ConfigError(f"{source.label}: {exc}", "") from None
     try:
-        return validate(scenario)
+        scenario = validate(scenario)
+        return checks(scenario) if checks is not None else scenario
     except ConfigError as exc:
         where = provenance.source_of(exc.path) if exc.path else None
         suffix = f" (from {where})" if where else (" (the default value)" if exc.path else "")

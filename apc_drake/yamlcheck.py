@@ -64,13 +64,21 @@ class Provenance(dict):
     """Dotted field path -> description of the source that set it last."""
 
     def source_of(self, path: str) -> str | None:
-        """Where ``path`` (or the nearest enclosing field that a source set) came from."""
+        """Where ``path`` (or the nearest enclosing field that a source set) came from;
+        for a section no source set as a whole, the sources of the fields inside it that
+        were set (a rule on the section as a whole, e.g. "cannot hover", names them)."""
         p = path
         while p:
             if p in self:
                 return self[p]
             p = p.rsplit(".", 1)[0] if "." in p else (p.split("[", 1)[0] if "[" in p else "")
-        return None
+        inside = sorted(k for k in self if k.startswith(path + ".") or k.startswith(path + "["))
+        if not inside:
+            return None
+        by_source: dict = {}
+        for k in inside:
+            by_source.setdefault(self[k], []).append(k)
+        return "; ".join(f"{', '.join(ks)} from {src}" for src, ks in by_source.items())
 
 
 def file_source(path) -> Source:

@@ -3,7 +3,6 @@ any compiled kernel (numba's dispatchers), whatever the controller, the sensors 
 active bounds."""
 
 import numba
-import pytest
 
 from apc_drake.config import load_scenario
 from apc_drake.hexarotor import kernels

@@ -230,4 +230,57 @@ def estimation_metrics(signals: dict, skip: float = 1.0) -> dict:
                                                                                 axis=1))))),
             "ukf_nees_mean": float(np.mean(nees)),
             "ukf_nees_in_95": float(np.mean((nees >= lo) & (nees <= hi))),
-            "ukf_nees_below_upper": float(np.mean(nees <= hi))}
+            "ukf_nees_below_upper": float(np.mean(nees <= hi)),
+            **estimator_health(signals)}
+
+
+def estimator_health(signals: dict) -> dict:
+    """From the UKF's ``estimator_status`` log: the fractions of IMU and motion-capture
+    samples rejected, the pose re-initializations, the share of the run (and seconds)
+    during which the estimate was degraded, ``estimate_degraded`` (degraded at any
+    time) and ``estimate_failed`` (degraded at the end, or for more than half the run)."""
+    st = signals["estimator_status"]
+    last = st.data[-1]
+    f = dict(zip(st.columns, last))
+    degraded = st.col("degraded") > 0.5
+    dt = np.diff(st.t, append=st.t[-1])
+    fraction = float(np.mean(degraded)) if degraded.size else 0.0
+    return {"ukf_imu_rejected_fraction": float(f["imu_rejected"] / max(f["imu_samples"], 1)),
+            "ukf_mocap_rejected_fraction": float(
+                f["mocap_rejected"] / max(f["mocap_updates"] + f["mocap_rejected"], 1)),
+            "ukf_resets": int(f["resets"]),
+            "ukf_degraded_fraction": fraction,
+            "ukf_degraded_time": float(np.sum(dt[degraded])),
+            "estimate_degraded": bool(np.any(degraded)),
+            "estimate_failed": bool(degraded.size and (degraded[-1] or fraction > 0.5))}
+
+
+QP_FAILURE_WARNING = 0.5
+"""Share of failed or inaccurate QPs above which a run's summary warns that the results
+do not show the controller."""
+
+
+def run_warnings(metrics: dict) -> list[str]:
+    """One line per problem that makes a run's numbers suspect: the estimate failed or
+    was degraded, most QPs failed, the robot crashed."""
+    out = []
+    if metrics.get("crashed"):
+        out.append(f"the robot crashed at t = {metrics.get('crash_time')} s "
+                   f"({metrics.get('crash_reason')})")
+    if metrics.get("estimate_failed"):
+        out.append(f"the state estimate failed: degraded for "
+                   f"{100 * metrics['ukf_degraded_fraction']:.0f} % of the run, "
+                   f"{metrics['ukf_resets']} re-initializations, "
+                   f"{100 * metrics['ukf_mocap_rejected_fraction']:.1f} % of the motion-capture "
+                   f"samples rejected")
+    elif metrics.get("estimate_degraded"):
+        out.append(f"the state estimate was degraded for {metrics['ukf_degraded_time']:.2f} s "
+                   f"({metrics['ukf_resets']} re-initializations, "
+                   f"{100 * metrics['ukf_imu_rejected_fraction']:.1f} % of the IMU and "
+                   f"{100 * metrics['ukf_mocap_rejected_fraction']:.1f} % of the motion-capture "
+                   f"samples rejected)")
+    frac = metrics.get("qp_failed_or_inaccurate_fraction", 0.0)
+    if frac > QP_FAILURE_WARNING:
+        out.append(f"{100 * frac:.0f} % of the QPs failed or were inaccurate: the numbers "
+                   f"do not show the controller's behaviour")
+    return out

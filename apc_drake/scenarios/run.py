@@ -26,7 +26,7 @@ from pydrake.systems.framework import DiagramBuilder, EventStatus, LeafSystem
 from apc_drake import io as aio
 from apc_drake import threads
 from apc_drake.analysis.metrics import (compute_metrics, contact_metrics, estimation_metrics,
-                                        solve_time_table)
+                                        run_warnings, solve_time_table)
 from apc_drake.analysis.plots import plot_run
 from apc_drake.analysis.signals import Signal, load_signals, save_signals  # noqa: F401
 from apc_drake.config import (ConfigError, ImpedanceConfig, ImuConfig, MocapConfig, NmpcConfig,
@@ -35,7 +35,6 @@ from apc_drake.control.blocks import SOLVER_STATUS_FIELDS, TIMING_FIELDS, nmpc_s
 from apc_drake.hexarotor import kernels
 from apc_drake.hexarotor.allocation import RobotModel
 from apc_drake.hexarotor.plant import check_robot_model
-from apc_drake.hexarotor.tool import initial_tool_position
 from apc_drake.nmpc import active_set
 from apc_drake.nmpc.ocp import OcpModel, hover_reference
 from apc_drake.nmpc.rti import NmpcController
@@ -105,19 +104,23 @@ def check_scenario(scenario: Scenario) -> Scenario:
     if scenario.wall.enabled:
         sim = scenario.simulation
         face = scenario.wall.face_x
-        tip = initial_tool_position(sim.initial_position, sim.initial_yaw_deg,
-                                    scenario.robot.tool_offset)
-        for what, x in (("tool tip", tip[0]), ("body origin", sim.initial_position[0])):
-            if face <= x <= face + WALL_THICKNESS:
-                raise ConfigError(
-                    f"wall.face_x: the {what} starts at x = {x:.4g} m, inside the wall "
-                    f"({face:g} to {face + WALL_THICKNESS:g} m); move the wall or "
-                    "simulation.initial_position", "wall.face_x")
+        reach = max(float(np.linalg.norm(scenario.robot.tool_offset)), AIRFRAME_RADIUS)
+        x0 = sim.initial_position[0]
+        if x0 - reach <= face + WALL_THICKNESS and face <= x0 + reach:
+            raise ConfigError(
+                f"wall.face_x: the robot starts in or against the wall: it reaches "
+                f"x = {x0 - reach:.4g} to {x0 + reach:.4g} m (body origin +- {reach:.3g} m, "
+                f"tool or airframe) and the wall spans {face:g} to "
+                f"{face + WALL_THICKNESS:g} m; move the wall or simulation.initial_position",
+                "wall.face_x")
     return scenario
 
 
 WALL_THICKNESS = 0.1
 """Thickness of the wall slab in ``models/wall.sdf`` (m)."""
+AIRFRAME_RADIUS = 0.22
+"""Horizontal reach of the airframe's collision geometry from the body origin (m): the
+hub box of ``models/hexarotor.sdf`` (0.3 x 0.3 m, half-diagonal 0.212 m) with a margin."""
 
 
 def warm_up() -> None:
@@ -329,6 +332,7 @@ def _simulate(scenario: Scenario, progress: bool, meshcat, record) -> RunResult:
     metrics["crashed"] = monitor.crash_reason is not None
     metrics["crash_time"] = monitor.crash_time
     metrics["crash_reason"] = monitor.crash_reason
+    metrics["warnings"] = run_warnings(metrics)
     result = RunResult(scenario, signals, metrics, None, monitor.crash_reason)
     if progress:
         print(f"[{scenario.name}/{scenario.controller}] done: {sim_time:.2f} s simulated in "

@@ -22,6 +22,13 @@ then treated as current) (*correct at the mocap rate*).  Non-finite IMU samples 
 skipped (the previous sample is held); non-finite or outlying mocap samples are
 rejected; both are counted in ``estimator_status``.
 
+Health (``sensors.ukf``): while the IMU sample is stale the process noise is inflated
+(``imu_outage_*_density``) so that the covariance covers the held sample's error and
+the gate keeps accepting the motion-capture samples that correct it; after
+``max_consecutive_rejections`` gate rejections in a row the pose is re-initialized from
+the next sample (covariance back to its initial value, velocity uncertainty raised);
+``estimator_status`` reports both and a ``degraded`` flag.
+
 Outputs: ``estimated_state`` (13) ``[p_WE, v_WE, q_WB, w_B]`` *at the current time*: the
 filter's mean propagated from its last update with the held IMU sample (the prediction
 the next update will make), through the tool offset; ``w_B`` is the held gyro sample
@@ -42,7 +49,12 @@ from apc_drake.hexarotor.tool import ESTIMATED_STATE_SIZE, tool_state
 from apc_drake.sensing import ukf_kernels
 from apc_drake.sensing.ukf import NE, NX, Ukf
 
-ESTIMATOR_STATUS_FIELDS = ("imu_samples", "imu_rejected", "mocap_updates", "mocap_rejected")
+ESTIMATOR_STATUS_FIELDS = ("imu_samples", "imu_rejected", "mocap_updates", "mocap_rejected",
+                           "consecutive_rejections", "resets", "degraded")
+"""``estimator_status``: running counts of IMU samples (and of those skipped as
+non-finite), of fused and rejected motion-capture samples, the current run of gate
+rejections, the number of pose re-initializations, and ``degraded`` (1 while the IMU
+sample is stale or no motion-capture sample was fused for ``ukf.degraded_after`` s)."""
 
 
 class UkfEstimator(LeafSystem):
@@ -53,7 +65,9 @@ class UkfEstimator(LeafSystem):
         super().__init__()
         self.filter = Ukf(ukf, imu, mocap, x0)
         f = self.filter
-        self._constants = (f.wm, f.wc, float(f._scale), f._q_rates, f.R_mocap, float(f.GATE))
+        self._constants = (f.wm, f.wc, float(f._scale), f._q_rates, f.q_outage, f.R_mocap,
+                           float(f.GATE), int(ukf.max_consecutive_rejections), f.P_reset,
+                           float(ukf.degraded_after))
         self.o_BE = np.ascontiguousarray(o_BE, dtype=float)
         self.period = 1.0 / imu.rate
         self._imu_port = self.DeclareVectorInputPort("imu_measurement", 6)
@@ -91,7 +105,7 @@ class UkfEstimator(LeafSystem):
         output.SetFromVector(self._state(context)[16:241])
 
     def _calc_status(self, context, output):
-        output.SetFromVector(self._state(context)[249:253])
+        output.SetFromVector(self._state(context)[ukf_kernels.STATUS])
 
     def _calc_body(self, context, output):
         output.SetFromVector(self._state(context)[0:16])

@@ -20,7 +20,7 @@ import math
 import numpy as np
 import scipy.signal
 from pydrake.common import RandomDistribution
-from pydrake.systems.framework import DiagramBuilder, LeafSystem
+from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import Adder, LinearSystem, MatrixGain, RandomSource, ZeroOrderHold
 
 from apc_drake.config import GRAVITY, FtConfig

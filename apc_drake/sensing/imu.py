@@ -30,7 +30,7 @@ import math
 import numpy as np
 from pydrake.common import RandomDistribution
 from pydrake.math import RigidTransform
-from pydrake.systems.framework import DiagramBuilder, LeafSystem
+from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import (Adder, LinearSystem, MatrixGain, Multiplexer,
                                         RandomSource, ZeroOrderHold)
 from pydrake.systems.sensors import Accelerometer, Gyroscope

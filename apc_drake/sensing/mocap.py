@@ -24,7 +24,7 @@ import math
 
 import numpy as np
 from pydrake.common import RandomDistribution
-from pydrake.systems.framework import DiagramBuilder, LeafSystem
+from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import DiscreteTimeDelay, RandomSource
 
 from apc_drake.config import MocapConfig

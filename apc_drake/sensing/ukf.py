@@ -101,6 +101,13 @@ class Ukf:
                                np.full(3, imu.gyro_bias_initial ** 2),
                                np.full(3, imu.accel_bias_initial ** 2)])
         self.P = np.array(P0, float)
+        self.P0 = self.P.copy()
+        self.P_reset = self.P0.copy()
+        """The covariance after a re-initialization of the pose (see
+        ``UkfConfig.max_consecutive_rejections``): ``P0`` with the velocity standard
+        deviation raised to ``reset_velocity_std``."""
+        v = np.diag(self.P_reset)[E.v]
+        self.P_reset[E.v, E.v] = np.diag(np.maximum(v, ukf.reset_velocity_std ** 2))
         n = NE
         lam = ukf.alpha ** 2 * (n + ukf.kappa) - n
         self._scale = np.sqrt(n + lam)
@@ -113,6 +120,9 @@ class Ukf:
                               np.full(3, (s * imu.gyro_noise_density) ** 2),
                               np.full(3, (s * imu.gyro_bias_random_walk) ** 2),
                               np.full(3, (s * imu.accel_bias_random_walk) ** 2)]
+        self.q_outage = np.r_[np.zeros(3), np.full(3, ukf.imu_outage_accel_density ** 2),
+                              np.full(3, ukf.imu_outage_gyro_density ** 2), np.zeros(6)]
+        """Added to the process noise rates while the IMU sample is stale."""
         self.R_mocap = np.diag(np.r_[np.full(3, mocap.position_noise ** 2),
                                      np.full(3, np.deg2rad(mocap.attitude_noise) ** 2)])
         self.stats = UkfStats()

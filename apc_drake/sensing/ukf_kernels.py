@@ -287,27 +287,41 @@ def warm_up() -> None:
     state[242] = -np.inf
     mocap = np.array([1.0, 0.001, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
     ukf_tick(state, 0.002, np.array([0.0, 0.0, 0.0, 0.0, 0.0, GRAVITY]), mocap, w, w, 1.0,
-             np.full(n, 1e-6), np.eye(6) * 1e-6, 40.0)
+             np.full(n, 1e-6), np.zeros(n), np.eye(6) * 1e-6, 40.0, 10, P, 0.1)
     state.setflags(write=False)               # as the estimator reads its Context state
     estimate_at(state, 0.003, np.array([0.4, 0.0, 0.0]), np.empty(13))
 
 
-STATE_SIZE = 16 + 225 + 8 + 4
+STATE_SIZE = 16 + 225 + 8 + 4 + 5
 """Layout of the estimator's one state vector: nominal state x (16), covariance P (15x15
 row-major), aux = [t_filter, t_mocap, held gyro (3), held accel (3)], counts
-[imu_samples, imu_rejected, mocap_updates, mocap_rejected]."""
+[imu_samples, imu_rejected, mocap_updates, mocap_rejected], health
+[consecutive_rejections, resets, degraded, imu_stale, t_last_fused]."""
+STATUS = slice(249, 256)
+"""The part of the state vector that is the block's ``estimator_status`` output."""
 
 
 @njit(cache=True, error_model="numpy")
-def ukf_tick(s, t, sample, mocap, wm, wc, scale, q_rates, R_meas, gate):
+def _predict_to(x, P, held, dt, wm, wc, scale, q):
+    return ukf_predict(x, P, held[0:3].copy(), held[3:6].copy(), dt, wm, wc, scale, q)
+
+
+@njit(cache=True, error_model="numpy")
+def ukf_tick(s, t, sample, mocap, wm, wc, scale, q_rates, q_outage, R_meas, gate,
+             max_rejections, P_reset, degraded_after):
     """One periodic update of the estimator block (see
     :class:`apc_drake.sensing.estimator.UkfEstimator`) on its state vector ``s``
-    (:data:`STATE_SIZE`); returns the new vector."""
+    (:data:`STATE_SIZE`); returns the new vector.
+
+    Health: while the held IMU sample is stale the process noise rates are
+    ``q_rates + q_outage``; after ``max_rejections`` gate rejections in a row (0: never)
+    the pose is re-initialized from the rejected sample and ``P`` set to ``P_reset``."""
     out = s.copy()
     x = s[0:16].copy()
     P = s[16:241].copy().reshape(15, 15)
     t_filter, t_mocap = s[241], s[242]
     held = s[243:249].copy()
+    stale = s[256] > 0.5
     if t > t_filter:
         out[249] += 1.0
         finite = True
@@ -316,36 +330,54 @@ def ukf_tick(s, t, sample, mocap, wm, wc, scale, q_rates, R_meas, gate):
                 finite = False
         if finite:
             held[:] = sample
+            stale = False
         else:
             out[250] += 1.0
+            stale = True
+    q = q_rates + q_outage if stale else q_rates
     new_mocap = mocap[0] > 0.5 and mocap[1] > t_mocap
     if new_mocap:
         t_m = mocap[1]
         if t_filter <= t_m <= t:
             if t_m > t_filter:
-                x, P = ukf_predict(x, P, held[0:3].copy(), held[3:6].copy(), t_m - t_filter,
-                                   wm, wc, scale, q_rates)
+                x, P = _predict_to(x, P, held, t_m - t_filter, wm, wc, scale, q)
                 t_filter = t_m
         elif t > t_filter:
-            x, P = ukf_predict(x, P, held[0:3].copy(), held[3:6].copy(), t - t_filter, wm,
-                               wc, scale, q_rates)
+            x, P = _predict_to(x, P, held, t - t_filter, wm, wc, scale, q)
             t_filter = t
-        x, P, code = ukf_update(x, P, mocap[2:5].copy(), mocap[5:9].copy(), wm, wc, scale,
-                                R_meas, gate)
+        p_meas = mocap[2:5].copy()
+        q_meas = mocap[5:9].copy()
+        x, P, code = ukf_update(x, P, p_meas, q_meas, wm, wc, scale, R_meas, gate)
         if code == 1:
             out[251] += 1.0
+            out[253] = 0.0
+            out[257] = t_m
         else:
             out[252] += 1.0
+            if code == 0:                 # finite but outside the gate
+                out[253] += 1.0
+                if max_rejections > 0 and out[253] >= max_rejections:
+                    qn = math.sqrt(q_meas[0] ** 2 + q_meas[1] ** 2 + q_meas[2] ** 2
+                                   + q_meas[3] ** 2)
+                    for i in range(3):
+                        x[i] = p_meas[i]
+                    for i in range(4):
+                        x[6 + i] = q_meas[i] / qn
+                    P = P_reset.copy()
+                    out[253] = 0.0
+                    out[254] += 1.0
+                    out[257] = t_m
         t_mocap = t_m
     if t > t_filter:
-        x, P = ukf_predict(x, P, held[0:3].copy(), held[3:6].copy(), t - t_filter, wm, wc,
-                           scale, q_rates)
+        x, P = _predict_to(x, P, held, t - t_filter, wm, wc, scale, q)
         t_filter = t
     out[0:16] = x
     out[16:241] = P.ravel()
     out[241] = t_filter
     out[242] = t_mocap
     out[243:249] = held
+    out[256] = 1.0 if stale else 0.0
+    out[255] = 1.0 if (stale or t - out[257] > degraded_after) else 0.0
     return out
 
 
