@@ -40,7 +40,10 @@ def test_bad_key_is_a_clear_error(tmp_path, capsys):
     code = main(["run", str(ROOT / "diagrams" / "hover.yaml"), "--set", "{robot: {mas: 1}}",
                  "--out", str(tmp_path)])
     assert code == 2
-    assert "mas" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    # the full path, what is wrong, the fields it could have meant, and where it came from
+    assert "robot.mas: unknown field" in err, err
+    assert "mass" in err.split("known", 1)[1] and "--set #1" in err, err
 
 
 @pytest.mark.skipif(shutil.which("dot") is None, reason="Graphviz 'dot' is not installed")

@@ -7,6 +7,7 @@ from pydrake.systems.analysis import Simulator
 from apc_drake.config import load_scenario
 from apc_drake.control.blocks import make_admittance_filter, make_controller
 from apc_drake.hexarotor.model import impedance_diagonals
+from apc_drake.nmpc.ocp import REF
 from apc_drake.scenarios.build import build_closed_loop
 from apc_drake.scenarios.run import run
 from conftest import DIAGRAMS
@@ -73,31 +74,69 @@ def test_admittance_filter_matches_analytic_step_response():
 
 @pytest.mark.parametrize("controller", ["pac", "sota"])
 def test_swapping_the_controller_builds_and_runs(controller):
+    """Either controller in the same diagram, a 4 N push from t = 0 with the sensor chain:
+    the tool gives way along -x as the impedance prescribes.  A controller that holds the
+    hover thrusts would drift 0.46 m in 0.8 s (e_p about 0.29 m)."""
     scenario = load_scenario(DIAGRAMS[0].parent / "free_flight_pulse.yaml", overrides=[
-        f"{{controller: {controller}, simulation: {{duration: 0.2}}, "
+        f"{{controller: {controller}, simulation: {{duration: 0.8}}, "
         "external_force: {start: 0.0, end: 1.0}}"])
-    result = run(scenario, progress=False)
-    assert not result.metrics["crashed"]
-    assert result.metrics["qp_failures"] == 0
-    assert result.metrics["controller_steps"] == 50
-    # the force acts from t = 0: the controller's impedance state has moved along -x
-    delta = result.signals["impedance_state"].col("delta_dot_x")
-    assert delta[-1] < 0.0
+    result = run(scenario, progress=False, plots=False)
+    m = result.metrics
+    assert not m["crashed"] and m["qp_failures"] == 0
+    assert m["controller_steps"] == 200
+    ideal = result.signals["ideal_impedance"].col("delta_x")[-1]       # -0.17 m
+    moved = np.diff(result.signals["state"].col("p_WE_x")[[0, -1]])[0]
+    assert ideal < -0.15 and 0.4 * ideal > moved > 1.5 * ideal, (moved, ideal)
+    # measured: PAC 0.9 mm, the baseline 73 mm (its admittance lags the sensor chain)
+    assert m["e_p_max_window"] < (0.005 if controller == "pac" else 0.15), m["e_p_max_window"]
+    assert result.signals["impedance_state"].col("delta_dot_x")[-1] < 0.0
+
+
+# Per shipped scenario: an override that makes a short run reach what the scenario is
+# about (the force pulse, the wall), and a check that it did.
+SMOKE = {
+    "hover.yaml": ("{simulation: {duration: 0.5}}",
+                   lambda m, s: m["tracking_error_max"] < 1e-3),
+    "free_flight_pulse.yaml": (
+        "{simulation: {duration: 0.6}, external_force: {start: 0.1, end: 0.6}}",
+        lambda m, s: s["measured_force"].col("f_x")[-1] < -3.0
+        and np.diff(s["state"].col("p_WE_x")[[0, -1]])[0] < -0.02),
+    "wall_push.yaml": ("{simulation: {duration: 2.0}}",
+                       lambda m, s: m["first_contact_time"] is not None
+                       and m["peak_force"] > 1.0),
+}
+
+
+def test_every_shipped_scenario_has_a_smoke_run():
+    assert sorted(SMOKE) == sorted(p.name for p in DIAGRAMS)
 
 
 @pytest.mark.parametrize("path", DIAGRAMS, ids=[p.name for p in DIAGRAMS])
 def test_smoke_run_every_scenario(path):
-    scenario = load_scenario(path, overrides=["{simulation: {duration: 0.1}}"])
-    result = run(scenario, progress=False)
-    assert result.metrics["sim_time"] == pytest.approx(0.1)
+    override, reached = SMOKE[path.name]
+    scenario = load_scenario(path, overrides=[override])
+    result = run(scenario, progress=False, plots=False)
+    assert result.metrics["sim_time"] == pytest.approx(scenario.simulation.duration)
     assert not result.metrics["crashed"]
     assert np.all(np.isfinite(result.signals["state"].data))
+    assert reached(result.metrics, result.signals), result.metrics
 
 
 def test_pac_holds_hover():
-    scenario = load_scenario(overrides=["{controller: pac, simulation: {duration: 2.0}}"])
-    result = run(scenario, progress=False)
-    assert result.metrics["tracking_error_max"] < 1e-3
+    """From 71 mm off the hover point, PAC brings the tool back (time constant about 1 s,
+    set by the equal position and velocity weights) and holds it: a controller that does
+    nothing keeps the offset."""
+    scenario = load_scenario(overrides=[
+        "{controller: pac, simulation: {duration: 3.0, initial_position: [0.05, -0.03, 1.04]},"
+        " reference: {waypoints: [[0.0, 0.4, 0.0, 1.0]]}}"])
+    result = run(scenario, progress=False, plots=False)
+    st, ref = result.signals["state"], result.signals["reference"]
+    err = np.linalg.norm(st.data[:, 0:3] - ref.data[:len(st.t), REF.p], axis=1)
+    e0 = err[0]
+    assert e0 == pytest.approx(np.linalg.norm([0.05, -0.03, 0.04]))
+    at = lambda t: err[np.searchsorted(st.t, t)]                  # noqa: E731
+    assert at(1.5) < 0.4 * e0 and err[-1] < 0.12 * e0, (at(1.5), err[-1])   # 0.29, 0.077
+    assert np.all(np.diff(err[::10]) < 1e-4)                      # no overshoot, no wobble
     assert result.metrics["qp_failures"] == 0
 
 

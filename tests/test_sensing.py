@@ -182,12 +182,26 @@ def test_closed_loop_estimation_consistency(pulse):
 
 @pytest.mark.slow
 def test_mocap_dropout_and_sensor_nan_in_closed_loop():
+    """A 0.5 s motion-capture dropout in hover, then 0.1 s of NaN IMU samples exactly at
+    the onset of the 4 N pulse: the estimate stays within millimetres, PAC still follows
+    its impedance, and the run reports the degradation without calling it a failure."""
     overrides = ["{estimation: true, simulation: {duration: 4.0}, "
-                 "sensors: {mocap: {dropouts: [[1.5, 2.0]], latency: 0.01}}}"]
+                 "external_force: {start: 2.5, end: 4.0}, "
+                 "sensors: {mocap: {dropouts: [[1.0, 1.5]], latency: 0.01}, "
+                 "imu: {faults: [[2.5, 2.6]]}}}"]
     result = run(load_scenario(FREE_FLIGHT, overrides=overrides), progress=False, plots=False)
-    assert not result.metrics["crashed"]
-    assert result.metrics["tracking_error_max"] < 0.02
-    assert result.metrics["ukf_position_rms"] < 2e-3
+    m = result.metrics
+    assert not m["crashed"]
+    status = dict(zip(result.signals["estimator_status"].columns,
+                      result.signals["estimator_status"].data[-1]))
+    assert status["imu_rejected"] == 50 and status["resets"] == 0, status
+    # measured 2.0 mm (66 mm with the outage inflation and re-initialization off)
+    assert m["ukf_position_rms"] < 4e-3, m["ukf_position_rms"]
+    # the pulse moves the tool about 0.2 m; PAC follows its impedance to millimetres
+    assert m["e_p_rms_window"] < 0.01, m["e_p_rms_window"]
+    assert m["estimate_degraded"] and not m["estimate_failed"]
+    assert 0.45 <= m["ukf_degraded_time"] <= 0.75, m["ukf_degraded_time"]
+    assert any("degraded" in w for w in m["warnings"]), m["warnings"]
 
 
 def test_drake_blocks_reject_nan_and_say_so():
@@ -273,3 +287,76 @@ def test_compiled_estimate_output_matches_numpy_reference():
     from apc_drake.hexarotor.tool import tool_state
     static = tool_state(s[0:3], s[3:6], s[6:10], s[243:246] - s[10:13], block.o_BE)
     assert np.abs(est[0:3] - static[0:3]).max() > 1e-4
+
+
+def _drive_estimator(ukf: UkfConfig, seconds=1.5, t0=0.5, outage=0.1, accel=1.5, jump=None):
+    """The estimator block on a known trajectory: hover, then from ``t0`` a constant
+    acceleration ``accel`` along x; its IMU reads NaN for ``outage`` s from ``t0`` (the
+    held hover sample misses the acceleration); exact mocap samples at 150 Hz, shifted
+    by ``jump`` (m, along y) from ``t0`` on if given.  Returns (block, context, errors
+    (n,) of the fused position, the degraded flag (n,))."""
+    imu, mocap = ImuConfig(), MocapConfig()
+    x0 = np.zeros(16)
+    x0[2], x0[6] = 1.0, 1.0
+    block = UkfEstimator(ukf, imu, mocap, x0, o_BE=[0.4, 0.0, 0.0])
+    simulator = Simulator(block)
+    ctx = simulator.get_mutable_context()
+    g = 9.81
+    errors, degraded = [], []
+    fields = ("imu_samples", "imu_rejected", "mocap_updates", "mocap_rejected",
+              "consecutive_rejections", "resets", "degraded")
+
+    def truth(t):
+        s = max(t - t0, 0.0)
+        return np.array([0.5 * accel * s * s, 0.0, 1.0])
+
+    for k in range(int(seconds * imu.rate)):
+        t = k / imu.rate
+        a = accel if t >= t0 else 0.0
+        sample = [0, 0, 0, a, 0, g] if not (t0 <= t < t0 + outage) else [np.nan] * 6
+        block.GetInputPort("imu_measurement").FixValue(ctx, sample)
+        t_m = np.floor(t * mocap.rate) / mocap.rate
+        p = truth(t_m) + (np.array([0.0, jump, 0.0]) if jump and t_m >= t0 else 0.0)
+        block.GetInputPort("mocap_sample").FixValue(ctx, np.r_[1.0, t_m, p, 1, 0, 0, 0])
+        simulator.AdvanceTo(t + 0.5 / imu.rate)
+        body = block.GetOutputPort("body_state").Eval(ctx)
+        t_est = block.GetOutputPort("estimate_time").Eval(ctx)[0]
+        errors.append(np.linalg.norm(body[0:3] - truth(t_est)
+                                     - (np.array([0.0, jump, 0.0]) if jump and t_est >= t0
+                                        else 0.0)))
+        degraded.append(block.GetOutputPort("estimator_status").Eval(ctx)[6])
+    status = dict(zip(fields, block.GetOutputPort("estimator_status").Eval(ctx)))
+    return status, np.array(errors), np.array(degraded)
+
+
+def test_estimator_rides_out_an_imu_outage_during_a_manoeuvre():
+    """0.1 s of NaN IMU samples as an acceleration starts: the inflated process noise
+    keeps the gate open, the motion capture corrects the estimate, nothing is rejected;
+    without the inflation (and without re-initialization) the gate locks the filter out
+    and the estimate runs away: the failure the health logic exists for."""
+    status, err, degraded = _drive_estimator(UkfConfig())
+    assert status["imu_rejected"] == 50 and status["mocap_rejected"] == 0, status
+    assert status["resets"] == 0 and np.max(err) < 0.01 and err[-1] < 1e-3, np.max(err)
+    assert np.sum(degraded) == 50 and degraded[-1] == 0     # exactly the outage
+
+    off = dict(imu_outage_accel_density=0.0, imu_outage_gyro_density=0.0)
+    status, err, degraded = _drive_estimator(UkfConfig(**off, max_consecutive_rejections=0))
+    assert status["mocap_rejected"] > 100 and err[-1] > 0.05, (status, err[-1])
+    assert degraded[-1] == 1
+
+    # the second line of defence alone: re-initialization after 10 rejections in a row
+    status, err, degraded = _drive_estimator(UkfConfig(**off))
+    assert status["resets"] >= 1 and err[-1] < 2e-3, (status, err[-1])
+    assert degraded[-1] == 0
+
+
+def test_estimator_reinitializes_after_a_jump_of_the_mocap_frame():
+    """The motion capture jumps by 0.3 m (a re-calibrated frame): every sample fails the
+    gate, after ``max_consecutive_rejections`` of them the pose is taken from the next
+    one and the filter tracks the new frame."""
+    status, err, _ = _drive_estimator(UkfConfig(), accel=0.0, outage=0.0, jump=0.3)
+    assert status["resets"] == 1 and status["mocap_rejected"] == 10, status
+    assert err[-1] < 1e-3, err[-1]
+    status, err, _ = _drive_estimator(UkfConfig(max_consecutive_rejections=0), accel=0.0,
+                                      outage=0.0, jump=0.3)
+    assert status["resets"] == 0 and err[-1] > 0.25
