@@ -402,14 +402,27 @@ MAX_MEMORY = 4 * 2**30
 """Most memory (bytes) a run's logs, delay lines and QP workspaces may need."""
 
 
+PULSE_RESOLUTION = 1e-6
+"""Shortest external-force pulse, and earliest non-zero start (s): far below the plant
+step, far above the spacing Drake's trajectories need between breakpoints."""
+
+MAX_MAGNITUDE = 1e12
+"""No number in a scenario is larger than this in magnitude (a bound far above any
+physical value, and far enough below overflow that squares and products of a few
+fields stay finite)."""
+
+
 def _finite_everywhere(obj, path: str = "") -> None:
-    """Every float anywhere in the scenario tree (dataclasses, lists, Drake configs)
-    is finite."""
+    """Every number anywhere in the scenario tree (dataclasses, lists, Drake configs)
+    is finite and at most :data:`MAX_MAGNITUDE` in magnitude."""
     if isinstance(obj, bool):
         return
-    if isinstance(obj, float):
+    if isinstance(obj, (float, int)):
         if not math.isfinite(obj):
             raise ConfigError(f"{path}: must be finite, got {obj}", path)
+        if abs(obj) > MAX_MAGNITUDE and path != "random_seed":
+            raise ConfigError(f"{path}: must be at most {MAX_MAGNITUDE:g} in magnitude, "
+                              f"got {obj:g}", path)
         return
     if isinstance(obj, (list, tuple)):
         for i, item in enumerate(obj):
@@ -601,13 +614,20 @@ def validate(s: Scenario) -> Scenario:
             raise ConfigError(f"sensors.imu.faults[{i}]: needs [start, end] with "
                               f"0 <= start < end, got {w!r}")
     u = se.ukf
-    _positive("sensors.ukf.alpha", u.alpha)
-    _at_least("sensors.ukf.beta", u.beta, 0.0)
-    if not u.kappa > -15.0:
-        raise ConfigError(f"sensors.ukf.kappa: must be > -15 (the error state has 15 "
-                          f"dimensions and 15 + kappa must be positive), got {u.kappa}")
+    if not 1e-4 <= u.alpha <= 10.0:
+        raise ConfigError(f"sensors.ukf.alpha: must be in [1e-4, 10] (sigma-point spread; "
+                          f"1e-3 to 1 is usual), got {u.alpha}")
+    if not 0.0 <= u.beta <= 100.0:
+        raise ConfigError(f"sensors.ukf.beta: must be in [0, 100] (2 is optimal for "
+                          f"Gaussians), got {u.beta}")
+    if not -15.0 < u.kappa <= 1000.0:
+        raise ConfigError(f"sensors.ukf.kappa: must be in (-15, 1000] (the error state has "
+                          f"15 dimensions and 15 + kappa must be positive), got {u.kappa}")
+    if not 0.0 < u.process_noise_scale <= 1000.0:
+        raise ConfigError(f"sensors.ukf.process_noise_scale: must be in (0, 1000], got "
+                          f"{u.process_noise_scale}")
     for name in ("initial_position_std", "initial_velocity_std", "initial_attitude_std",
-                 "process_noise_scale", "reset_velocity_std", "degraded_after"):
+                 "reset_velocity_std", "degraded_after"):
         _positive(f"sensors.ukf.{name}", getattr(u, name))
     for name in ("imu_outage_accel_density", "imu_outage_gyro_density"):
         _at_least(f"sensors.ukf.{name}", getattr(u, name), 0.0)
@@ -622,7 +642,15 @@ def validate(s: Scenario) -> Scenario:
     if not np.all(np.isfinite(ef.force)):
         raise ConfigError(f"external_force.force: must be finite, got {ef.force!r}")
     if ef.enabled and ef.end < ef.start:
-        raise ConfigError(f"external_force.end: must be >= start ({ef.end} < {ef.start})")
+        raise ConfigError(f"external_force.end: must be >= external_force.start "
+                          f"({ef.end} < {ef.start})")
+    if ef.enabled and 0.0 < ef.end - ef.start < PULSE_RESOLUTION:
+        raise ConfigError(f"external_force.end: the pulse must last at least "
+                          f"{PULSE_RESOLUTION:g} s or not at all (end = external_force.start), "
+                          f"got {ef.end - ef.start:g} s")
+    if ef.enabled and 0.0 < ef.start < PULSE_RESOLUTION:
+        raise ConfigError(f"external_force.start: must be 0 or at least {PULSE_RESOLUTION:g} "
+                          f"s, got {ef.start:g}")
 
     if not (isinstance(s.random_seed, int) and 0 <= s.random_seed < 2**32):
         raise ConfigError(f"random_seed: must be an integer in [0, 2^32), got {s.random_seed!r}")
@@ -714,7 +742,8 @@ def load_scenario(path: str | Path | None = None, overrides: list[str] | None = 
             scenario = yaml_load_typed(schema=Scenario, data=source.text, defaults=scenario)
         except yamlcheck.YamlFieldError as exc:
             raise ConfigError(str(exc), exc.path) from None
-        except RuntimeError as exc:       # Drake's loader: anything the walk let through
+        except (RuntimeError, TypeError, ValueError) as exc:  # Drake's loader: anything
+            # the walk let through
             raise ConfigError(f"{source.label}: {exc}", "") from None
     try:
         scenario = validate(scenario)
@@ -722,6 +751,13 @@ def load_scenario(path: str | Path | None = None, overrides: list[str] | None = 
     except ConfigError as exc:
         where = provenance.source_of(exc.path) if exc.path else None
         suffix = f" (from {where})" if where else (" (the default value)" if exc.path else "")
+        # a rule that ties fields together names the others: say where those came from
+        others = []
+        for name in dict.fromkeys(re.findall(r"\b[a-z_]+(?:\.[a-z_0-9]+)+\b", str(exc))):
+            if name != exc.path and name in provenance:
+                others.append(f"{name} from {provenance[name]}")
+        if others:
+            suffix += f" ({'; '.join(others)})"
         raise ConfigError(f"{exc}{suffix}", exc.path) from None
 
 

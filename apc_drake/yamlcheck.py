@@ -26,6 +26,7 @@ import re
 import typing
 from pathlib import Path
 
+import numpy as np
 import yaml
 
 
@@ -179,6 +180,20 @@ def _walk(node, tp, path: str, source: Source, provenance: Provenance) -> None:
             provenance[path] = where
         return
     provenance[path] = where
+    if tp is np.ndarray:                      # Drake's Rgba: {rgba: [r, g, b(, a)]}
+        if not isinstance(node, yaml.SequenceNode):
+            raise YamlFieldError(path, f"must be a list of numbers, got {_kind(node)}", where)
+        for i, child in enumerate(node.value):
+            _walk(child, float, f"{path}[{i}]", source, provenance)
+        if path.endswith("rgba"):
+            if len(node.value) not in (3, 4):
+                raise YamlFieldError(path, f"must have 3 or 4 elements (red, green, blue, "
+                                           f"alpha), got {len(node.value)}", where)
+            for i, child in enumerate(node.value):
+                if not 0.0 <= _number(child.value) <= 1.0:
+                    raise YamlFieldError(f"{path}[{i}]", f"must be in [0, 1], got "
+                                                        f"{child.value!r}", where)
+        return
     origin = typing.get_origin(tp)
     if origin is list:
         (item,) = typing.get_args(tp) or (typing.Any,)
@@ -217,6 +232,27 @@ def _walk(node, tp, path: str, source: Source, provenance: Provenance) -> None:
     elif tp is bool:
         if quoted or value not in _BOOL:
             raise YamlFieldError(path, f"must be true or false, got {value!r}", where)
+    elif tp is str and not quoted:
+        # Drake's loader takes a plain scalar as YAML resolves it: 123, 1.5, .nan, yes,
+        # on are not strings to it
+        tag = _RESOLVER.resolve(yaml.ScalarNode, value, (True, False))
+        if tag != "tag:yaml.org,2002:str":
+            kind = tag.rsplit(":", 1)[-1]
+            raise YamlFieldError(path, f"must be a string, got {value!r} (YAML reads it as "
+                                       f"a {kind}; quote it to mean the text)", where)
+
+
+_RESOLVER = yaml.resolver.Resolver()
+
+
+def _number(text: str) -> float:
+    """The value of a YAML number's text (``.nan``, ``.inf`` included)."""
+    t = text.lower().lstrip("+")
+    if t in (".nan",):
+        return float("nan")
+    if t in (".inf", "-.inf"):
+        return float("-inf") if t.startswith("-") else float("inf")
+    return float(text)
 
 
 def _expected(tp) -> str:

@@ -210,7 +210,9 @@ def estimation_errors(signals: dict) -> dict:
     truth = np.hstack([ps[:, 4:7], ps[:, 10:13], ps[:, 0:4], b])
     err = local(est.data[:n], truth)
     P = signals["covariance"].data[:n].reshape(n, NE, NE)
-    nees = np.einsum("ni,ni->n", err, np.linalg.solve(P, err[..., None])[..., 0])
+    # (pseudo-inverse: a state with zero initial uncertainty, a bias with no random walk
+    # and no initial spread, leaves P singular; those directions then count for nothing)
+    nees = np.einsum("ni,nij,nj->n", err, np.linalg.pinv(P, rcond=1e-12, hermitian=True), err)
     return {"t": t_est, "errors": err, "nees": nees, "covariance": P}
 
 

@@ -106,7 +106,7 @@ def plot_sweep_figures(out_dir, base, mass_factors, damping_ratios, cell_name) -
     """Fig. 4 (base cell), Fig. 5 (grids of e_p and e_v), Fig. 6 (mbar = 0.1 m,
     zeta = 1.5 thrusts and actuator force) from the sweep's saved signals.
     ``cell_name(controller, mass_factor, damping_ratio)`` names a cell's folder."""
-    MASS_FACTORS, DAMPING_RATIOS = tuple(mass_factors), tuple(damping_ratios)
+    mass_factors, damping_ratios = tuple(mass_factors), tuple(damping_ratios)
     out_dir = Path(out_dir)
     written = []
     colors = {"pac": "tab:blue", "sota": "tab:red"}
@@ -135,9 +135,11 @@ def plot_sweep_figures(out_dir, base, mass_factors, damping_ratios, cell_name) -
     written.append(out_dir / "fig4_base.png")
     # Fig. 5: grids
     for which, title in (("e_p", "$e_p$ (m)"), ("e_v", "$e_v$ (m/s)")):
-        fig, axes = subplots(3, 3, figsize=(12, 9), sharex=True)
-        for i, m in enumerate(MASS_FACTORS):
-            for j, z in enumerate(DAMPING_RATIOS):
+        rows, cols = len(mass_factors), len(damping_ratios)
+        fig, axes = subplots(rows, cols, figsize=(4 * cols, 3 * rows), sharex=True,
+                             squeeze=False)
+        for i, m in enumerate(mass_factors):
+            for j, z in enumerate(damping_ratios):
                 a = axes[i, j]
                 for c in ("pac", "sota"):
                     sig = _load_cell(out_dir, cell_name(c, m, z))
@@ -150,7 +152,8 @@ def plot_sweep_figures(out_dir, base, mass_factors, damping_ratios, cell_name) -
                 a.axhline(0.0, color="k", lw=0.5)
                 if j == 0:
                     a.set_ylabel(title)
-        axes[0, 0].legend(fontsize=8)
+        if axes[0, 0].get_legend_handles_labels()[0]:
+            axes[0, 0].legend(fontsize=8)
         fig.suptitle(f"Fig. 5: {title} against the ideal impedance")
         path = out_dir / f"fig5_{which}.png"
         save_figure(fig, path)

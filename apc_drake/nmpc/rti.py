@@ -25,8 +25,10 @@ failure and, after ``max_consecutive_failures`` in a row, resets the warm start 
 hover-like guess.  A constrained step whose result fails the KKT verification is
 *inaccurate*: its result is applied (it is the best available) but counted separately.
 A warm start that has diverged (non-finite, or beyond :data:`DIVERGED`) is replaced by
-the cold-start guess at once.  Non-finite state, force or reference inputs are treated
-like a failed QP (status ``invalid_input``) instead of raising inside the control loop.
+the cold-start guess at once.  Non-finite (or beyond :data:`DIVERGED`) state, force or
+reference inputs are treated like a failed QP (status ``invalid_input``), and a
+linear-algebra error inside a step like a failed QP, instead of raising inside the
+control loop.
 """
 
 from __future__ import annotations
@@ -283,7 +285,7 @@ class NmpcController:
             # eq. 6e: chi_0 is what the previous solve predicted for now (its force held)
             chi_prev, f_prev = m.chi_force
             chi = self.Phi_Ts @ chi_prev + self.Gamma_Ts @ f_prev
-        if not (np.isfinite(x_robot).all() and np.isfinite(refs).all()):
+        if not (np.abs(x_robot).max() < DIVERGED and np.isfinite(refs).all()):
             X_, U_ = (None, None) if m.X is None else shift(ocp, m.X, m.U, self.period)
             chi_force = (chi, np.zeros(3)) if ocp.use_impedance else None
             return self._fallback(m, STATUS_INVALID_INPUT, None, X_, U_, chi, chi_force, steps)
@@ -301,7 +303,15 @@ class NmpcController:
                 Xg, Ug = shift(ocp, m.X, m.U, self.period)
                 if not np.abs(Xg).max() < DIVERGED:     # also False for NaN
                     Xg, Ug = initial_guess(ocp, x0)   # the warm start diverged: cold start now
-            res = self.solver.step(x0, refs, Xg, Ug, m.working)
+            try:
+                res = self.solver.step(x0, refs, Xg, Ug, m.working)
+            except (np.linalg.LinAlgError, FloatingPointError, ValueError,
+                    ZeroDivisionError):
+                # numbers the checks let through (a state that is finite but absurd)
+                # that break a factorization: a failed step, not an exception in the loop
+                X_, U_ = (None, None) if m.X is None else shift(ocp, m.X, m.U, self.period)
+                return self._fallback(m, STATUS_QP_FAILED, None, X_, U_, chi, chi_force,
+                                      steps)
         if not (res.ok or res.qp_status == QpStatus.INACCURATE):
             Xg[0] = x0
             return self._fallback(m, STATUS_QP_FAILED, res, Xg, Ug, chi, chi_force, steps)

@@ -99,7 +99,20 @@ def check_scenario(scenario: Scenario) -> Scenario:
     robot starts in front of it.  Raises :class:`apc_drake.config.ConfigError` naming
     the field."""
     validate(scenario)
-    RobotModel.from_config(scenario.robot).check_hover()
+    try:
+        with np.errstate(over="raise", invalid="raise", divide="raise"):
+            model = RobotModel.from_config(scenario.robot)
+    except (OverflowError, FloatingPointError, ZeroDivisionError,
+            np.linalg.LinAlgError) as exc:
+        raise ConfigError(f"robot: the thrusts, torques and allocation derived from these "
+                          f"values are not finite numbers ({exc}); check the robot "
+                          f"section's magnitudes", "robot") from None
+    derived = np.r_[model.thrust_min, model.thrust_max, np.ravel(model.hover_thrust)]
+    if not np.all(np.isfinite(derived)):
+        raise ConfigError("robot: the thrust limits derived from these values are not finite "
+                          "numbers; check robot.thrust_coefficient and robot.rotor_speed_*",
+                          "robot")
+    model.check_hover()
     check_robot_model(scenario.robot, scenario.simulation.robot_model)
     if scenario.wall.enabled:
         sim = scenario.simulation

@@ -101,12 +101,15 @@ def make_force_source(config: ExternalForceConfig) -> TrajectorySource:
     zero elsewhere (and always zero when not enabled)."""
     f = np.asarray(config.force, float)
     zero = np.zeros(3)
+    # (the hold after the pulse needs a last breakpoint after ``end``: 1 s, or more where
+    # ``end`` is so large that end + 1 == end)
+    after = config.end + max(1.0, 1e-6 * abs(config.end))
     if not config.enabled or config.end <= config.start:
         times, values = [0.0, 1.0], [zero, zero]
     elif config.start <= 0.0:
-        times, values = [0.0, config.end, config.end + 1.0], [f, zero, zero]
+        times, values = [0.0, config.end, after], [f, zero, zero]
     else:
-        times = [0.0, config.start, config.end, config.end + 1.0]
+        times = [0.0, config.start, config.end, after]
         values = [zero, f, zero, zero]
     pp = PiecewisePolynomial.ZeroOrderHold(times, np.column_stack(values))
     return TrajectorySource(pp, output_derivative_order=0, zero_derivatives_beyond_limits=True)

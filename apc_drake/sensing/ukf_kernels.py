@@ -251,6 +251,13 @@ def ukf_update(x, P, p_meas, q_meas, wm, wc, scale, R_meas, gate):
     _qlog(t4, lg)
     for i in range(3):
         nu[3 + i] = lg[i] - z_mean[3 + i]
+    for i in range(6):
+        for j in range(6):
+            if not np.isfinite(S[i, j]):
+                return x, P, -1
+    for i in range(6):
+        if not np.isfinite(nu[i]):
+            return x, P, -1
     Sinv = np.linalg.inv(S)
     d2 = 0.0
     for i in range(6):
@@ -371,6 +378,20 @@ def ukf_tick(s, t, sample, mocap, wm, wc, scale, q_rates, q_outage, R_meas, gate
     if t > t_filter:
         x, P = _predict_to(x, P, held, t - t_filter, wm, wc, scale, q)
         t_filter = t
+    ok = True
+    for i in range(16):
+        if not np.isfinite(x[i]):
+            ok = False
+    for i in range(15):
+        for j in range(15):
+            if not np.isfinite(P[i, j]):
+                ok = False
+    if not ok:
+        # a tick whose numbers overflowed (absurd noise settings): discarded, the
+        # previous estimate holds and the filter reports itself degraded
+        x = s[0:16].copy()
+        P = s[16:241].copy().reshape(15, 15)
+        out[257] = -np.inf
     out[0:16] = x
     out[16:241] = P.ravel()
     out[241] = t_filter

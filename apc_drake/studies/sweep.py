@@ -18,6 +18,7 @@ import ctypes.util
 import dataclasses as dc
 import json
 import multiprocessing
+import os
 import signal
 import sys
 import time
@@ -65,21 +66,26 @@ def cell_scenario(base: Scenario, cell: Cell) -> Scenario:
 
 def _worker_init() -> None:
     """Each worker: one thread (before NumPy), Ctrl-C left to the parent (which ends the
-    workers), and on Linux a SIGTERM when the parent dies, even by SIGKILL."""
+    workers), SIGTERM (from the parent) ends it at once, and on Linux it is killed when
+    the parent dies, even by SIGKILL.  A cell cut short leaves its previous complete
+    folder and a temporary sibling, which the next run into it removes."""
     threads.configure_environment()
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    # ended by the parent (or its death): unwind, so the run removes its temporary folder
     signal.signal(signal.SIGTERM, _exit_on_term)
     if sys.platform.startswith("linux"):
         try:
             libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
-            libc.prctl(1, signal.SIGTERM)            # PR_SET_PDEATHSIG
+            libc.prctl(1, signal.SIGKILL)            # PR_SET_PDEATHSIG
         except (OSError, AttributeError):
             pass
+        if os.getppid() == 1:                        # the parent died before the prctl
+            os._exit(1)
 
 
 def _exit_on_term(signum, frame):
-    raise SystemExit(128 + signum)
+    # not SystemExit: unwinding a worker runs multiprocessing's exit handlers, which
+    # wait for queue threads that can block on a parent that is gone
+    os._exit(128 + signum)
 
 
 def _run_cell(args):
@@ -128,6 +134,8 @@ def run_sweep(base: Scenario, out_dir, jobs: int = 2, progress: bool = True,
             results[c] = metrics
         else:
             todo.append((base_yaml, c, out_dir / c.name))
+    if todo:                                        # no longer a complete sweep
+        (out_dir / aio.COMPLETE_MARKER).unlink(missing_ok=True)
     if progress and results:
         print(f"[sweep] {len(results)} of {len(results) + len(todo)} cells already complete "
               f"in {out_dir}; running the other {len(todo)}", file=sys.stderr, flush=True)
