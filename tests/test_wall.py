@@ -99,14 +99,25 @@ def test_wall_scenario_metrics_and_report(tmp_path):
 
 
 def test_airframe_touching_the_wall_ends_the_run():
-    # the wall face 0.1 m in front of the body origin: behind the tool tip, so the hub hits
+    # the tool points along +y (yaw 90 deg) and PAC flies the body sideways at the wall:
+    # the hub (reaching 0.15 m along x) hits the face at x = 0.45 first
     scenario = load_scenario(WALL, overrides=[
-        "{controller: none, wall: {face_x: 0.1}, simulation: {duration: 1.0, "
-        "initial_position: [-0.045, 0.0, 1.0]}}"])
-    result = run(scenario, progress=False)
+        "{wall: {face_x: 0.45}, simulation: {duration: 2.0, initial_yaw_deg: 90.0}, "
+        "reference: {yaw_deg: 90.0, waypoints: [[0.0, 0.0, 0.4, 1.0], [1.0, 0.6, 0.4, 1.0]]}}"])
+    result = run(scenario, progress=False, plots=False)
     assert result.metrics["crashed"]
     assert "wall" in result.metrics["crash_reason"]
-    assert result.metrics["sim_time"] < 0.5
+    assert 0.3 < result.metrics["sim_time"] < 1.5, result.metrics["sim_time"]
+
+
+def test_a_robot_that_starts_in_the_wall_is_refused():
+    from apc_drake.config import ConfigError
+    from apc_drake.scenarios.run import check_scenario
+
+    scenario = load_scenario(WALL, overrides=[
+        "{wall: {face_x: 0.1}, simulation: {initial_position: [-0.045, 0.0, 1.0]}}"])
+    with pytest.raises(ConfigError, match="wall.face_x: the robot starts in or against"):
+        check_scenario(scenario)
 
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")

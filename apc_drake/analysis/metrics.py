@@ -240,21 +240,37 @@ def estimator_health(signals: dict) -> dict:
     """From the UKF's ``estimator_status`` log: the fractions of IMU and motion-capture
     samples rejected, the pose re-initializations, the share of the run (and seconds)
     during which the estimate was degraded, ``estimate_degraded`` (degraded at any
-    time) and ``estimate_failed`` (degraded at the end, or for more than half the run)."""
+    time) and ``estimate_failed`` (degraded at the end, for more than half the run, or
+    for more than :data:`ESTIMATE_FAILED_AFTER` at a stretch)."""
     st = signals["estimator_status"]
     last = st.data[-1]
     f = dict(zip(st.columns, last))
     degraded = st.col("degraded") > 0.5
     dt = np.diff(st.t, append=st.t[-1])
     fraction = float(np.mean(degraded)) if degraded.size else 0.0
+    longest, run_start = 0.0, None
+    for t, d in zip(st.t, degraded):
+        if d and run_start is None:
+            run_start = t
+        elif not d and run_start is not None:
+            longest, run_start = max(longest, t - run_start), None
+    if run_start is not None:
+        longest = max(longest, st.t[-1] - run_start)
     return {"ukf_imu_rejected_fraction": float(f["imu_rejected"] / max(f["imu_samples"], 1)),
             "ukf_mocap_rejected_fraction": float(
                 f["mocap_rejected"] / max(f["mocap_updates"] + f["mocap_rejected"], 1)),
             "ukf_resets": int(f["resets"]),
             "ukf_degraded_fraction": fraction,
             "ukf_degraded_time": float(np.sum(dt[degraded])),
+            "ukf_longest_degraded": float(longest),
             "estimate_degraded": bool(np.any(degraded)),
-            "estimate_failed": bool(degraded.size and (degraded[-1] or fraction > 0.5))}
+            "estimate_failed": bool(degraded.size and (degraded[-1] or fraction > 0.5
+                                                       or longest > ESTIMATE_FAILED_AFTER))}
+
+
+ESTIMATE_FAILED_AFTER = 1.0
+"""A run whose estimate stays degraded longer than this (s) at a stretch counts as one
+whose estimate failed."""
 
 
 QP_FAILURE_WARNING = 0.5
@@ -271,7 +287,8 @@ def run_warnings(metrics: dict) -> list[str]:
                    f"({metrics.get('crash_reason')})")
     if metrics.get("estimate_failed"):
         out.append(f"the state estimate failed: degraded for "
-                   f"{100 * metrics['ukf_degraded_fraction']:.0f} % of the run, "
+                   f"{100 * metrics['ukf_degraded_fraction']:.0f} % of the run (at most "
+                   f"{metrics['ukf_longest_degraded']:.2f} s at a stretch), "
                    f"{metrics['ukf_resets']} re-initializations, "
                    f"{100 * metrics['ukf_mocap_rejected_fraction']:.1f} % of the motion-capture "
                    f"samples rejected")
