@@ -76,11 +76,48 @@ def cmd_sweep(args) -> int:
     out = args.out or Path("results") / f"sweep_{scenario.name}"
     try:
         run_sweep(scenario, out, jobs=args.jobs, progress=not args.quiet,
-                  mass_factors=args.mass_factors, damping_ratios=args.damping_ratios)
+                  mass_factors=args.mass_factors, damping_ratios=args.damping_ratios,
+                  scheduler=args.scheduler)
     except SweepInterrupted as exc:
         print(f"apc: {exc} (partial summary in {out})", file=sys.stderr)
         return 143 if "SIGTERM" in str(exc) else 130
     print(f"sweep results in {out}")
+    return 0
+
+
+def cmd_montecarlo(args) -> int:
+    from apc_drake.studies.montecarlo import (deterministic, rerun_sample, run_montecarlo,
+                                              summarize)
+    from apc_drake.studies.runner import RunsInterrupted
+
+    scenario = _load(args)
+    out = args.out or Path("results") / f"montecarlo_{scenario.name}"
+    if args.sample is not None:
+        if args.sample >= args.samples:
+            print(f"apc: --sample {args.sample}: must be below --samples {args.samples}",
+                  file=sys.stderr)
+            return 2
+        target = out / "rerun"
+        metrics = rerun_sample(scenario, args.sample, target, keep_signals=True)
+        print(f"sample {args.sample} in {target}")
+        for c, m in metrics.items():
+            m = deterministic(m)
+            print(f"  {c}: e_p_rms_window {m['e_p_rms_window']}, crashed {m['crashed']}")
+        return 0
+    try:
+        rows = run_montecarlo(scenario, args.samples, out, jobs=args.jobs,
+                              scheduler=args.scheduler, keep_signals=args.keep_signals,
+                              progress=not args.quiet)
+    except RunsInterrupted as exc:
+        print(f"apc: Monte Carlo interrupted ({exc.signal_name}); partial summary in {out}; "
+              "run the same command again to resume", file=sys.stderr)
+        return 143 if exc.signal_name == "SIGTERM" else 130
+    info = summarize(rows)
+    print(f"Monte Carlo results in {out}")
+    for c, e in info["controllers"].items():
+        ep = e["e_p_rms_window"]
+        print(f"  {c}: success {100 * e['success_rate']:.0f} %, e_p RMS median "
+              f"{'-' if ep is None else format(1e3 * ep['median'], '.2f')} mm")
     return 0
 
 
@@ -180,17 +217,36 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("sweep", help="the Fig. 5 impedance sweep (apparent mass x damping "
-                                     "ratio) for both controllers, in parallel processes")
+                                     "ratio) for both controllers, on Dask")
     _add_scenario_args(p)
     p.add_argument("--out", type=Path, help="results folder (default results/sweep_NAME)")
     p.add_argument("--jobs", type=_positive_int, default=2,
-                   help="parallel processes (default 2)")
+                   help="local Dask worker processes (default 2)")
     p.add_argument("--mass-factors", type=_factors, default=(0.1, 1.0, 10.0),
                    metavar="F,F,...", help="apparent mass / robot mass (default 0.1,1,10)")
     p.add_argument("--damping-ratios", type=_factors, default=(0.5, 1.0, 1.5),
                    metavar="Z,Z,...", help="damping ratios (default 0.5,1,1.5)")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run on an existing Dask cluster (tcp://HOST:PORT) instead of local "
+                        "worker processes")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser("montecarlo", help="paired PAC/SoTA runs on randomly mismatched "
+                                          "robots (the scenario's uncertainty section)")
+    _add_scenario_args(p)
+    p.add_argument("--samples", type=_positive_int, required=True, help="paired samples")
+    p.add_argument("--out", type=Path, help="results folder (default results/montecarlo_NAME)")
+    p.add_argument("--jobs", type=_positive_int, default=2,
+                   help="local Dask worker processes (default 2)")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run on an existing Dask cluster (tcp://HOST:PORT)")
+    p.add_argument("--keep-signals", action="store_true",
+                   help="keep every run's signals (compressed signals.npz per run)")
+    p.add_argument("--sample", type=int, metavar="K",
+                   help="run sample K alone, here, into OUT/rerun (reproduces its metrics)")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_montecarlo)
 
     p = sub.add_parser("diagram", help="render the closed-loop diagram (Graphviz)")
     _add_scenario_args(p)

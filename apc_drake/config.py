@@ -337,6 +337,60 @@ class SimulationConfig:
 
 
 @dc.dataclass
+class MismatchConfig:
+    """How the simulated robot differs from the model the controllers use (the
+    ``robot`` section, which stays nominal).  Applied to the plant only: its Context
+    parameters (mass, inertia, centre of mass, the tool's frame) and the propellers'
+    thrust ratio.  The defaults are no mismatch."""
+
+    mass_scale: float = 1.0
+    """The body link's mass times this."""
+    inertia_scale: float = 1.0
+    """The body's central rotational inertia times this (one factor for all axes: this
+    robot is nearly flat, Iz = Ix + Iy, so scaling the axes independently would break
+    the triangle inequality that any rigid body satisfies)."""
+    com_offset: list[float] = dc.field(default_factory=lambda: [0.0, 0.0, 0.0])
+    """The body's centre of mass moved by this (m, in B)."""
+    tool_offset: list[float] = dc.field(default_factory=lambda: [0.0, 0.0, 0.0])
+    """The tool tip (the force/torque sensor frame) moved by this (m, in B): a tool
+    longer or shorter than the controllers believe."""
+    thrust_scale: float = 1.0
+    """Every rotor's thrust (and drag moment) times this: a thrust coefficient off by
+    ``thrust_scale - 1``."""
+
+
+UNCERTAIN_FIELDS = ("mismatch.mass_scale", "mismatch.inertia_scale", "mismatch.com_offset",
+                    "mismatch.tool_offset", "mismatch.thrust_scale", "sensors.mocap.latency",
+                    "simulation.control_delay", "wall.face_x", "external_force.force")
+"""The fields an ``uncertainty`` entry may draw: the plant side only, so that the
+controllers and the estimator keep their nominal models."""
+
+
+@dc.dataclass
+class UncertainParameter:
+    """One randomized field of a Monte Carlo study (``apc montecarlo``)."""
+
+    field: str = ""
+    """Dotted path, one of :data:`UNCERTAIN_FIELDS`; for a list field every element is
+    drawn independently."""
+    distribution: str = "uniform"
+    """``uniform`` on [low, high] or ``normal`` with standard deviation ``std`` (mean 0),
+    drawn with Drake's ``schema.Uniform`` / ``schema.Gaussian``."""
+    low: float = 0.0
+    high: float = 0.0
+    std: float = 0.0
+    relative: bool = False
+    """``true``: the nominal value times (1 + draw); ``false``: nominal + draw."""
+
+
+@dc.dataclass
+class UncertaintyConfig:
+    """The distributions of a Monte Carlo study; empty: every sample is nominal."""
+
+    parameters: list[UncertainParameter] = dc.field(default_factory=list)
+
+
+@dc.dataclass
 class Scenario:
     """One experiment: which controller, robot, impedance, NMPC, world and run length."""
 
@@ -354,6 +408,10 @@ class Scenario:
     ``true``: the UKF estimate and the filtered force/torque-sensor reading."""
     sensors: SensorsConfig = dc.field(default_factory=SensorsConfig)
     simulation: SimulationConfig = dc.field(default_factory=SimulationConfig)
+    mismatch: MismatchConfig = dc.field(default_factory=MismatchConfig)
+    """The simulated robot's deviation from the ``robot`` section (plant side only)."""
+    uncertainty: UncertaintyConfig = dc.field(default_factory=UncertaintyConfig)
+    """Distributions for ``apc montecarlo`` (ignored by ``apc run``)."""
     random_seed: int = 1
     """Seed of the Context's random state (sensor noise, initial IMU biases): ``run()``
     calls ``diagram.SetRandomContext(context, RandomGenerator(random_seed))``."""
@@ -707,8 +765,41 @@ def validate(s: Scenario) -> Scenario:
                 raise ConfigError(f"sensors.{name}: {rate:g} Hz is above the plant rate "
                                   f"{plant_rate:g} Hz (1 / simulation.plant.time_step): the "
                                   "sensors sample the plant, which changes once per step")
+    _validate_mismatch(s)
     _resource_limits(s)
     return s
+
+
+def _validate_mismatch(s: Scenario) -> None:
+    mm = s.mismatch
+    if not 0.2 <= mm.mass_scale <= 5.0:
+        raise ConfigError(f"mismatch.mass_scale: must be in [0.2, 5], got {mm.mass_scale}")
+    if not 0.2 <= mm.thrust_scale <= 5.0:
+        raise ConfigError(f"mismatch.thrust_scale: must be in [0.2, 5], got {mm.thrust_scale}")
+    for name in ("com_offset", "tool_offset"):
+        _length(f"mismatch.{name}", getattr(mm, name), 3)
+    if not 0.2 <= mm.inertia_scale <= 5.0:
+        raise ConfigError(f"mismatch.inertia_scale: must be in [0.2, 5], got "
+                          f"{mm.inertia_scale}")
+    if not float(np.linalg.norm(mm.com_offset)) <= 0.1:
+        raise ConfigError(f"mismatch.com_offset: must be at most 0.1 m long, got "
+                          f"{mm.com_offset}")
+    if not float(np.linalg.norm(mm.tool_offset)) <= 0.2:
+        raise ConfigError(f"mismatch.tool_offset: must be at most 0.2 m long, got "
+                          f"{mm.tool_offset}")
+    for i, p in enumerate(s.uncertainty.parameters):
+        path = f"uncertainty.parameters[{i}]"
+        if p.field not in UNCERTAIN_FIELDS:
+            raise ConfigError(f"{path}.field: must be one of {', '.join(UNCERTAIN_FIELDS)}, "
+                              f"got {p.field!r}", f"{path}.field")
+        if p.field in [q.field for q in s.uncertainty.parameters[:i]]:
+            raise ConfigError(f"{path}.field: {p.field} is randomized twice", f"{path}.field")
+        _one_of(f"{path}.distribution", p.distribution, ("uniform", "normal"))
+        if p.distribution == "uniform" and not p.low <= p.high:
+            raise ConfigError(f"{path}.high: must be >= low ({p.high} < {p.low})",
+                              f"{path}.high")
+        if p.distribution == "normal" and not p.std >= 0.0:
+            raise ConfigError(f"{path}.std: must be >= 0, got {p.std}", f"{path}.std")
 
 
 def load_scenario(path: str | Path | None = None, overrides: list[str] | None = None,

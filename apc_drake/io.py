@@ -52,6 +52,12 @@ def atomic_open(path, mode: str = "w"):
         raise
 
 
+def write_bytes(path, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically."""
+    with atomic_open(path, "wb") as f:
+        f.write(data)
+
+
 def write_text(path, text: str) -> None:
     with atomic_open(path, "w") as f:
         f.write(text)
@@ -67,10 +73,14 @@ def _finite_or_none(value):
     return value
 
 
-def write_json(path, data) -> None:
+def json_text(data) -> str:
     """Strict JSON: NaN and infinities (e.g. a metric with no samples) become null."""
-    text = json.dumps(_finite_or_none(data), indent=2, sort_keys=True, allow_nan=False)
-    write_text(path, text + "\n")
+    return json.dumps(_finite_or_none(data), indent=2, sort_keys=True, allow_nan=False) + "\n"
+
+
+def write_json(path, data) -> None:
+    """Write :func:`json_text` of ``data`` atomically."""
+    write_text(path, json_text(data))
 
 
 class OutputError(OSError):
@@ -142,7 +152,8 @@ class ResultsFolder:
 
     ``with ResultsFolder(target) as tmp:`` takes an exclusive lock
     (``.<name>.lock`` beside the target; a second run into the same folder gets
-    :class:`OutputError` at once), removes what an interrupted earlier run left
+    :class:`OutputError` at once; ``lock=False`` for a caller that holds a lock on the
+    whole parent, as a Monte Carlo study does), removes what an interrupted earlier run left
     (``.<name>.tmp-*`` and ``.<name>.old-*`` siblings; a target lost between two
     renames is restored from its ``.old-*``), and gives a fresh temporary sibling folder
     to write into.  :meth:`commit` writes the :data:`COMPLETE_MARKER` and puts the folder
@@ -150,8 +161,9 @@ class ResultsFolder:
     (``renameat2``), else two renames. Without a commit (an error, Ctrl-C) the temporary
     folder is removed and the old one stays as it was."""
 
-    def __init__(self, target):
+    def __init__(self, target, lock: bool = True):
         self.target = Path(target)
+        self._use_lock = lock
         self._lock = None
         self.tmp = None
         self._committed = False
@@ -162,15 +174,9 @@ class ResultsFolder:
         parent = self.target.absolute().parent
         parent.mkdir(parents=True, exist_ok=True)
         name = self.target.name
-        lock_path = parent / f".{name}.lock"
-        fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(fd)
-            raise OutputError(f"{self.target}: another run is writing this folder (lock "
-                              f"{lock_path})") from None
-        self._lock = fd
+        if self._use_lock:
+            self._lock = take_lock(parent / f".{name}.lock", f"{self.target}: another run is "
+                                                             "writing this folder")
         self._clean_leftovers(parent, name)
         self.tmp = Path(tempfile.mkdtemp(prefix=f".{name}.tmp-{os.getpid()}-", dir=parent))
         os.chmod(self.tmp, 0o777 & ~_umask())
@@ -214,6 +220,19 @@ class ResultsFolder:
             os.close(self._lock)
             self._lock = None
         return False
+
+
+def take_lock(lock_path: Path, busy: str) -> int:
+    """An exclusive ``flock`` on ``lock_path`` (created if needed): returns its file
+    descriptor (close it to release); raises :class:`OutputError` with ``busy`` and the
+    lock's path when another process holds it."""
+    fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise OutputError(f"{busy} (lock {lock_path})") from None
+    return fd
 
 
 def _fsync_dir(path: Path) -> None:

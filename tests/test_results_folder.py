@@ -216,7 +216,7 @@ def test_an_interrupted_sweep_leaves_no_process_and_resumes(tmp_path, sig):
     lines = []
     for line in proc.stderr:
         lines.append(line)
-        if "[sweep] 1/8" in line:
+        if "1/8 runs done" in line:
             break
     proc.send_signal(sig)
     rest = proc.stderr.read()

@@ -117,10 +117,14 @@ def allocation_condition_number(robot: RobotConfig) -> float:
     return float(np.linalg.cond(np.vstack([G_f, G_tau])))
 
 
-def propeller_infos(model: RobotModel, body_index) -> list[PropellerInfo]:
-    """Drake PropellerInfo list: thrust_ratio 1 so each propeller's command is its thrust in N."""
-    return [PropellerInfo(body_index, X_BP=model.X_BP[i], thrust_ratio=1.0,
-                          moment_ratio=float(model.kappa[i])) for i in range(NUM_ROTORS)]
+def propeller_infos(model: RobotModel, body_index, thrust_scale: float = 1.0
+                    ) -> list[PropellerInfo]:
+    """Drake PropellerInfo list: thrust_ratio 1 so each propeller's command is its thrust
+    in N (``thrust_scale`` times it for a plant whose thrust coefficient differs from the
+    model's, with the drag moment scaled alike)."""
+    return [PropellerInfo(body_index, X_BP=model.X_BP[i], thrust_ratio=float(thrust_scale),
+                          moment_ratio=float(model.kappa[i]))
+            for i in range(NUM_ROTORS)]
 
 
 def hover_thrusts(robot: RobotConfig) -> np.ndarray:

@@ -31,6 +31,7 @@ from pydrake.common.value import Value
 from pydrake.math import RigidTransform, RollPitchYaw
 from pydrake.multibody.math import SpatialForce
 from pydrake.multibody.parsing import Parser
+from pydrake.multibody.tree import RotationalInertia, SpatialInertia
 from pydrake.multibody.plant import (AddMultibodyPlant, ExternallyAppliedSpatialForce,
                                      ExternallyAppliedSpatialForceMultiplexer,
                                      MultibodyPlantConfig, Propeller)
@@ -303,14 +304,17 @@ def add_hexarotor_plant(builder: DiagramBuilder, robot: RobotConfig,
                         plant_config: MultibodyPlantConfig, wall: WallConfig | None = None,
                         initial_position=(0.0, 0.0, 1.0), initial_yaw_deg: float = 0.0,
                         robot_model_url: str = HEXAROTOR_URL, initial_thrust=None,
-                        check_model: bool = True, control_delay: float = 0.0) -> HexarotorPlant:
+                        check_model: bool = True, control_delay: float = 0.0,
+                        thrust_scale: float = 1.0) -> HexarotorPlant:
     """Add the plant, rotors, actuators, the tool-force applier and the FT readout.
 
     ``robot`` gives the rotors and their limits; the mass properties come from the
     model at ``robot_model_url`` and, with ``check_model``, must agree with ``robot``
     (:func:`check_model_matches`).  The actuators step at the plant's time step (or
     1 ms for a continuous plant) and act on a command ``control_delay`` s after it
-    arrives (rounded to whole steps).  Unconnected inputs left for the caller:
+    arrives (rounded to whole steps).  ``thrust_scale`` multiplies every propeller's
+    thrust and moment (a thrust-coefficient mismatch; the other mismatches are Context
+    parameters, :func:`apply_mismatch`).  Unconnected inputs left for the caller:
     ``actuators`` ``thrust_rate_command`` and ``force_applier`` ``force``.
     """
     model = RobotModel.from_config(robot)
@@ -333,8 +337,8 @@ def add_hexarotor_plant(builder: DiagramBuilder, robot: RobotConfig,
                                       ft_joint)
         check_model_matches(robot, props, robot_model_url)
 
-    propeller = builder.AddNamedSystem("propellers", Propeller(propeller_infos(model,
-                                                                                body.index())))
+    propeller = builder.AddNamedSystem("propellers", Propeller(propeller_infos(
+        model, body.index(), thrust_scale)))
     period = plant.time_step() if plant.time_step() > 0 else 1e-3
     actuators = builder.AddNamedSystem("rotor_actuators", make_rotor_actuators(
         model, period, initial_thrust, delay_steps=int(round(control_delay / period))))
@@ -350,3 +354,28 @@ def add_hexarotor_plant(builder: DiagramBuilder, robot: RobotConfig,
     builder.Connect(plant.get_reaction_forces_output_port(), ft.get_input_port())
     return HexarotorPlant(plant, scene_graph, body, tool_tip, ft_joint, propeller, actuators,
                           applier, ft, model)
+
+
+def apply_mismatch(plant, plant_context, mismatch) -> None:
+    """Set the plant's Context parameters to a mismatched robot
+    (:class:`apc_drake.config.MismatchConfig`): the body's mass, central rotational
+    inertia and centre of mass, and the pose of the tool's sensor frame (the parent frame
+    of the ``ft_sensor`` joint).  The thrust scale is a build-time setting
+    (``add_hexarotor_plant(thrust_scale=...)``).  Call after ``SetRandomContext``."""
+    body = plant.GetBodyByName("body")
+    M = body.CalcSpatialInertiaInBodyFrame(plant_context)
+    m, p = M.get_mass(), M.get_com()
+    I_cm = M.CalcRotationalInertia().ShiftToCenterOfMass(m, p).CopyToFullMatrix3()
+    I_new = _rotational_inertia(I_cm * float(mismatch.inertia_scale))
+    body.SetSpatialInertiaInBodyFrame(plant_context, SpatialInertia.MakeFromCentralInertia(
+        m * mismatch.mass_scale, p + np.asarray(mismatch.com_offset, float), I_new))
+    frame = plant.GetJointByName("ft_sensor").frame_on_parent()
+    X = frame.GetPoseInParentFrame(plant_context)
+    frame.SetPoseInParentFrame(plant_context, RigidTransform(
+        X.rotation(), X.translation() + np.asarray(mismatch.tool_offset, float)))
+
+
+def _rotational_inertia(matrix):
+    """A RotationalInertia from a symmetric 3x3 matrix."""
+    I = np.asarray(matrix, float)
+    return RotationalInertia(I[0, 0], I[1, 1], I[2, 2], I[0, 1], I[0, 2], I[1, 2])

@@ -39,6 +39,7 @@ from apc_drake.nmpc import active_set
 from apc_drake.nmpc.ocp import OcpModel, hover_reference
 from apc_drake.nmpc.rti import NmpcController
 from apc_drake.scenarios.build import add_closed_loop
+from apc_drake.scenarios.station import apply_station_mismatch
 from apc_drake.sensing import ukf_kernels
 from apc_drake.sensing.estimator import ESTIMATOR_STATUS_FIELDS, initial_nominal_state
 from apc_drake.sensing.ukf import Ukf
@@ -113,6 +114,17 @@ def check_scenario(scenario: Scenario) -> Scenario:
                           "numbers; check robot.thrust_coefficient and robot.rotor_speed_*",
                           "robot")
     model.check_hover()
+    mm = scenario.mismatch
+    if mm.mass_scale != 1.0 or mm.thrust_scale != 1.0:
+        # the simulated robot: heavier or lighter, its rotors stronger or weaker
+        true_robot = dc.replace(scenario.robot, mass=scenario.robot.mass * mm.mass_scale
+                                / mm.thrust_scale)
+        try:
+            RobotModel.from_config(true_robot).check_hover()
+        except ConfigError as exc:
+            raise ConfigError(f"mismatch: the simulated robot (mass x {mm.mass_scale:g}, "
+                              f"thrust x {mm.thrust_scale:g}) cannot hover: {exc}",
+                              "mismatch") from None
     check_robot_model(scenario.robot, scenario.simulation.robot_model)
     if scenario.wall.enabled:
         sim = scenario.simulation
@@ -281,6 +293,31 @@ def run(scenario: Scenario, out_dir: str | Path | None = None, progress: bool = 
     return result
 
 
+def run_to_files(scenario: Scenario, plots: bool = True) -> tuple[dict, dict]:
+    """Simulate ``scenario`` and return (metrics, ``{file name: bytes}`` of its results
+    folder): what a Dask worker sends back so that the client, which may be on another
+    machine, writes the folder (:func:`store_files`)."""
+    import tempfile
+
+    check_scenario(scenario)
+    result = _simulate(scenario, False, None, None)
+    with tempfile.TemporaryDirectory(prefix="apc-run-") as tmp:
+        write_results(result, Path(tmp), plots=plots)
+        files = {p.name: p.read_bytes() for p in sorted(Path(tmp).iterdir()) if p.is_file()}
+    return result.metrics, files
+
+
+def store_files(target, files: dict, manifest: dict | None = None, lock: bool = True) -> Path:
+    """Write ``files`` (name -> bytes) as the whole results folder ``target``
+    (:class:`apc_drake.io.ResultsFolder`: old folder or new, never a mix)."""
+    folder = aio.ResultsFolder(target, lock=lock)
+    with folder as tmp:
+        for name, data in files.items():
+            aio.write_bytes(tmp / name, data)
+        folder.commit(manifest)
+    return Path(target)
+
+
 def _simulate(scenario: Scenario, progress: bool, meshcat, record) -> RunResult:
     """Build, simulate and measure ``scenario`` (no results folder)."""
     t_compile = time.perf_counter()
@@ -310,6 +347,7 @@ def _simulate(scenario: Scenario, progress: bool, meshcat, record) -> RunResult:
         simulator.set_target_realtime_rate(1.0)      # a live view plays in real time
     context = simulator.get_mutable_context()
     diagram.SetRandomContext(context, RandomGenerator(scenario.random_seed))
+    apply_station_mismatch(loop.station, context, scenario)
     controllers = nmpc_systems(loop.controller) if loop.controller is not None else []
     for system in controllers:
         system.clear_timing_log()

@@ -43,7 +43,7 @@ from pydrake.systems.primitives import PassThrough
 from pydrake.visualization import ApplyVisualizationConfig
 
 from apc_drake.config import Scenario, uses_estimation
-from apc_drake.hexarotor.plant import add_hexarotor_plant
+from apc_drake.hexarotor.plant import add_hexarotor_plant, apply_mismatch
 from apc_drake.hexarotor.tool import ESTIMATED_STATE_SIZE, plant_state_to_tool_state
 from apc_drake.scenarios.contact import ToolContactForce
 from apc_drake.sensing.estimator import UkfEstimator, initial_nominal_state
@@ -89,11 +89,14 @@ def make_hexarotor_station(scenario: Scenario, meshcat=None):
     builder = DiagramBuilder()
     hx = add_hexarotor_plant(builder, robot, sim.plant, scenario.wall, sim.initial_position,
                              sim.initial_yaw_deg, sim.robot_model,
-                             control_delay=sim.control_delay)
+                             control_delay=sim.control_delay,
+                             thrust_scale=scenario.mismatch.thrust_scale)
     plant = hx.plant
     builder.ExportInput(hx.actuators.get_input_port(), "thrust_rate_command")
     force_in = builder.ExportInput(hx.force_applier.get_input_port(), "external_force")
-    true_state = builder.AddNamedSystem("true_state", TrueState(robot.tool_offset))
+    # the truth uses the plant's tool (a mismatched one included; see apply_mismatch)
+    true_state = builder.AddNamedSystem("true_state", TrueState(
+        np.asarray(robot.tool_offset, float) + np.asarray(scenario.mismatch.tool_offset)))
     builder.Connect(plant.get_state_output_port(), true_state.get_input_port())
     if scenario.wall.enabled:
         true_force = builder.AddNamedSystem("true_force",
@@ -156,6 +159,15 @@ def make_hexarotor_station(scenario: Scenario, meshcat=None):
     diagram = builder.Build()
     diagram.set_name("hexarotor_station")
     return diagram
+
+
+def apply_station_mismatch(station, root_context, scenario: Scenario) -> None:
+    """Set the station plant's Context parameters to ``scenario.mismatch`` (mass,
+    inertia, centre of mass, tool frame; see :func:`apc_drake.hexarotor.plant.apply_mismatch`)
+    in ``root_context``, the Context of the diagram holding the station.  ``run()`` calls
+    it after ``SetRandomContext``; do the same in a diagram of your own."""
+    plant = station_plant(station)
+    apply_mismatch(plant, plant.GetMyMutableContextFromRoot(root_context), scenario.mismatch)
 
 
 def station_plant(station):

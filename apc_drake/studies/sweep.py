@@ -2,7 +2,7 @@
 
 Cells: apparent mass mbar in {0.1, 1, 10} x robot mass, damping ratio zeta in
 {0.5, 1, 1.5}, natural frequency 2 rad/s (eq. 11), for PAC and SoTA: 18 runs of the given
-scenario, in parallel processes.  Writes into the output folder one results folder per run
+scenario, on Dask (local worker processes or a cluster).  Writes into the output folder one results folder per run
 (``<controller>_m<mbar factor>_z<zeta>``), ``summary.md`` and ``summary.csv`` (RMS and max
 e_p, e_v over the force window per cell and controller, and the % reduction of PAC
 against SoTA), and the figures ``fig4_base.png``, ``fig5_e_p.png``, ``fig5_e_v.png``, ``fig6_thrusts.png``.
@@ -10,16 +10,9 @@ against SoTA), and the figures ``fig4_base.png``, ``fig5_e_p.png``, ``fig5_e_v.p
 
 from __future__ import annotations
 
-import concurrent.futures as cf
-import contextlib
 import copy
-import ctypes
-import ctypes.util
 import dataclasses as dc
 import json
-import multiprocessing
-import os
-import signal
 import sys
 import time
 
@@ -27,10 +20,10 @@ import numpy as np
 from pathlib import Path
 
 from apc_drake import io as aio
-from apc_drake import threads
 from apc_drake.analysis.plots import plot_sweep_figures
 from apc_drake.config import ImpedanceConfig, Scenario, dump_scenario, load_scenario, validate
-from apc_drake.scenarios.run import run
+from apc_drake.scenarios.run import run_to_files, store_files
+from apc_drake.studies.runner import DaskRunner, RunsInterrupted
 
 MASS_FACTORS = (0.1, 1.0, 10.0)
 DAMPING_RATIOS = (0.5, 1.0, 1.5)
@@ -64,36 +57,13 @@ def cell_scenario(base: Scenario, cell: Cell) -> Scenario:
     return validate(s)
 
 
-def _worker_init() -> None:
-    """Each worker: one thread (before NumPy), Ctrl-C left to the parent (which ends the
-    workers), SIGTERM (from the parent) ends it at once, and on Linux it is killed when
-    the parent dies, even by SIGKILL.  A cell cut short leaves its previous complete
-    folder and a temporary sibling, which the next run into it removes."""
-    threads.configure_environment()
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, _exit_on_term)
-    if sys.platform.startswith("linux"):
-        try:
-            libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
-            libc.prctl(1, signal.SIGKILL)            # PR_SET_PDEATHSIG
-        except (OSError, AttributeError):
-            pass
-        if os.getppid() == 1:                        # the parent died before the prctl
-            os._exit(1)
-
-
-def _exit_on_term(signum, frame):
-    # not SystemExit: unwinding a worker runs multiprocessing's exit handlers, which
-    # wait for queue threads that can block on a parent that is gone
-    os._exit(128 + signum)
-
-
 def _run_cell(args):
-    base_yaml, cell, out = args   # YAML text: Drake's config types do not pickle
+    """On a Dask worker: one cell, returned as (metrics, files of its folder, wall s)."""
+    base_yaml, cell = args     # YAML text: Drake's config types do not pickle
     t0 = time.perf_counter()
     base = load_scenario(data=base_yaml)
-    result = run(cell_scenario(base, cell), out_dir=out, progress=False)
-    return cell, result.metrics, time.perf_counter() - t0
+    metrics, files = run_to_files(cell_scenario(base, cell))
+    return metrics, files, time.perf_counter() - t0
 
 
 def _done(folder: Path, scenario: Scenario) -> dict | None:
@@ -112,15 +82,17 @@ class SweepInterrupted(KeyboardInterrupt):
 
 
 def run_sweep(base: Scenario, out_dir, jobs: int = 2, progress: bool = True,
-              mass_factors=MASS_FACTORS, damping_ratios=DAMPING_RATIOS) -> dict:
-    """Run every cell (``jobs`` processes), write the summary and figures; return
-    ``{Cell: metrics}``.
+              mass_factors=MASS_FACTORS, damping_ratios=DAMPING_RATIOS,
+              scheduler: str | None = None) -> dict:
+    """Run every cell on Dask (:class:`apc_drake.studies.runner.DaskRunner`: ``jobs``
+    local worker processes, or the cluster at ``scheduler``), write each cell's folder
+    as it arrives, then the summary and figures; return ``{Cell: metrics}``.
 
     Resumable: a cell whose folder is complete and holds the same resolved scenario is
-    not run again.  SIGINT or SIGTERM cancels the queued cells, ends the workers (they
-    also end when this process dies, by a parent-death signal on Linux), writes a
-    partial summary that lists the missing cells, and raises :class:`SweepInterrupted`.
-    A cell that fails is reported in the summary and the other cells go on.
+    not run again.  SIGINT or SIGTERM cancels the queued cells, ends the local workers
+    (they also die with this process), writes a partial summary that lists the missing
+    cells, and raises :class:`SweepInterrupted`.  A cell that fails is reported in the
+    summary and the other cells go on.
     """
     out_dir = aio.check_output_folder(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -133,7 +105,7 @@ def run_sweep(base: Scenario, out_dir, jobs: int = 2, progress: bool = True,
         if metrics is not None:
             results[c] = metrics
         else:
-            todo.append((base_yaml, c, out_dir / c.name))
+            todo.append(c)
     if todo:                                        # no longer a complete sweep
         (out_dir / aio.COMPLETE_MARKER).unlink(missing_ok=True)
     if progress and results:
@@ -141,40 +113,29 @@ def run_sweep(base: Scenario, out_dir, jobs: int = 2, progress: bool = True,
               f"in {out_dir}; running the other {len(todo)}", file=sys.stderr, flush=True)
     t0 = time.perf_counter()
     interrupted = None
-    previous = signal.getsignal(signal.SIGTERM)
 
-    def on_term(signum, frame):
-        raise SweepInterrupted("SIGTERM")
+    def on_result(item, value):
+        cell = item[1]
+        metrics, files, wall = value
+        store_files(out_dir / cell.name, files, {"scenario": base.name, "cell": cell.name})
+        results[cell] = metrics
+        if progress:
+            print(f"[sweep] {cell.name}: e_p_rms {_milli(metrics['e_p_rms_window'])} mm in "
+                  f"{wall:.0f} s", file=sys.stderr, flush=True)
 
-    signal.signal(signal.SIGTERM, on_term)
-    pool = None
-    try:
-        if todo:
-            ctx = multiprocessing.get_context("spawn")
-            pool = cf.ProcessPoolExecutor(max_workers=max(1, min(jobs, len(todo))),
-                                          mp_context=ctx, initializer=_worker_init)
-            futures = {pool.submit(_run_cell, item): item[1] for item in todo}
-            for n, future in enumerate(cf.as_completed(futures), 1):
-                cell = futures[future]
-                try:
-                    _, metrics, wall = future.result()
-                except Exception as exc:           # the cell failed; the others go on
-                    failed[cell] = f"{type(exc).__name__}: {exc}"
-                    if progress:
-                        print(f"[sweep] {n}/{len(todo)} {cell.name}: FAILED: {failed[cell]}",
-                              file=sys.stderr, flush=True)
-                    continue
-                results[cell] = metrics
-                if progress:
-                    print(f"[sweep] {n}/{len(todo)} {cell.name}: e_p_rms "
-                          f"{metrics['e_p_rms_window']:.4f} m in {wall:.0f} s (elapsed "
-                          f"{time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
-    except KeyboardInterrupt as exc:
-        interrupted = "SIGTERM" if isinstance(exc, SweepInterrupted) else "SIGINT"
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-        if pool is not None:
-            _stop(pool, cancel=interrupted is not None)
+    def on_failure(item, message):
+        cell = item[1]
+        failed[cell] = message
+        if progress:
+            print(f"[sweep] {cell.name}: FAILED: {message}", file=sys.stderr, flush=True)
+
+    if todo:
+        try:
+            with DaskRunner(jobs=min(jobs, len(todo)), scheduler=scheduler,
+                            progress=progress, label="sweep") as runner:
+                runner.map(_run_cell, [(base_yaml, c) for c in todo], on_result, on_failure)
+        except RunsInterrupted as exc:
+            interrupted = exc.signal_name
     all_cells = cells(mass_factors, damping_ratios)
     missing = [c for c in all_cells if c not in results]
     write_summary(results, out_dir, wall_time=time.perf_counter() - t0,
@@ -190,25 +151,6 @@ def run_sweep(base: Scenario, out_dir, jobs: int = 2, progress: bool = True,
         aio.write_json(out_dir / aio.COMPLETE_MARKER,
                        {"cells": [c.name for c in all_cells]})
     return results
-
-
-def _stop(pool, cancel: bool) -> None:
-    """Shut the pool down; when cancelling, drop the queued cells and end the workers
-    now (a cell being written is left as its previous complete folder)."""
-    if not cancel:
-        pool.shutdown(wait=True)
-        return
-    processes = list(getattr(pool, "_processes", {}).values())
-    pool.shutdown(wait=False, cancel_futures=True)
-    for p in processes:
-        with contextlib.suppress(Exception):
-            p.terminate()
-    for p in processes:
-        with contextlib.suppress(Exception):
-            p.join(timeout=10)
-            if p.is_alive():
-                p.kill()
-                p.join(timeout=5)
 
 
 def summary_rows(results: dict, mass_factors=MASS_FACTORS,

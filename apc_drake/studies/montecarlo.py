@@ -1,0 +1,378 @@
+"""Monte Carlo robustness studies: both controllers on the same randomly mismatched robot.
+
+A study draws ``N`` samples of the scenario's ``uncertainty`` section
+(:class:`apc_drake.config.UncertaintyConfig`): sample ``k`` uses Drake's
+``RandomGenerator`` seeded by :func:`sample_seed` (``random_seed`` and ``k``), draws
+each parameter with ``pydrake.common.schema.Uniform`` or ``Gaussian``, sets the drawn
+values in the plant-side fields (``mismatch``, mocap latency, wall, ...) and uses the
+same seed for the sensor noise.  PAC and SoTA then run on that same drawn plant and the
+same noise, each with the nominal ``robot`` model: paired samples.  Any sample can be
+run again alone (``apc montecarlo ... --sample K``) and reproduces its metrics.
+
+The runs go to Dask (:class:`apc_drake.studies.runner.DaskRunner`).  Workers return
+metrics (and, with ``keep_signals``, the compressed signals); the client writes, as
+each arrives, ``samples/<k>_<controller>/`` (``scenario.yaml``, ``metrics.json``,
+``signals.npz`` when kept, ``COMPLETE``) and keeps only a few numbers per run, so its
+memory stays flat.  Re-running the same command skips complete samples; SIGINT or
+SIGTERM stops with a partial summary.  At the end: ``summary.md``, ``summary.csv`` (one
+row per run), ``montecarlo.json``, ``box_e_p.png`` and ``e_p_vs_parameters.png``.
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import io
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from pydrake.common import RandomGenerator
+from pydrake.common.schema import Gaussian, Uniform
+
+from apc_drake import io as aio
+from apc_drake.analysis.plots import save_figure, subplots
+from apc_drake.config import ConfigError, Scenario, dump_scenario, load_scenario, validate
+from apc_drake.scenarios.run import _simulate, check_scenario, store_files
+from apc_drake.studies.runner import DaskRunner, RunsInterrupted
+
+CONTROLLERS = ("pac", "sota")
+SUMMARY_KEYS = ("e_p_rms_window", "e_v_rms_window", "e_p_max_window")
+TIMING_KEYS = ("wall_time", "realtime_factor", "solve_ms_median", "solve_ms_p99")
+"""Metrics that measure the machine, not the run (left out of reproducibility checks)."""
+
+
+def sample_seed(random_seed: int, k: int) -> int:
+    """The seed of sample ``k`` (its parameter draws and its sensor noise)."""
+    return (int(random_seed) * 1_000_003 + 7_919 * (k + 1)) % (2 ** 32)
+
+
+def _get(obj, path: str):
+    for part in path.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+def _set(obj, path: str, value) -> None:
+    *head, last = path.split(".")
+    for part in head:
+        obj = getattr(obj, part)
+    setattr(obj, last, value)
+
+
+def draw_sample(base: Scenario, k: int) -> tuple[Scenario, dict]:
+    """Sample ``k`` of ``base``: the scenario with the drawn values, and
+    ``{field or field[i]: value}``.  Raises :class:`ConfigError` naming the sample and
+    the field when a draw gives an invalid scenario."""
+    generator = RandomGenerator(sample_seed(base.random_seed, k))
+    s = copy.deepcopy(base)
+    drawn = {}
+    for p in base.uncertainty.parameters:
+        dist = (Uniform(p.low, p.high) if p.distribution == "uniform"
+                else Gaussian(0.0, p.std))
+        nominal = _get(base, p.field)
+
+        def one(v):
+            d = dist.Sample(generator)
+            return float(v * (1.0 + d) if p.relative else v + d)
+
+        if isinstance(nominal, list):
+            value = [one(v) for v in nominal]
+            drawn.update({f"{p.field}[{i}]": v for i, v in enumerate(value)})
+        else:
+            value = one(nominal)
+            drawn[p.field] = value
+        _set(s, p.field, value)
+    s.random_seed = sample_seed(base.random_seed, k)
+    s.name = f"{base.name}_s{k:05d}"
+    try:
+        validate(s)
+    except ConfigError as exc:
+        raise ConfigError(f"uncertainty: sample {k} draws an invalid scenario: {exc}",
+                          "uncertainty") from None
+    return s, drawn
+
+
+def run_name(k: int, controller: str) -> str:
+    return f"{k:05d}_{controller}"
+
+
+def _run_one(args):
+    """On a Dask worker: sample k with one controller; returns the record and files."""
+    base_yaml, k, controller, keep_signals = args
+    base = load_scenario(data=base_yaml)
+    s, drawn = draw_sample(base, k)
+    s.controller = controller
+    check_scenario(s)
+    result = _simulate(s, False, None, None)
+    files = {"scenario.yaml": dump_scenario(s).encode(),
+             "metrics.json": aio.json_text(result.metrics).encode()}
+    if keep_signals:
+        buffer = io.BytesIO()
+        np.savez_compressed(buffer, **_flat(result.signals))
+        files["signals.npz"] = buffer.getvalue()
+    return {"sample": k, "controller": controller, "drawn": drawn,
+            "metrics": json.loads(files["metrics.json"])}, files
+
+
+def _flat(signals: dict) -> dict:
+    out = {}
+    for name, sig in signals.items():
+        out[f"{name}_t"], out[name] = sig.t, sig.data
+        out[f"{name}_columns"] = np.array(sig.columns)
+    return out
+
+
+def succeeded(metrics: dict) -> bool:
+    """A run counts as a success when the robot did not crash, the estimate did not fail
+    (or was not used) and at most half the QPs failed."""
+    return (not metrics.get("crashed") and not metrics.get("estimate_failed", False)
+            and (metrics.get("qp_failed_or_inaccurate_fraction") or 0.0) <= 0.5)
+
+
+def _record_row(record: dict) -> dict:
+    m = record["metrics"]
+    row = {"sample": record["sample"], "controller": record["controller"],
+           "success": succeeded(m)}
+    for key in SUMMARY_KEYS + ("contact_losses", "crashed"):
+        row[key] = m.get(key)
+    windows = m.get("steady_windows") or []
+    row["force_std"] = (float(np.mean([w["normal_force_std"] for w in windows]))
+                        if windows else None)
+    row.update(record["drawn"])
+    return row
+
+
+def _done(folder: Path, scenario_yaml: str) -> dict | None:
+    if not aio.is_complete(folder):
+        return None
+    try:
+        if (folder / "scenario.yaml").read_text() != scenario_yaml:
+            return None
+        return json.loads((folder / "metrics.json").read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def run_montecarlo(base: Scenario, samples: int, out_dir, jobs: int = 2,
+                   scheduler: str | None = None, keep_signals: bool = False,
+                   progress: bool = True) -> list[dict]:
+    """Run ``samples`` paired samples of ``base`` (see the module docstring); returns the
+    summary rows (one per run)."""
+    if samples < 1:
+        raise ConfigError(f"--samples: must be >= 1, got {samples}", "samples")
+    out_dir = aio.check_output_folder(out_dir)
+    (out_dir / "samples").mkdir(parents=True, exist_ok=True)
+    lock = aio.take_lock(out_dir / ".lock", f"{out_dir}: another study is writing this folder")
+    try:
+        return _run_montecarlo(base, samples, out_dir, jobs, scheduler, keep_signals,
+                               progress)
+    finally:
+        os.close(lock)
+
+
+def _run_montecarlo(base, samples, out_dir, jobs, scheduler, keep_signals, progress):
+    base_yaml = dump_scenario(base)
+    rows, todo = [], []
+    for k in range(samples):
+        s, drawn = draw_sample(base, k)                  # every draw valid before running
+        for c in CONTROLLERS:
+            s.controller = c
+            metrics = _done(out_dir / "samples" / run_name(k, c), dump_scenario(s))
+            if metrics is not None:
+                rows.append(_record_row({"sample": k, "controller": c, "drawn": drawn,
+                                         "metrics": metrics}))
+            else:
+                todo.append((base_yaml, k, c, keep_signals))
+    if todo:
+        (out_dir / aio.COMPLETE_MARKER).unlink(missing_ok=True)
+    if progress and rows:
+        print(f"[montecarlo] {len(rows)} of {2 * samples} runs already complete in {out_dir};"
+              f" running the other {len(todo)}", file=sys.stderr, flush=True)
+    aio.write_text(out_dir / "scenario.yaml", base_yaml)
+    failed = {}
+    t0 = time.perf_counter()
+
+    def on_result(item, value):
+        record, files = value
+        store_files(out_dir / "samples" / run_name(record["sample"], record["controller"]),
+                    files, {"sample": record["sample"], "controller": record["controller"]},
+                    lock=False)
+        rows.append(_record_row(record))
+
+    def on_failure(item, message):
+        _, k, c, _ = item
+        failed[run_name(k, c)] = message
+        if progress:
+            print(f"[montecarlo] sample {k} {c}: FAILED: {message}", file=sys.stderr,
+                  flush=True)
+
+    interrupted, workers = None, None
+    if todo:
+        try:
+            with DaskRunner(jobs=jobs, scheduler=scheduler, progress=progress,
+                            label="montecarlo") as runner:
+                workers = runner.workers()
+                runner.map(_run_one, todo, on_result, on_failure)
+        except RunsInterrupted as exc:
+            interrupted = exc.signal_name
+    wall = time.perf_counter() - t0
+    rows.sort(key=lambda r: (r["sample"], r["controller"]))
+    write_summary(rows, out_dir, base, samples, wall, workers, failed, interrupted)
+    if interrupted:
+        raise RunsInterrupted(interrupted)
+    if not failed and len(rows) == 2 * samples:
+        aio.write_json(out_dir / aio.COMPLETE_MARKER, {"samples": samples, "runs": len(rows)})
+    return rows
+
+
+def rerun_sample(base: Scenario, k: int, out_dir, keep_signals: bool = True) -> dict:
+    """Run sample ``k`` alone (both controllers, in this process) into
+    ``out_dir/<k>_<controller>``; returns ``{controller: metrics}``."""
+    out = {}
+    for c in CONTROLLERS:
+        record, files = _run_one((dump_scenario(base), k, c, keep_signals))
+        store_files(Path(out_dir) / run_name(k, c), files, {"sample": k, "controller": c})
+        out[c] = record["metrics"]
+    return out
+
+
+def bootstrap_interval(values: np.ndarray, statistic=np.median, resamples: int = 2000,
+                       seed: int = 0, level: float = 0.95) -> tuple[float, float]:
+    """Percentile bootstrap interval of ``statistic(values)``."""
+    values = np.asarray(values, float)
+    if values.size < 2:
+        return float("nan"), float("nan")
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, values.size, size=(resamples, values.size))
+    stats = statistic(values[idx], axis=1)
+    a = (1.0 - level) / 2.0
+    return float(np.quantile(stats, a)), float(np.quantile(stats, 1.0 - a))
+
+
+def summarize(rows: list[dict]) -> dict:
+    """Per controller: runs, success rate, median and 5-95 % range of each summary key
+    (successful runs); paired PAC - SoTA differences of e_p and e_v over the samples where
+    both succeeded, with bootstrap 95 % intervals of the median."""
+    out = {"controllers": {}, "paired": {}}
+    by = {c: [r for r in rows if r["controller"] == c] for c in CONTROLLERS}
+    for c, rs in by.items():
+        ok = [r for r in rs if r["success"]]
+        entry = {"runs": len(rs), "success_rate": len(ok) / len(rs) if rs else float("nan")}
+        for key in SUMMARY_KEYS + ("force_std", "contact_losses"):
+            v = np.array([r[key] for r in ok if r.get(key) is not None], float)
+            entry[key] = ({"median": float(np.median(v)), "p5": float(np.percentile(v, 5)),
+                           "p95": float(np.percentile(v, 95))} if v.size else None)
+        out["controllers"][c] = entry
+    pac = {r["sample"]: r for r in by["pac"] if r["success"]}
+    sota = {r["sample"]: r for r in by["sota"] if r["success"]}
+    both = sorted(set(pac) & set(sota))
+    for key in ("e_p_rms_window", "e_v_rms_window"):
+        d = np.array([pac[k][key] - sota[k][key] for k in both
+                      if pac[k][key] is not None and sota[k][key] is not None], float)
+        if d.size:
+            lo, hi = bootstrap_interval(d)
+            out["paired"][key] = {"samples": int(d.size), "median": float(np.median(d)),
+                                  "ci95": [lo, hi],
+                                  "pac_better_fraction": float(np.mean(d < 0))}
+    return out
+
+
+def write_summary(rows, out_dir: Path, base: Scenario, samples: int, wall: float, workers,
+                  failed: dict, interrupted) -> dict:
+    """``summary.csv``, ``summary.md``, ``montecarlo.json`` and the plots."""
+    info = summarize(rows)
+    params = [p for p in base.uncertainty.parameters]
+    drawn_keys = sorted({k for r in rows for k in r if "." in k})
+    with aio.atomic_open(out_dir / "summary.csv", "w") as f:
+        cols = ["sample", "controller", "success", *SUMMARY_KEYS, "force_std",
+                "contact_losses", "crashed", *drawn_keys]
+        w = csv.DictWriter(f, fieldnames=cols, extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow(r)
+    aio.write_json(out_dir / "montecarlo.json",
+                   {"scenario": base.name, "samples": samples, "runs": len(rows),
+                    "wall_time": wall, "workers": workers, "failed": failed,
+                    "interrupted": interrupted, **info})
+    mm = lambda v: "-" if v is None else f"{1e3 * v:.2f}"        # noqa: E731
+    lines = [f"# Monte Carlo: {base.name}, {samples} paired samples", ""]
+    if interrupted:
+        lines += [f"**Interrupted ({interrupted})**: {2 * samples - len(rows)} of "
+                  f"{2 * samples} runs missing; run the same command again to resume.", ""]
+    if failed:
+        lines += [f"**{len(failed)} runs failed**: " + ", ".join(sorted(failed)), ""]
+    lines += [f"{len(rows)} runs in {wall:.0f} s on {workers or '?'} workers.", "",
+              "Randomized (plant side; the controllers keep the nominal model):", ""]
+    for p in params:
+        rng = (f"uniform [{p.low:g}, {p.high:g}]" if p.distribution == "uniform"
+               else f"normal, std {p.std:g}")
+        lines.append(f"- `{p.field}`: {rng}{' relative' if p.relative else ''}")
+    lines += ["", "| controller | runs | success | e_p RMS median (mm) | e_p 5-95 % (mm) | "
+              "e_v RMS median (mm/s) | e_v 5-95 % (mm/s) | force std median (N) | "
+              "contact losses median |", "|---|---|---|---|---|---|---|---|---|"]
+    for c, e in info["controllers"].items():
+        ep, ev, fs, cl = (e.get(k) for k in ("e_p_rms_window", "e_v_rms_window", "force_std",
+                                              "contact_losses"))
+        lines.append(
+            f"| {c} | {e['runs']} | {100 * e['success_rate']:.0f} % | "
+            f"{mm(ep and ep['median'])} | {mm(ep and ep['p5'])} - {mm(ep and ep['p95'])} | "
+            f"{mm(ev and ev['median'])} | {mm(ev and ev['p5'])} - {mm(ev and ev['p95'])} | "
+            f"{'-' if not fs else format(fs['median'], '.3f')} | "
+            f"{'-' if not cl else format(cl['median'], 'g')} |")
+    lines += ["", "Paired differences PAC - SoTA (samples where both succeeded; negative: PAC "
+              "better), median with a bootstrap 95 % interval:", ""]
+    for key, d in info["paired"].items():
+        unit = "mm" if key.startswith("e_p") else "mm/s"
+        lines.append(f"- {key}: {mm(d['median'])} {unit} [{mm(d['ci95'][0])}, "
+                     f"{mm(d['ci95'][1])}] over {d['samples']} samples; PAC better in "
+                     f"{100 * d['pac_better_fraction']:.0f} %")
+    lines += ["", "![e_p per controller](box_e_p.png)", "",
+              "![e_p against each parameter](e_p_vs_parameters.png)", ""]
+    aio.write_text(out_dir / "summary.md", "\n".join(lines))
+    _plots(rows, drawn_keys, out_dir)
+    return info
+
+
+def _plots(rows, drawn_keys, out_dir: Path) -> None:
+    colors = {"pac": "tab:blue", "sota": "tab:red"}
+    fig, ax = subplots(1, 1, figsize=(5, 4))
+    data = [[1e3 * r["e_p_rms_window"] for r in rows if r["controller"] == c and r["success"]
+             and r["e_p_rms_window"] is not None] for c in CONTROLLERS]
+    if all(data):
+        ax.boxplot(data)
+        ax.set_xticks([1, 2], ["PAC", "SoTA"])
+    ax.set_ylabel("$e_p$ RMS over the force window (mm)")
+    ax.set_yscale("log")
+    save_figure(fig, out_dir / "box_e_p.png")
+    n = max(1, len(drawn_keys))
+    cols = min(3, n)
+    nrows = (n + cols - 1) // cols
+    fig, axes = subplots(nrows, cols, figsize=(4 * cols, 3 * nrows), squeeze=False)
+    for i, key in enumerate(drawn_keys):
+        a = axes[i // cols, i % cols]
+        for c in CONTROLLERS:
+            pts = [(r[key], 1e3 * r["e_p_rms_window"]) for r in rows
+                   if r["controller"] == c and r["success"] and r["e_p_rms_window"] is not None]
+            if pts:
+                x, y = zip(*pts)
+                a.scatter(x, y, s=8, color=colors[c], label=c)
+        a.set_xlabel(key, fontsize=8)
+        a.set_yscale("log")
+        if i % cols == 0:
+            a.set_ylabel("$e_p$ (mm)")
+    if drawn_keys and axes[0, 0].get_legend_handles_labels()[0]:
+        axes[0, 0].legend(fontsize=8)
+    save_figure(fig, out_dir / "e_p_vs_parameters.png")
+
+
+def deterministic(metrics: dict) -> dict:
+    """The metrics without the machine-dependent timings (:data:`TIMING_KEYS`)."""
+    return {k: v for k, v in metrics.items() if k not in TIMING_KEYS}
+
+
+__all__ = ["draw_sample", "run_montecarlo", "rerun_sample", "sample_seed", "summarize",
+           "bootstrap_interval", "succeeded", "deterministic"]

@@ -1,0 +1,151 @@
+"""Monte Carlo studies and sweeps on a real Dask cluster: an embedded LocalCluster with two
+workers, and separate `dask scheduler` / `dask worker` processes reached by --scheduler."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from apc_drake import io as aio
+from apc_drake.config import ConfigError, load_scenario
+from apc_drake.studies.montecarlo import (bootstrap_interval, deterministic, draw_sample,
+                                          rerun_sample, run_montecarlo, sample_seed)
+from conftest import ROOT
+
+ROBUST = ROOT / "diagrams" / "robustness.yaml"
+SHORT = "{simulation: {duration: 0.6}, external_force: {start: 0.2, end: 0.6}}"
+
+
+def test_draws_are_reproducible_and_follow_their_distributions():
+    base = load_scenario(ROBUST)
+    a, da = draw_sample(base, 3)
+    b, db = draw_sample(base, 3)
+    assert da == db and a.random_seed == b.random_seed == sample_seed(base.random_seed, 3)
+    assert draw_sample(base, 4)[1] != da
+    draws = [draw_sample(base, k)[1] for k in range(400)]
+    mass = np.array([d["mismatch.mass_scale"] for d in draws])
+    assert mass.min() >= 0.9 and mass.max() <= 1.1                      # uniform +-10 %
+    assert abs(mass.mean() - 1.0) < 0.01 and abs(mass.std() - 0.2 / np.sqrt(12)) < 0.005
+    com = np.array([d["mismatch.com_offset[0]"] for d in draws])       # normal, 1 cm
+    assert abs(com.std() - 0.01) < 0.0015 and abs(com.mean()) < 0.0015
+    latency = np.array([d["sensors.mocap.latency"] for d in draws])
+    assert latency.min() >= 0.0 and latency.max() <= 0.01
+    # the drawn values are in the sample's scenario; the controllers' robot stays nominal
+    s, d = draw_sample(base, 0)
+    assert s.mismatch.mass_scale == d["mismatch.mass_scale"]
+    assert s.robot == base.robot
+
+
+def test_a_draw_outside_the_valid_range_names_the_sample():
+    base = load_scenario(ROBUST, overrides=[
+        "{uncertainty: {parameters: [{field: mismatch.mass_scale, distribution: normal, "
+        "std: 10.0}]}}"])
+    with pytest.raises(ConfigError, match=r"uncertainty: sample \d+ draws an invalid"):
+        for k in range(20):
+            draw_sample(base, k)
+
+
+def test_bootstrap_interval_covers_the_median():
+    rng = np.random.default_rng(1)
+    x = rng.normal(3.0, 1.0, size=400)
+    lo, hi = bootstrap_interval(x)
+    assert lo < 3.0 < hi and hi - lo < 0.4
+
+
+def test_mismatch_reaches_the_plant():
+    """A heavier simulated robot (the controllers believe the nominal mass) sags under
+    hover thrusts: with no controller the sag follows (1 - 1/1.2) g."""
+    from apc_drake.scenarios.run import run
+
+    s = load_scenario(overrides=["{controller: none, simulation: {duration: 0.3}, "
+                                 "mismatch: {mass_scale: 1.2}}"])
+    z = run(s, progress=False, plots=False).signals["state"].col("p_WE_z")
+    sag = 1.0 - z[-1]
+    # the body link is 2.78 of the 2.80 kg: total 1.2 * 2.78 + 0.02
+    m_true = 1.2 * 2.78 + 0.02
+    expected = 0.5 * 9.81 * (1 - 2.8 / m_true) * 0.3 ** 2
+    assert sag == pytest.approx(expected, rel=0.05), (sag, expected)
+
+
+@pytest.mark.slow
+def test_montecarlo_on_a_local_cluster_and_sample_rerun(tmp_path):
+    """Two paired samples on an embedded LocalCluster with two workers; sample 1 run
+    again alone gives the same metrics, bit for bit; the same command again resumes."""
+    base = load_scenario(ROBUST, overrides=[SHORT])
+    out = tmp_path / "mc"
+    rows = run_montecarlo(base, 2, out, jobs=2, progress=False)
+    assert len(rows) == 4 and aio.is_complete(out)
+    info = json.loads((out / "montecarlo.json").read_text())
+    assert info["workers"] == 2 and info["runs"] == 4
+    for name in ("summary.md", "summary.csv", "box_e_p.png", "e_p_vs_parameters.png"):
+        assert (out / name).is_file(), name
+    runs = sorted(p.name for p in (out / "samples").iterdir())
+    assert runs == ["00000_pac", "00000_sota", "00001_pac", "00001_sota"]
+    for r in runs:                        # metrics and the resolved scenario, no signals
+        assert sorted(p.name for p in (out / "samples" / r).iterdir()) == [
+            "COMPLETE", "metrics.json", "scenario.yaml"]
+    again = rerun_sample(base, 1, tmp_path / "rerun")
+    for c in ("pac", "sota"):
+        stored = json.loads((out / "samples" / f"00001_{c}" / "metrics.json").read_text())
+        assert deterministic(json.loads(aio.json_text(again[c]))) == deterministic(stored)
+    # PAC and SoTA of a sample flew the same drawn robot
+    pac = (out / "samples" / "00001_pac" / "scenario.yaml").read_text()
+    sota = (out / "samples" / "00001_sota" / "scenario.yaml").read_text()
+    assert pac.replace("controller: pac", "controller: sota") == sota
+    t0 = time.perf_counter()
+    assert len(run_montecarlo(base, 2, out, jobs=2, progress=False)) == 4
+    assert time.perf_counter() - t0 < 10.0          # nothing ran again (no cluster started)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(shutil.which("dask", path=os.path.dirname(sys.executable)) is None,
+                    reason="the dask command is not installed next to this Python")
+def test_sweep_on_separate_dask_scheduler_and_worker_processes(tmp_path):
+    dask = shutil.which("dask", path=os.path.dirname(sys.executable))
+    port = _free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    procs = [subprocess.Popen([dask, "scheduler", "--host", "127.0.0.1", "--port", str(port),
+                               "--no-dashboard"], env=env, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL, start_new_session=True)]
+    try:
+        time.sleep(2.0)
+        procs.append(subprocess.Popen([dask, "worker", address, "--nthreads", "1",
+                                       "--nworkers", "1", "--no-dashboard"], env=env,
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                      start_new_session=True))
+        out = tmp_path / "sweep"
+        cmd = [sys.executable, "-m", "apc_drake.cli", "sweep",
+               str(ROOT / "diagrams" / "free_flight_pulse.yaml"), "--mass-factors", "1",
+               "--damping-ratios", "1", "--scheduler", address, "--out", str(out),
+               "--set", SHORT]
+        done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+        assert done.returncode == 0, done.stderr
+        assert aio.is_complete(out)
+        for c in ("pac", "sota"):
+            cell = out / f"{c}_m1_z1"
+            assert aio.is_complete(cell)
+            m = json.loads((cell / "metrics.json").read_text())
+            assert not m["crashed"] and m["e_p_rms_window"] is not None
+        assert "PAC" in (out / "summary.md").read_text()
+    finally:
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
