@@ -331,6 +331,11 @@ class SimulationConfig:
     number of plant steps; the control-path latency).  0: the command acts from the
     instant it is computed, as the NMPC's prediction assumes.  The paper's solver takes
     about 2.2 ms per step."""
+    rotor_time_constant: float = 0.0
+    """First-order lag (s) of each rotor's physical thrust behind its commanded thrust
+    (motor + ESC): ``tau d(gamma_real)/dt = gamma - gamma_real``, exact discretization at
+    the plant step.  0: the thrust is the commanded thrust, as the NMPC's model assumes.
+    Motor + ESC time constants of multirotors of this size are about 20-60 ms."""
     robot_model: str = "package://apc_drake/hexarotor.sdf"
     """SDFormat model of the hexarotor (links ``body`` and ``tool_tip``, fixed joint
     ``ft_sensor``); ``package://apc_drake/`` is this package's ``models/`` folder."""
@@ -361,7 +366,8 @@ class MismatchConfig:
 
 UNCERTAIN_FIELDS = ("mismatch.mass_scale", "mismatch.inertia_scale", "mismatch.com_offset",
                     "mismatch.tool_offset", "mismatch.thrust_scale", "sensors.mocap.latency",
-                    "simulation.control_delay", "wall.face_x", "external_force.force")
+                    "simulation.control_delay", "simulation.rotor_time_constant",
+                    "wall.face_x", "external_force.force")
 """The fields an ``uncertainty`` entry may draw: the plant side only, so that the
 controllers and the estimator keep their nominal models."""
 
@@ -731,6 +737,9 @@ def validate(s: Scenario) -> Scenario:
         raise ConfigError("simulation.plant.contact_model: only 'point' is supported (the "
                           f"tool-force readout uses point-pair results), got "
                           f"{sim.plant.contact_model!r}")
+    if not 0.0 <= sim.rotor_time_constant <= 1.0:
+        raise ConfigError(f"simulation.rotor_time_constant: must be in [0, 1] s, got "
+                          f"{sim.rotor_time_constant}")
     if not (np.isfinite(sim.control_delay) and sim.control_delay >= 0):
         raise ConfigError(f"simulation.control_delay: must be finite and >= 0, got "
                           f"{sim.control_delay}")

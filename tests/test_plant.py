@@ -15,6 +15,7 @@ from apc_drake.hexarotor.rotation import quat_to_rotation
 from apc_drake.hexarotor.plant import (HEXAROTOR_URL, RotorActuators, add_hexarotor_plant,
                                        make_parser, models_dir)
 from apc_drake.scenarios.station import make_hexarotor_station
+from conftest import ROOT
 
 
 def test_allocation_full_rank_and_hover():
@@ -250,3 +251,50 @@ def test_primitive_actuators_equal_the_leaf_system(rng):
     np.testing.assert_allclose(np.array(out), leaf, atol=1e-12)
     model = RobotModel.from_config(robot)
     assert np.any(np.isclose(leaf, model.thrust_min)) and np.any(np.isclose(leaf, model.thrust_max))
+
+
+def test_rotor_lag_step_response_is_first_order():
+    """A thrust step through the motor + ESC lag: sample for sample the first-order model
+    1 - exp(-t / tau), starting in equilibrium at the initial thrust."""
+    from apc_drake.hexarotor.plant import make_rotor_lag
+
+    tau, period = 0.03, 0.001
+    gamma0 = np.full(6, 4.87)
+    lag = make_rotor_lag(tau, period, gamma0)
+    sim = Simulator(lag)
+    ctx = sim.get_mutable_context()
+    lag.get_input_port().FixValue(ctx, gamma0)
+    sim.AdvanceTo(0.05)
+    np.testing.assert_allclose(lag.get_output_port().Eval(ctx), gamma0, atol=1e-12)
+    step = gamma0 + np.arange(1.0, 7.0)
+    lag.get_input_port().FixValue(ctx, step)
+    t0 = ctx.get_time()
+    out = []
+    for k in range(1, 200):
+        sim.AdvanceTo(t0 + k * period + 1e-9)
+        out.append(lag.get_output_port().Eval(ctx).copy())
+    out = np.array(out)
+    # out[k] is read at t0 + (k + 1) T after k + 2 updates that saw the step (those at
+    # t0, ..., t0 + (k + 1) T): 1 - a^(k + 2), a = exp(-T / tau)
+    n = np.arange(len(out))[:, None] + 2
+    expected = gamma0 + (step - gamma0) * (1.0 - np.exp(-period / tau) ** n)
+    np.testing.assert_allclose(out, expected, atol=1e-9)
+    # 63 % of the step after one time constant
+    i = int(round(tau / period)) - 2
+    np.testing.assert_allclose((out[i] - gamma0) / (step - gamma0), 1 - np.exp(-1), atol=1e-9)
+
+
+def test_rotor_lag_in_closed_loop_costs_tracking():
+    """PAC flies with a 40 ms rotor lag it does not model: still stable through a pulse,
+    with a larger impedance error than with ideal rotors."""
+    from apc_drake.scenarios.run import run
+
+    errors = {}
+    for tau in (0.0, 0.04):
+        s = load_scenario(ROOT / "diagrams" / "free_flight_pulse.yaml", overrides=[
+            f"{{estimation: perfect, simulation: {{duration: 1.5, rotor_time_constant: {tau}}},"
+            " external_force: {start: 0.2, end: 1.5}}"])
+        m = run(s, progress=False, plots=False).metrics
+        assert not m["crashed"]
+        errors[tau] = m["e_p_rms_window"]
+    assert errors[0.04] > 1.5 * errors[0.0], errors

@@ -36,7 +36,8 @@ from pydrake.multibody.plant import (AddMultibodyPlant, ExternallyAppliedSpatial
                                      ExternallyAppliedSpatialForceMultiplexer,
                                      MultibodyPlantConfig, Propeller)
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
-from pydrake.systems.primitives import (Adder, ConstantVectorSource, Gain, Saturation,
+from pydrake.systems.primitives import (Adder, ConstantVectorSource, Gain, LinearSystem,
+                                        Saturation,
                                         ZeroOrderHold)
 
 from apc_drake.config import ConfigError, RobotConfig, WallConfig
@@ -226,6 +227,33 @@ def make_rotor_actuators(robot: RobotConfig | RobotModel, period: float, initial
     return diagram
 
 
+def make_rotor_lag(time_constant: float, period: float, initial_thrust):
+    """Motor + ESC dynamics: each rotor's real thrust follows its commanded thrust through
+    a first-order lag of ``time_constant`` s, as a discrete Drake ``LinearSystem`` with the
+    exact discretization at ``period`` (``x+ = a x + (1 - a) u``, ``a = exp(-period /
+    time_constant)``), acting on the offset from ``initial_thrust`` so that it starts in
+    equilibrium at hover.  Input and output: 6 thrusts (N)."""
+    gamma0 = np.asarray(initial_thrust, float)
+    a = float(np.exp(-period / time_constant))
+    builder = DiagramBuilder()
+    minus = builder.AddNamedSystem("minus_initial", ConstantVectorSource(-gamma0))
+    plus = builder.AddNamedSystem("initial", ConstantVectorSource(gamma0))
+    offset_in = builder.AddNamedSystem("offset_in", Adder(2, NUM_ROTORS))
+    lag = builder.AddNamedSystem("first_order_lag", LinearSystem(
+        a * np.eye(NUM_ROTORS), (1.0 - a) * np.eye(NUM_ROTORS), np.eye(NUM_ROTORS),
+        np.zeros((NUM_ROTORS, NUM_ROTORS)), period))
+    out = builder.AddNamedSystem("offset_out", Adder(2, NUM_ROTORS))
+    builder.ExportInput(offset_in.get_input_port(0), "commanded_thrust")
+    builder.Connect(minus.get_output_port(), offset_in.get_input_port(1))
+    builder.Connect(offset_in.get_output_port(), lag.get_input_port())
+    builder.Connect(lag.get_output_port(), out.get_input_port(0))
+    builder.Connect(plus.get_output_port(), out.get_input_port(1))
+    builder.ExportOutput(out.get_output_port(), "thrust")
+    diagram = builder.Build()
+    diagram.set_name("rotor_lag")
+    return diagram
+
+
 class ToolForceApplier(LeafSystem):
     """A force at the tool tip E, given in W, as an ``ExternallyAppliedSpatialForce``.
 
@@ -305,7 +333,8 @@ def add_hexarotor_plant(builder: DiagramBuilder, robot: RobotConfig,
                         initial_position=(0.0, 0.0, 1.0), initial_yaw_deg: float = 0.0,
                         robot_model_url: str = HEXAROTOR_URL, initial_thrust=None,
                         check_model: bool = True, control_delay: float = 0.0,
-                        thrust_scale: float = 1.0) -> HexarotorPlant:
+                        thrust_scale: float = 1.0,
+                        rotor_time_constant: float = 0.0) -> HexarotorPlant:
     """Add the plant, rotors, actuators, the tool-force applier and the FT readout.
 
     ``robot`` gives the rotors and their limits; the mass properties come from the
@@ -314,7 +343,9 @@ def add_hexarotor_plant(builder: DiagramBuilder, robot: RobotConfig,
     1 ms for a continuous plant) and act on a command ``control_delay`` s after it
     arrives (rounded to whole steps).  ``thrust_scale`` multiplies every propeller's
     thrust and moment (a thrust-coefficient mismatch; the other mismatches are Context
-    parameters, :func:`apply_mismatch`).  Unconnected inputs left for the caller:
+    parameters, :func:`apply_mismatch`).  With ``rotor_time_constant > 0`` the
+    propellers get the commanded thrust through :func:`make_rotor_lag` (the ``thrust``
+    the actuators output stays the commanded one).  Unconnected inputs left for the caller:
     ``actuators`` ``thrust_rate_command`` and ``force_applier`` ``force``.
     """
     model = RobotModel.from_config(robot)
@@ -346,7 +377,15 @@ def add_hexarotor_plant(builder: DiagramBuilder, robot: RobotConfig,
     mux = builder.AddNamedSystem("applied_force_mux", ExternallyAppliedSpatialForceMultiplexer(2))
     ft = builder.AddNamedSystem("ft_wrench", FtSensorWrench(ft_joint.index()))
 
-    builder.Connect(actuators.get_output_port(), propeller.get_command_input_port())
+    if rotor_time_constant > 0.0:
+        gamma0 = np.clip(model.hover_thrust if initial_thrust is None else
+                         np.asarray(initial_thrust, float), model.thrust_min, model.thrust_max)
+        lag = builder.AddNamedSystem("rotor_lag", make_rotor_lag(rotor_time_constant, period,
+                                                                 gamma0))
+        builder.Connect(actuators.get_output_port(), lag.get_input_port())
+        builder.Connect(lag.get_output_port(), propeller.get_command_input_port())
+    else:
+        builder.Connect(actuators.get_output_port(), propeller.get_command_input_port())
     builder.Connect(plant.get_body_poses_output_port(), propeller.get_body_poses_input_port())
     builder.Connect(propeller.get_spatial_forces_output_port(), mux.get_input_port(0))
     builder.Connect(applier.get_output_port(), mux.get_input_port(1))

@@ -90,7 +90,8 @@ def make_hexarotor_station(scenario: Scenario, meshcat=None):
     hx = add_hexarotor_plant(builder, robot, sim.plant, scenario.wall, sim.initial_position,
                              sim.initial_yaw_deg, sim.robot_model,
                              control_delay=sim.control_delay,
-                             thrust_scale=scenario.mismatch.thrust_scale)
+                             thrust_scale=scenario.mismatch.thrust_scale,
+                             rotor_time_constant=sim.rotor_time_constant)
     plant = hx.plant
     builder.ExportInput(hx.actuators.get_input_port(), "thrust_rate_command")
     force_in = builder.ExportInput(hx.force_applier.get_input_port(), "external_force")
