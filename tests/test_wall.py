@@ -148,3 +148,83 @@ def test_meshcat_recording_renders_in_headless_chromium(tmp_path):
     flat = img[..., :3].reshape(-1, 3)
     assert np.std(flat) > 0.02
     assert len(np.unique((flat * 255).astype(int), axis=0)) > 20
+
+
+def _pair_properties(hx):
+    """(k, tau) of the tool-tip / wall pair as Drake combines them (stiffness in series,
+    SAP relaxation times summed), read from the models' proximity properties."""
+    inspector = hx.scene_graph.model_inspector()
+    values = {}
+    for body_name in ("tool_tip", "wall"):
+        body = hx.plant.GetBodyByName(body_name)
+        (gid,) = hx.plant.GetCollisionGeometriesForBody(body)
+        props = inspector.GetProximityProperties(gid)
+        values[body_name] = (props.GetProperty("material", "point_contact_stiffness"),
+                             props.GetProperty("material", "relaxation_time"))
+    (k1, t1), (k2, t2) = values["tool_tip"], values["wall"]
+    return k1 * k2 / (k1 + k2), t1 + t2
+
+
+def test_tool_hits_the_wall_with_the_chosen_restitution_and_duration():
+    """The robot, rotors at hover thrust, flies its tool into the wall at 0.2 m/s: the
+    rebound speed over the approach speed is the rubber tip's restitution the model was
+    chosen for (0.6), and the contact lasts as long as a spring-damper that cannot pull
+    (the pair's k, c = k tau) on the robot's 2.8 kg says."""
+    from pydrake.multibody.math import SpatialVelocity
+
+    v0, gap = 0.2, 0.01
+    scenario = load_scenario(WALL, overrides=[
+        "{simulation: {initial_position: [%r, 0.0, 1.0]}}" % (0.45 - 0.4 - gap)])
+    builder = DiagramBuilder()
+    sim = scenario.simulation
+    hx = add_hexarotor_plant(builder, scenario.robot, sim.plant, scenario.wall,
+                             sim.initial_position, sim.initial_yaw_deg)
+    contact = builder.AddSystem(ToolContactForce(hx.tool_tip.index()))
+    builder.Connect(hx.plant.get_contact_results_output_port(), contact.get_input_port(0))
+    simulator = Simulator(builder.Build())
+    ctx = simulator.get_mutable_context()
+    hx.actuators.get_input_port().FixValue(hx.actuators.GetMyContextFromRoot(ctx), np.zeros(6))
+    hx.force_applier.get_input_port().FixValue(hx.force_applier.GetMyContextFromRoot(ctx),
+                                               np.zeros(3))
+    contact.get_input_port(1).FixValue(contact.GetMyContextFromRoot(ctx), np.zeros(3))
+    pc = hx.plant.GetMyMutableContextFromRoot(ctx)
+    hx.plant.SetFreeBodySpatialVelocity(pc, hx.body, SpatialVelocity([0, 0, 0], [v0, 0, 0]))
+    rows = []
+    for t in np.arange(0.0, 0.2, 0.0005):
+        simulator.AdvanceTo(t)
+        v = hx.plant.EvalBodySpatialVelocityInWorld(pc, hx.body).translational()[0]
+        f = contact.get_output_port().Eval(contact.GetMyContextFromRoot(ctx))[0]
+        rows.append((t, v, f))
+    t, v, f = np.array(rows).T
+    touching = np.abs(f) > 1e-6
+    first = np.argmax(touching)
+    last = first + np.argmax(~touching[first:])
+    duration = t[last] - t[first]
+    e = -v[last + 5] / v0
+    k, tau = _pair_properties(hx)
+    assert e == pytest.approx(0.6, abs=0.03), e               # the rubber tip's restitution
+    # the continuous spring-damper with the same k and tau: SAP at 1 ms dissipates a
+    # little more (hence the chosen tau, see models/hexarotor.sdf), the duration agrees
+    e_ref, duration_ref = _spring_damper_impact(k, k * tau, 2.8, v0)
+    assert e < e_ref < e + 0.1, (e, e_ref)
+    assert duration == pytest.approx(duration_ref, rel=0.15), (duration, duration_ref)
+    assert v[last + 5] < 0 and v[-1] < 0                       # it bounced off once
+
+
+def _spring_damper_impact(k, c, m, v0):
+    """Restitution and contact duration of a mass ``m`` hitting a spring-damper that
+    cannot pull (force max(0, k d + c d')), integrated by scipy (a hand-written model
+    of the contact, independent of Drake)."""
+    from scipy.integrate import solve_ivp
+
+    def rhs(t, y):
+        d, dv = y
+        return [dv, -max(0.0, k * d + c * dv) / m if d > 0 else 0.0]
+
+    def released(t, y):
+        return k * y[0] + c * y[1] if t > 1e-4 else 1.0
+
+    released.terminal, released.direction = True, -1
+    r = solve_ivp(rhs, [0.0, 0.2], [0.0, v0], events=released, max_step=1e-5, rtol=1e-9,
+                  atol=1e-12)
+    return -r.y[1, -1] / v0, r.t[-1]
