@@ -101,6 +101,11 @@ SMOKE = {
         "{simulation: {duration: 0.6}, external_force: {start: 0.1, end: 0.6}}",
         lambda m, s: s["measured_force"].col("f_x")[-1] < -3.0
         and np.diff(s["state"].col("p_WE_x")[[0, -1]])[0] < -0.02),
+    "robustness.yaml": (      # one drawn mismatch on top (apc run ignores the uncertainty)
+        "{simulation: {duration: 0.6}, external_force: {start: 0.1, end: 0.6}, "
+        "mismatch: {mass_scale: 1.08, com_offset: [0.01, 0.0, 0.0], thrust_scale: 0.96}}",
+        lambda m, s: s["measured_force"].col("f_x")[-1] < -3.0
+        and np.diff(s["state"].col("p_WE_x")[[0, -1]])[0] < -0.02),
     "wall_push.yaml": ("{simulation: {duration: 2.0}}",
                        lambda m, s: m["first_contact_time"] is not None
                        and m["peak_force"] > 1.0),
