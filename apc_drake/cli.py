@@ -181,7 +181,17 @@ def cmd_diagram(args) -> int:
 def cmd_report(args) -> int:
     from apc_drake.analysis.report import write_report
 
+    from apc_drake import io as aio
+    from apc_drake.studies.montecarlo import rewrite_summary
+
     for folder in args.folders:
+        if (Path(folder) / "montecarlo.json").is_file():
+            # a Monte Carlo study: its summary rebuilt from the stored runs is the page
+            rewrite_summary(folder)
+            page = Path(folder) / "report.md"
+            aio.write_text(page, (Path(folder) / "summary.md").read_text())
+            print(f"wrote {page}")
+            continue
         print(f"wrote {write_report(folder)}")
     return 0
 

@@ -12,7 +12,7 @@ run again alone (``apc montecarlo ... --sample K``) and reproduces its metrics.
 The runs go to Dask (:class:`apc_drake.studies.runner.DaskRunner`).  Workers return
 metrics (and, with ``keep_signals``, the compressed signals); the client writes, as
 each arrives, ``samples/<k>_<controller>/`` (``scenario.yaml``, ``metrics.json``,
-``signals.npz`` when kept, ``COMPLETE``) and keeps only a few numbers per run, so its
+``drawn.json``, ``signals.npz`` when kept, ``COMPLETE``) and keeps only a few numbers per run, so its
 memory stays flat.  Re-running the same command skips complete samples; SIGINT or
 SIGTERM stops with a partial summary.  At the end: ``summary.md``, ``summary.csv`` (one
 row per run), ``montecarlo.json``, ``box_e_p.png`` and ``e_p_vs_parameters.png``.
@@ -109,7 +109,8 @@ def _run_one(args):
     check_scenario(s)
     result = _simulate(s, False, None, None)
     files = {"scenario.yaml": dump_scenario(s).encode(),
-             "metrics.json": aio.json_text(result.metrics).encode()}
+             "metrics.json": aio.json_text(result.metrics).encode(),
+             "drawn.json": aio.json_text(drawn).encode()}
     if keep_signals:
         buffer = io.BytesIO()
         np.savez_compressed(buffer, **_flat(result.signals))
@@ -126,10 +127,17 @@ def _flat(signals: dict) -> dict:
     return out
 
 
+LOST_DISTANCE = 1.0
+"""A run whose tool strays more than this (m) from its reference counts as lost (the
+force pulse itself displaces it by 0.36 m at the base impedance)."""
+
+
 def succeeded(metrics: dict) -> bool:
-    """A run counts as a success when the robot did not crash, the estimate did not fail
-    (or was not used) and at most half the QPs failed."""
-    return (not metrics.get("crashed") and not metrics.get("estimate_failed", False)
+    """A run counts as a success when the robot did not crash, did not stray beyond
+    :data:`LOST_DISTANCE` from its reference, its estimate was never degraded (or no
+    estimator was used) and at most half the QPs failed."""
+    return (not metrics.get("crashed") and not metrics.get("estimate_degraded", False)
+            and (metrics.get("tracking_error_max") or 0.0) <= LOST_DISTANCE
             and (metrics.get("qp_failed_or_inaccurate_fraction") or 0.0) <= 0.5)
 
 
@@ -229,6 +237,30 @@ def _run_montecarlo(base, samples, out_dir, jobs, scheduler, keep_signals, progr
     return rows
 
 
+def rewrite_summary(out_dir) -> dict:
+    """Rebuild the summary of a finished (or partial) study from what it stored: the
+    rows of ``summary.csv`` (for the drawn values) and each run's ``metrics.json`` (so a
+    changed success rule or summary applies without running anything again)."""
+    out_dir = Path(out_dir)
+    info = json.loads((out_dir / "montecarlo.json").read_text())
+    base = load_scenario(out_dir / "scenario.yaml")
+    rows = []
+    with open(out_dir / "summary.csv") as f:
+        for row in csv.DictReader(f):
+            k, c = int(row["sample"]), row["controller"]
+            folder = out_dir / "samples" / run_name(k, c)
+            if not aio.is_complete(folder):
+                continue
+            drawn = {key: float(v) for key, v in row.items() if "." in key and v != ""}
+            metrics = json.loads((folder / "metrics.json").read_text())
+            rows.append(_record_row({"sample": k, "controller": c, "drawn": drawn,
+                                     "metrics": metrics}))
+    rows.sort(key=lambda r: (r["sample"], r["controller"]))
+    return write_summary(rows, out_dir, base, info["samples"], info["wall_time"],
+                         info.get("workers"), info.get("failed") or {},
+                         info.get("interrupted"))
+
+
 def rerun_sample(base: Scenario, k: int, out_dir, keep_signals: bool = True) -> dict:
     """Run sample ``k`` alone (both controllers, in this process) into
     ``out_dir/<k>_<controller>``; returns ``{controller: metrics}``."""
@@ -311,7 +343,9 @@ def write_summary(rows, out_dir: Path, base: Scenario, samples: int, wall: float
         rng = (f"uniform [{p.low:g}, {p.high:g}]" if p.distribution == "uniform"
                else f"normal, std {p.std:g}")
         lines.append(f"- `{p.field}`: {rng}{' relative' if p.relative else ''}")
-    lines += ["", "| controller | runs | success | e_p RMS median (mm) | e_p 5-95 % (mm) | "
+    lines += ["", f"Success: not crashed, within {LOST_DISTANCE:g} m of the reference, the "
+              "estimate never degraded, at most half the QPs failed.", "",
+              "| controller | runs | success | e_p RMS median (mm) | e_p 5-95 % (mm) | "
               "e_v RMS median (mm/s) | e_v 5-95 % (mm/s) | force std median (N) | "
               "contact losses median |", "|---|---|---|---|---|---|---|---|---|"]
     for c, e in info["controllers"].items():
