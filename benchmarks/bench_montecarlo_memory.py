@@ -37,15 +37,15 @@ def rss_bytes() -> int:
 class PeakSampler(threading.Thread):
     def __init__(self, period=0.05):
         super().__init__(daemon=True)
-        self.period, self.peak, self._stop = period, rss_bytes(), threading.Event()
+        self.period, self.peak, self._halt = period, rss_bytes(), threading.Event()
 
     def run(self):
-        while not self._stop.is_set():
+        while not self._halt.is_set():
             self.peak = max(self.peak, rss_bytes())
             time.sleep(self.period)
 
     def stop(self):
-        self._stop.set()
+        self._halt.set()
         self.join()
         return max(self.peak, rss_bytes())
 

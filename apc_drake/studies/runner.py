@@ -9,7 +9,8 @@ produced and the client writes it).
 
 * A worker that dies mid-run has its run rescheduled by Dask (up to
   ``distributed.scheduler.allowed-failures`` times); a run that raises is reported as
-  failed and the others go on.
+  failed and the others go on.  Embedded workers have no memory limit (a run leaks
+  about 9 MB of C++ memory in its worker; see the README).
 * Results are handed to a callback as they arrive (so the client keeps none of them).
 * SIGINT or SIGTERM cancels what is queued, closes the embedded cluster (its worker
   processes end) and raises :class:`RunsInterrupted`.  The embedded cluster's nannies
@@ -52,18 +53,12 @@ def _die_with_parent() -> None:
 
 
 def _plugins():
-    from distributed.diagnostics.plugin import NannyPlugin, WorkerPlugin
-
-    class DieWithClient(NannyPlugin):
-        """Each nanny of the embedded cluster dies with the client process."""
-
-        name = "apc-die-with-client"
-
-        def setup(self, nanny):
-            _die_with_parent()
+    from distributed.diagnostics.plugin import WorkerPlugin
 
     class WorkerSetup(WorkerPlugin):
-        """Each worker process dies with its nanny, and limits its thread pools."""
+        """Each worker process of the embedded cluster dies with the client (its parent:
+        the nannies of a LocalCluster live in the client process), and limits its
+        thread pools."""
 
         name = "apc-worker-setup"
 
@@ -73,7 +68,7 @@ def _plugins():
             _die_with_parent()
             threads.configure_environment()
 
-    return DieWithClient(), WorkerSetup()
+    return (WorkerSetup(),)
 
 
 class DaskRunner:
@@ -94,9 +89,14 @@ class DaskRunner:
         if self.scheduler:
             self.client = Client(self.scheduler, timeout="20s")
         else:
+            # Each run leaks about 9 MB of C++ objects in the worker (see the README).
+            # Dask's default memory limit would pause a worker once the leak reaches 80 %
+            # of its share of the machine, and the study would stall (seen at 9.4 GiB);
+            # restarting workers at a limit sent SIGTERM to this process in our tries.
+            # So the embedded workers have no memory limit.
             self.cluster = LocalCluster(n_workers=self.jobs, threads_per_worker=1,
                                         processes=True, dashboard_address=None,
-                                        silence_logs=logging.ERROR)
+                                        silence_logs=logging.ERROR, memory_limit=0)
             self.client = Client(self.cluster)
             for plugin in _plugins():
                 self.client.register_plugin(plugin)
