@@ -93,8 +93,8 @@ def cmd_montecarlo(args) -> int:
     scenario = _load(args)
     out = args.out or Path("results") / f"montecarlo_{scenario.name}"
     if args.sample is not None:
-        if args.sample >= args.samples:
-            print(f"apc: --sample {args.sample}: must be below --samples {args.samples}",
+        if not 0 <= args.sample < args.samples:
+            print(f"apc: --sample {args.sample}: must be in [0, --samples {args.samples})",
                   file=sys.stderr)
             return 2
         target = out / "rerun"

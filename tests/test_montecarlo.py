@@ -97,9 +97,10 @@ def test_montecarlo_on_a_local_cluster_and_sample_rerun(tmp_path):
     pac = (out / "samples" / "00001_pac" / "scenario.yaml").read_text()
     sota = (out / "samples" / "00001_sota" / "scenario.yaml").read_text()
     assert pac.replace("controller: pac", "controller: sota") == sota
-    t0 = time.perf_counter()
+    # the same study again resumes: every run is complete, none is written again
+    stamps = {p: p.stat().st_mtime_ns for p in (out / "samples").glob("*/COMPLETE")}
     assert len(run_montecarlo(base, 2, out, jobs=2, progress=False)) == 4
-    assert time.perf_counter() - t0 < 10.0          # nothing ran again (no cluster started)
+    assert {p: p.stat().st_mtime_ns for p in (out / "samples").glob("*/COMPLETE")} == stamps
 
 
 def _free_port() -> int:

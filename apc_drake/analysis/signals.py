@@ -29,8 +29,8 @@ class Signal:
         return self.data[:, self.columns.index(name)]
 
 
-def save_signals(path: Path, signals: dict) -> None:
-    """Write ``signals`` to ``path`` (compressed npz, written atomically)."""
+def signals_bytes(signals: dict) -> bytes:
+    """``signals`` as the bytes of a compressed npz (what :func:`load_signals` reads)."""
     arrays = {}
     for name, s in signals.items():
         arrays[f"{name}_t"] = s.t
@@ -38,8 +38,12 @@ def save_signals(path: Path, signals: dict) -> None:
         arrays[f"{name}_columns"] = np.array(s.columns)
     buffer = io.BytesIO()
     np.savez_compressed(buffer, **arrays)
-    with aio.atomic_open(path, "wb") as f:
-        f.write(buffer.getvalue())
+    return buffer.getvalue()
+
+
+def save_signals(path: Path, signals: dict) -> None:
+    """Write ``signals`` to ``path`` (compressed npz, written atomically)."""
+    aio.write_bytes(path, signals_bytes(signals))
 
 
 def load_signals(path) -> dict:

@@ -227,31 +227,17 @@ def make_rotor_actuators(robot: RobotConfig | RobotModel, period: float, initial
     return diagram
 
 
-def make_rotor_lag(time_constant: float, period: float, initial_thrust):
+def make_rotor_lag(time_constant: float, period: float, initial_thrust) -> LinearSystem:
     """Motor + ESC dynamics: each rotor's real thrust follows its commanded thrust through
     a first-order lag of ``time_constant`` s, as a discrete Drake ``LinearSystem`` with the
-    exact discretization at ``period`` (``x+ = a x + (1 - a) u``, ``a = exp(-period /
-    time_constant)``), acting on the offset from ``initial_thrust`` so that it starts in
-    equilibrium at hover.  Input and output: 6 thrusts (N)."""
-    gamma0 = np.asarray(initial_thrust, float)
+    exact discretization at ``period`` (``x+ = a x + (1 - a) u``, ``y = x``,
+    ``a = exp(-period / time_constant)``) whose default state is ``initial_thrust``, so
+    that it starts in equilibrium at hover.  Input and output: 6 thrusts (N)."""
     a = float(np.exp(-period / time_constant))
-    builder = DiagramBuilder()
-    minus = builder.AddNamedSystem("minus_initial", ConstantVectorSource(-gamma0))
-    plus = builder.AddNamedSystem("initial", ConstantVectorSource(gamma0))
-    offset_in = builder.AddNamedSystem("offset_in", Adder(2, NUM_ROTORS))
-    lag = builder.AddNamedSystem("first_order_lag", LinearSystem(
-        a * np.eye(NUM_ROTORS), (1.0 - a) * np.eye(NUM_ROTORS), np.eye(NUM_ROTORS),
-        np.zeros((NUM_ROTORS, NUM_ROTORS)), period))
-    out = builder.AddNamedSystem("offset_out", Adder(2, NUM_ROTORS))
-    builder.ExportInput(offset_in.get_input_port(0), "commanded_thrust")
-    builder.Connect(minus.get_output_port(), offset_in.get_input_port(1))
-    builder.Connect(offset_in.get_output_port(), lag.get_input_port())
-    builder.Connect(lag.get_output_port(), out.get_input_port(0))
-    builder.Connect(plus.get_output_port(), out.get_input_port(1))
-    builder.ExportOutput(out.get_output_port(), "thrust")
-    diagram = builder.Build()
-    diagram.set_name("rotor_lag")
-    return diagram
+    I = np.eye(NUM_ROTORS)
+    lag = LinearSystem(a * I, (1.0 - a) * I, I, np.zeros((NUM_ROTORS, NUM_ROTORS)), period)
+    lag.configure_default_state(np.asarray(initial_thrust, float))
+    return lag
 
 
 class ToolForceApplier(LeafSystem):

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import copy
 import csv
-import io
 import json
 import os
 import sys
@@ -35,6 +34,7 @@ from pydrake.common.schema import Gaussian, Uniform
 
 from apc_drake import io as aio
 from apc_drake.analysis.plots import save_figure, subplots
+from apc_drake.analysis.signals import signals_bytes
 from apc_drake.config import ConfigError, Scenario, dump_scenario, load_scenario, validate
 from apc_drake.scenarios.run import _simulate, check_scenario, store_files
 from apc_drake.studies.runner import DaskRunner, RunsInterrupted
@@ -112,19 +112,9 @@ def _run_one(args):
              "metrics.json": aio.json_text(result.metrics).encode(),
              "drawn.json": aio.json_text(drawn).encode()}
     if keep_signals:
-        buffer = io.BytesIO()
-        np.savez_compressed(buffer, **_flat(result.signals))
-        files["signals.npz"] = buffer.getvalue()
+        files["signals.npz"] = signals_bytes(result.signals)
     return {"sample": k, "controller": controller, "drawn": drawn,
             "metrics": json.loads(files["metrics.json"])}, files
-
-
-def _flat(signals: dict) -> dict:
-    out = {}
-    for name, sig in signals.items():
-        out[f"{name}_t"], out[name] = sig.t, sig.data
-        out[f"{name}_columns"] = np.array(sig.columns)
-    return out
 
 
 LOST_DISTANCE = 1.0

@@ -13,9 +13,9 @@ produced and the client writes it).
   about 9 MB of C++ memory in its worker; see the README).
 * Results are handed to a callback as they arrive (so the client keeps none of them).
 * SIGINT or SIGTERM cancels what is queued, closes the embedded cluster (its worker
-  processes end) and raises :class:`RunsInterrupted`.  The embedded cluster's nannies
-  and workers also die with the client, even when it is killed (``PR_SET_PDEATHSIG`` on
-  Linux).
+  processes end) and raises :class:`RunsInterrupted`.  The embedded cluster's worker
+  processes also die with the client, even when it is killed (``PR_SET_PDEATHSIG`` on
+  Linux; a LocalCluster's nannies live in the client process itself).
 * A progress line (a bar on a terminal) says how many runs are done.
 """
 
