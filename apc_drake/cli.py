@@ -69,6 +69,26 @@ def cmd_run(args) -> int:
     return 0
 
 
+def _non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
+def _add_recycle_arg(p) -> None:
+    from apc_drake.studies.runner import RECYCLE_AFTER
+
+    p.add_argument("--recycle-after", type=_non_negative_int, default=RECYCLE_AFTER,
+                   metavar="RUNS",
+                   help="each worker runs its runs in a child process replaced after this "
+                        f"many runs, which bounds the memory Drake 1.51 leaks per run "
+                        f"(default {RECYCLE_AFTER}; 0: run in the worker itself)")
+
+
 def cmd_sweep(args) -> int:
     from apc_drake.studies.sweep import SweepInterrupted, run_sweep
 
@@ -77,12 +97,44 @@ def cmd_sweep(args) -> int:
     try:
         run_sweep(scenario, out, jobs=args.jobs, progress=not args.quiet,
                   mass_factors=args.mass_factors, damping_ratios=args.damping_ratios,
-                  scheduler=args.scheduler)
+                  scheduler=args.scheduler, recycle_after=args.recycle_after)
     except SweepInterrupted as exc:
         print(f"apc: {exc} (partial summary in {out})", file=sys.stderr)
         return 143 if "SIGTERM" in str(exc) else 130
     print(f"sweep results in {out}")
     return 0
+
+
+def cmd_grid(args) -> int:
+    from apc_drake.studies.grid import parse_axis, run_grid
+    from apc_drake.studies.runner import RunsInterrupted
+
+    scenario = _load(args)
+    axes = [parse_axis(text) for text in args.axis]
+    out = args.out or Path("results") / f"grid_{scenario.name}"
+    try:
+        rows = run_grid(scenario, axes, out, jobs=args.jobs, scheduler=args.scheduler,
+                 keep_signals=args.keep_signals, progress=not args.quiet,
+                 recycle_after=args.recycle_after, controllers=args.controllers)
+    except RunsInterrupted as exc:
+        print(f"apc: grid interrupted ({exc.signal_name}); rows so far in {out}/grid.md; "
+              "run the same command again to resume", file=sys.stderr)
+        return 143 if exc.signal_name == "SIGTERM" else 130
+    print(f"grid results in {out} ({out / 'grid.md'})")
+    expected = len(args.controllers) * int(np.prod([len(v) for _, v in axes]))
+    if len(rows) < expected:
+        print(f"apc: {expected - len(rows)} of {expected} runs failed (see {out / 'grid.md'})",
+              file=sys.stderr)
+        return 1
+    return 0
+
+
+def _controllers(text: str) -> tuple:
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    bad = [n for n in names if n not in ("pac", "sota")]
+    if not names or bad:
+        raise argparse.ArgumentTypeError(f"controllers are pac and/or sota, got {text!r}")
+    return names
 
 
 def cmd_montecarlo(args) -> int:
@@ -107,7 +159,7 @@ def cmd_montecarlo(args) -> int:
     try:
         rows = run_montecarlo(scenario, args.samples, out, jobs=args.jobs,
                               scheduler=args.scheduler, keep_signals=args.keep_signals,
-                              progress=not args.quiet)
+                              progress=not args.quiet, recycle_after=args.recycle_after)
     except RunsInterrupted as exc:
         print(f"apc: Monte Carlo interrupted ({exc.signal_name}); partial summary in {out}; "
               "run the same command again to resume", file=sys.stderr)
@@ -239,6 +291,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scheduler", metavar="ADDRESS",
                    help="run on an existing Dask cluster (tcp://HOST:PORT) instead of local "
                         "worker processes")
+    _add_recycle_arg(p)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_sweep)
 
@@ -255,8 +308,28 @@ def build_parser() -> argparse.ArgumentParser:
                    help="keep every run's signals (compressed signals.npz per run)")
     p.add_argument("--sample", type=int, metavar="K",
                    help="run sample K alone, here, into OUT/rerun (reproduces its metrics)")
+    _add_recycle_arg(p)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_montecarlo)
+
+    p = sub.add_parser("grid", help="every combination of some scenario fields' values, "
+                                    "for both controllers, on Dask (wall-study metrics)")
+    _add_scenario_args(p)
+    p.add_argument("--axis", action="append", required=True, metavar="'FIELD: [V, ...]'",
+                   help="a scenario field and its values, as YAML; repeat for more axes "
+                        "(e.g. --axis 'simulation.rotor_time_constant: [0.0, 0.04]')")
+    p.add_argument("--controllers", type=_controllers, default=("pac", "sota"),
+                   metavar="pac,sota", help="controllers to run per cell (default both)")
+    p.add_argument("--out", type=Path, help="results folder (default results/grid_NAME)")
+    p.add_argument("--jobs", type=_positive_int, default=2,
+                   help="local Dask worker processes (default 2)")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run on an existing Dask cluster (tcp://HOST:PORT)")
+    p.add_argument("--keep-signals", action="store_true",
+                   help="keep every run's signals (compressed signals.npz per run)")
+    _add_recycle_arg(p)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_grid)
 
     p = sub.add_parser("diagram", help="render the closed-loop diagram (Graphviz)")
     _add_scenario_args(p)

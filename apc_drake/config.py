@@ -192,6 +192,14 @@ class WallConfig:
     enabled: bool = False
     face_x: float = 1.0
     """World x of the wall face (m)."""
+    tip_stiffness: float = 0.0
+    """Point-contact stiffness of the tool tip (N/m); 0 keeps the model's value
+    (``models/hexarotor.sdf``: 2e4).  The wall is 50x stiffer, so the pair's compliance
+    is the tip's."""
+    tip_relaxation_time: float = 0.0
+    """SAP relaxation time of the tool tip (s), its contact dissipation (the pair's is
+    the sum of both, the wall's is 2 ms); 0 keeps the model's 2 ms.  Larger is more
+    dissipative: see ``tests/test_wall.py`` for the restitution each gives."""
 
 
 @dc.dataclass
@@ -737,6 +745,12 @@ def validate(s: Scenario) -> Scenario:
         raise ConfigError("simulation.plant.contact_model: only 'point' is supported (the "
                           f"tool-force readout uses point-pair results), got "
                           f"{sim.plant.contact_model!r}")
+    if not (np.isfinite(s.wall.tip_stiffness) and 0.0 <= s.wall.tip_stiffness <= 1e9):
+        raise ConfigError(f"wall.tip_stiffness: must be in [0, 1e9] N/m (0: the model's "
+                          f"value), got {s.wall.tip_stiffness}")
+    if not (np.isfinite(s.wall.tip_relaxation_time) and 0.0 <= s.wall.tip_relaxation_time <= 1.0):
+        raise ConfigError(f"wall.tip_relaxation_time: must be in [0, 1] s (0: the model's "
+                          f"value), got {s.wall.tip_relaxation_time}")
     if not 0.0 <= sim.rotor_time_constant <= 1.0:
         raise ConfigError(f"simulation.rotor_time_constant: must be in [0, 1] s, got "
                           f"{sim.rotor_time_constant}")

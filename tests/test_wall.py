@@ -165,15 +165,20 @@ def _pair_properties(hx):
     return k1 * k2 / (k1 + k2), t1 + t2
 
 
-def test_tool_hits_the_wall_as_a_spring_damper_says():
+@pytest.mark.parametrize("tip", [{}, {"tip_stiffness": 5.0e3, "tip_relaxation_time": 0.02}],
+                         ids=["model tip", "soft, dissipative tip"])
+def test_tool_hits_the_wall_as_a_spring_damper_says(tip):
     """The robot, rotors at hover thrust, flies its tool into the wall at 0.2 m/s: its
     restitution and contact duration are those of a spring-damper that cannot pull (the
-    pair's k, c = k tau as Drake combines the models' properties) on the robot's 2.8 kg."""
+    pair's k, c = k tau as Drake combines the models' properties) on the robot's 2.8 kg;
+    with the model's tip and with one set by ``wall.tip_stiffness`` and
+    ``wall.tip_relaxation_time``."""
     from pydrake.multibody.math import SpatialVelocity
 
     v0, gap = 0.2, 0.01
     scenario = load_scenario(WALL, overrides=[
-        "{simulation: {initial_position: [%r, 0.0, 1.0]}}" % (0.45 - 0.4 - gap)])
+        "{simulation: {initial_position: [%r, 0.0, 1.0]}}" % (0.45 - 0.4 - gap),
+        "{wall: %s}" % (tip or {})])
     builder = DiagramBuilder()
     sim = scenario.simulation
     hx = add_hexarotor_plant(builder, scenario.robot, sim.plant, scenario.wall,
@@ -201,6 +206,8 @@ def test_tool_hits_the_wall_as_a_spring_damper_says():
     duration = t[last] - t[first]
     e = -v[last + 5] / v0
     k, tau = _pair_properties(hx)
+    if tip:       # the configured tip in series with the 1e6 N/m, 2 ms wall
+        assert k == pytest.approx(5e3 * 1e6 / (5e3 + 1e6)) and tau == pytest.approx(0.022)
     # the continuous spring-damper with the same k and tau: SAP at 1 ms dissipates a
     # little more, the duration agrees (measured: e 0.57 against 0.62)
     e_ref, duration_ref = _spring_damper_impact(k, k * tau, 2.8, v0)

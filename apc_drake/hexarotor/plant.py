@@ -314,6 +314,24 @@ class HexarotorPlant:
     model: RobotModel
 
 
+def set_tip_contact(plant, scene_graph, tool_tip, wall: WallConfig) -> None:
+    """Replace the point-contact stiffness and relaxation time of the tool tip's
+    collision geometry with ``wall.tip_stiffness`` / ``wall.tip_relaxation_time`` where
+    these are set (> 0); the model's other contact properties stay.  Before Finalize."""
+    if not (wall.tip_stiffness > 0 or wall.tip_relaxation_time > 0):
+        return
+    from pydrake.geometry import ProximityProperties, RoleAssign
+
+    inspector = scene_graph.model_inspector()
+    for geometry in plant.GetCollisionGeometriesForBody(tool_tip):
+        props = ProximityProperties(inspector.GetProximityProperties(geometry))
+        if wall.tip_stiffness > 0:
+            props.UpdateProperty("material", "point_contact_stiffness", wall.tip_stiffness)
+        if wall.tip_relaxation_time > 0:
+            props.UpdateProperty("material", "relaxation_time", wall.tip_relaxation_time)
+        scene_graph.AssignRole(plant.get_source_id(), geometry, props, RoleAssign.kReplace)
+
+
 def add_hexarotor_plant(builder: DiagramBuilder, robot: RobotConfig,
                         plant_config: MultibodyPlantConfig, wall: WallConfig | None = None,
                         initial_position=(0.0, 0.0, 1.0), initial_yaw_deg: float = 0.0,
@@ -345,6 +363,8 @@ def add_hexarotor_plant(builder: DiagramBuilder, robot: RobotConfig,
                          RigidTransform([wall.face_x, 0.0, 0.0]))
     body = plant.GetBodyByName("body", hexarotor)
     tool_tip = plant.GetBodyByName("tool_tip", hexarotor)
+    if wall is not None:
+        set_tip_contact(plant, scene_graph, tool_tip, wall)
     ft_joint = plant.GetJointByName("ft_sensor", hexarotor)
     plant.SetDefaultFloatingBaseBodyPose(body, RigidTransform(
         RollPitchYaw(0.0, 0.0, np.deg2rad(initial_yaw_deg)), np.asarray(initial_position, float)))

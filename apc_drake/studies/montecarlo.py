@@ -37,7 +37,7 @@ from apc_drake.analysis.plots import save_figure, subplots
 from apc_drake.analysis.signals import signals_bytes
 from apc_drake.config import ConfigError, Scenario, dump_scenario, load_scenario, validate
 from apc_drake.scenarios.run import _simulate, check_scenario, store_files
-from apc_drake.studies.runner import DaskRunner, RunsInterrupted
+from apc_drake.studies.runner import RECYCLE_AFTER, DaskRunner, RunsInterrupted
 
 CONTROLLERS = ("pac", "sota")
 SUMMARY_KEYS = ("e_p_rms_window", "e_v_rms_window", "e_p_max_window")
@@ -157,9 +157,10 @@ def _done(folder: Path, scenario_yaml: str) -> dict | None:
 
 def run_montecarlo(base: Scenario, samples: int, out_dir, jobs: int = 2,
                    scheduler: str | None = None, keep_signals: bool = False,
-                   progress: bool = True) -> list[dict]:
+                   progress: bool = True, recycle_after: int = RECYCLE_AFTER) -> list[dict]:
     """Run ``samples`` paired samples of ``base`` (see the module docstring); returns the
-    summary rows (one per run)."""
+    summary rows (one per run).  ``recycle_after``: see
+    :class:`apc_drake.studies.runner.DaskRunner`."""
     if samples < 1:
         raise ConfigError(f"--samples: must be >= 1, got {samples}", "samples")
     out_dir = aio.check_output_folder(out_dir)
@@ -167,12 +168,13 @@ def run_montecarlo(base: Scenario, samples: int, out_dir, jobs: int = 2,
     lock = aio.take_lock(out_dir / ".lock", f"{out_dir}: another study is writing this folder")
     try:
         return _run_montecarlo(base, samples, out_dir, jobs, scheduler, keep_signals,
-                               progress)
+                               progress, recycle_after)
     finally:
         os.close(lock)
 
 
-def _run_montecarlo(base, samples, out_dir, jobs, scheduler, keep_signals, progress):
+def _run_montecarlo(base, samples, out_dir, jobs, scheduler, keep_signals, progress,
+                    recycle_after):
     base_yaml = dump_scenario(base)
     rows, todo = [], []
     for k in range(samples):
@@ -212,7 +214,7 @@ def _run_montecarlo(base, samples, out_dir, jobs, scheduler, keep_signals, progr
     if todo:
         try:
             with DaskRunner(jobs=jobs, scheduler=scheduler, progress=progress,
-                            label="montecarlo") as runner:
+                            label="montecarlo", recycle_after=recycle_after) as runner:
                 workers = runner.workers()
                 runner.map(_run_one, todo, on_result, on_failure)
         except RunsInterrupted as exc:

@@ -9,8 +9,15 @@ produced and the client writes it).
 
 * A worker that dies mid-run has its run rescheduled by Dask (up to
   ``distributed.scheduler.allowed-failures`` times); a run that raises is reported as
-  failed and the others go on.  Embedded workers have no memory limit (a run leaks
-  about 9 MB of C++ memory in its worker; see the README).
+  failed and the others go on.
+* Run processes: on Drake 1.51 a closed-loop run leaks about 9 MB of C++ memory in
+  the process that ran it (Python ``LeafSystem``s kept alive through C++; see the
+  README).  So each worker runs its tasks in a child process (:class:`RunProcess`) that
+  is replaced by a fresh one after ``recycle_after`` runs (default
+  :data:`RECYCLE_AFTER`; 0 runs them in the worker itself).  The worker stays small and
+  the child's memory is bounded; a child that crashes in native code fails its run
+  (:class:`RunFailedInChild`) and the next run gets a new child.  Embedded workers have
+  no memory limit: Dask's would pause or kill a worker mid-study.
 * Results are handed to a callback as they arrive (so the client keeps none of them).
 * SIGINT or SIGTERM cancels what is queued, closes the embedded cluster (its worker
   processes end) and raises :class:`RunsInterrupted`.  The embedded cluster's worker
@@ -26,11 +33,19 @@ import ctypes
 import ctypes.util
 import logging
 import os
+import pickle
 import signal
+import struct
 import sys
 import time
 
-__all__ = ["DaskRunner", "RunsInterrupted"]
+__all__ = ["DaskRunner", "RunsInterrupted", "RunFailedInChild", "RunProcess",
+           "RECYCLE_AFTER"]
+
+#: Runs after which a worker's run process is replaced by a fresh one (about 9 MB leak
+#: per run on Drake 1.51: 50 runs is about 0.5 GB; a new process costs a few seconds).
+RECYCLE_AFTER = 50
+
 
 
 class RunsInterrupted(KeyboardInterrupt):
@@ -71,16 +86,177 @@ def _plugins():
     return (WorkerSetup(),)
 
 
+class RunFailedInChild(RuntimeError):
+    """A run's process ended without an answer (a crash in native code, a kill)."""
+
+
+def _send(fd: int, obj) -> None:
+    import cloudpickle       # Dask's own pickler: functions defined in __main__ travel too
+
+    data = cloudpickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+    view = memoryview(struct.pack("<Q", len(data)) + data)
+    while view:
+        view = view[os.write(fd, view):]
+
+
+def _receive(fd: int, load: bool = True):
+    """The next object from ``fd`` (its pickled bytes with ``load=False``); None at end
+    of file."""
+    def exactly(n):
+        chunks, left = [], n
+        while left:
+            chunk = os.read(fd, min(left, 1 << 20))
+            if not chunk:
+                return None
+            chunks.append(chunk)
+            left -= len(chunk)
+        return b"".join(chunks)
+
+    head = exactly(8)
+    if head is None:
+        return None
+    data = exactly(struct.unpack("<Q", head)[0])
+    if data is None or not load:
+        return data
+    return pickle.loads(data)
+
+
+def _child_main(task_fd: int, answer_fd: int) -> None:
+    """The run process (``python -m apc_drake.studies.runner TASK_FD ANSWER_FD``): runs
+    pickled ``(fn, item)`` tasks one after the other and answers ``("ok", value)`` or
+    ``("error", exception, traceback text)``.  Exits at end of input, or as soon as its
+    parent (the Dask worker) is gone."""
+    import threading
+    import traceback
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)   # the parent decides; it may be killed
+    parent = os.getppid()
+
+    def watch_parent():
+        while True:
+            if os.getppid() != parent:
+                os._exit(1)
+            time.sleep(0.5)
+
+    threading.Thread(target=watch_parent, daemon=True).start()
+    while True:
+        task = _receive(task_fd, load=False)
+        if task is None:
+            return
+        try:
+            fn, item = pickle.loads(task)
+            answer = ("ok", fn(item))
+        except BaseException as exc:                    # noqa: BLE001 - sent back whole
+            text = traceback.format_exc()
+            try:
+                pickle.dumps(exc)
+            except Exception:                           # noqa: BLE001
+                exc = RuntimeError(f"{type(exc).__name__}: {exc}")
+            answer = ("error", exc, text)
+        _send(answer_fd, answer)
+
+
+class RunProcess:
+    """A child Python process that runs tasks for this (worker) process and is replaced
+    by a fresh one after ``recycle_after`` runs, so what a run leaks dies with its child.
+    Uses ``subprocess`` and two pipes (not ``multiprocessing``: Dask workers are daemonic
+    processes and may not have multiprocessing children)."""
+
+    def __init__(self, recycle_after: int):
+        self.recycle_after, self.proc, self.runs = recycle_after, None, 0
+
+    def _start(self) -> None:
+        import subprocess
+
+        task_r, self._task_w = os.pipe()
+        self._answer_r, answer_w = os.pipe()
+        # the child imports what this process can import (a task's function is pickled
+        # by reference to its module)
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "apc_drake.studies.runner", str(task_r), str(answer_w)],
+            pass_fds=(task_r, answer_w), stdin=subprocess.DEVNULL, env=env)
+        os.close(task_r)
+        os.close(answer_w)
+        self.runs = 0
+
+    def close(self) -> None:
+        """End the child (it exits at end of input) and wait for it."""
+        if self.proc is None:
+            return
+        with contextlib.suppress(OSError):
+            os.close(self._task_w)
+        try:
+            self.proc.wait(timeout=30)
+        except Exception:                               # noqa: BLE001
+            self.proc.kill()
+            self.proc.wait()
+        with contextlib.suppress(OSError):
+            os.close(self._answer_r)
+        self.proc = None
+
+    def call(self, fn, item):
+        """``fn(item)`` in the child; its exception is raised here."""
+        if self.proc is None or self.proc.poll() is not None:
+            self.close()
+            self._start()
+        try:
+            _send(self._task_w, (fn, item))
+            answer = _receive(self._answer_r)
+        except BrokenPipeError:
+            answer = None
+        if answer is None:
+            code = self.proc.wait()
+            self.proc = None
+            raise RunFailedInChild(f"the run's process ended with exit code {code} "
+                                   "before answering")
+        self.runs += 1
+        if self.runs >= self.recycle_after:
+            self.close()
+        if answer[0] == "error":
+            raise answer[1]
+        return answer[1]
+
+
+_run_process: RunProcess | None = None
+
+
+class RecyclingTask:
+    """``fn`` as a Dask task: with ``recycle_after`` > 0 it runs in this worker's
+    :class:`RunProcess` (a fresh one every ``recycle_after`` runs), with 0 in the worker
+    itself; see the module docstring."""
+
+    def __init__(self, fn, recycle_after: int):
+        self.fn, self.recycle_after = fn, recycle_after
+
+    def __call__(self, item):
+        global _run_process
+        if not self.recycle_after:
+            return self.fn(item)
+        if _run_process is None or _run_process.recycle_after != self.recycle_after:
+            if _run_process is not None:
+                _run_process.close()
+            _run_process = RunProcess(self.recycle_after)
+            import atexit
+
+            atexit.register(_run_process.close)
+        return _run_process.call(self.fn, item)
+
+
 class DaskRunner:
     """``with DaskRunner(jobs=2) as runner: runner.map(fn, items, on_result)``; see the
     module docstring.  ``scheduler``: address of an existing Dask scheduler (then
-    ``jobs`` is ignored)."""
+    ``jobs`` is ignored).  ``recycle_after``: runs after which a worker process is
+    replaced (0: never; see the module docstring)."""
 
     def __init__(self, jobs: int = 2, scheduler: str | None = None, progress: bool = True,
-                 label: str = "runs"):
+                 label: str = "runs", recycle_after: int = RECYCLE_AFTER):
         if scheduler is None and jobs < 1:
             raise ValueError(f"jobs must be >= 1, got {jobs}")
+        if recycle_after < 0:
+            raise ValueError(f"recycle_after must be >= 0 (0: never), got {recycle_after}")
         self.jobs, self.scheduler, self.progress, self.label = jobs, scheduler, progress, label
+        self.recycle_after = recycle_after
         self.cluster = self.client = None
 
     def __enter__(self) -> "DaskRunner":
@@ -89,11 +265,10 @@ class DaskRunner:
         if self.scheduler:
             self.client = Client(self.scheduler, timeout="20s")
         else:
-            # Each run leaks about 9 MB of C++ objects in the worker (see the README).
-            # Dask's default memory limit would pause a worker once the leak reaches 80 %
-            # of its share of the machine, and the study would stall (seen at 9.4 GiB);
-            # restarting workers at a limit sent SIGTERM to this process in our tries.
-            # So the embedded workers have no memory limit.
+            # Each run leaks about 9 MB of C++ objects in its worker on Drake 1.51 (see
+            # the README).  Recycling the workers (RecyclingTask) bounds that; Dask's
+            # memory limit would instead pause a worker at 80 % of its share and stall
+            # the study, or kill and restart it mid-run.  So no memory limit.
             self.cluster = LocalCluster(n_workers=self.jobs, threads_per_worker=1,
                                         processes=True, dashboard_address=None,
                                         silence_logs=logging.ERROR, memory_limit=0)
@@ -133,9 +308,10 @@ class DaskRunner:
         futures = {}
         failures = done = 0
         t0 = time.perf_counter()
+        task = RecyclingTask(fn, self.recycle_after)
         try:
             for item in items:
-                futures[self.client.submit(fn, item, pure=False)] = item
+                futures[self.client.submit(task, item, pure=False)] = item
             for future in as_completed(futures):
                 item = futures.pop(future)
                 done += 1
@@ -173,3 +349,7 @@ class DaskRunner:
             print("\r" + text, end="", file=sys.stderr, flush=True)
         elif done == total or done % max(1, total // 20) == 0 or total <= 20:
             print(text, file=sys.stderr, flush=True)
+
+
+if __name__ == "__main__":
+    _child_main(int(sys.argv[1]), int(sys.argv[2]))

@@ -23,7 +23,7 @@ from apc_drake import io as aio
 from apc_drake.analysis.plots import plot_sweep_figures
 from apc_drake.config import ImpedanceConfig, Scenario, dump_scenario, load_scenario, validate
 from apc_drake.scenarios.run import run_to_files, store_files
-from apc_drake.studies.runner import DaskRunner, RunsInterrupted
+from apc_drake.studies.runner import RECYCLE_AFTER, DaskRunner, RunsInterrupted
 
 MASS_FACTORS = (0.1, 1.0, 10.0)
 DAMPING_RATIOS = (0.5, 1.0, 1.5)
@@ -83,7 +83,7 @@ class SweepInterrupted(KeyboardInterrupt):
 
 def run_sweep(base: Scenario, out_dir, jobs: int = 2, progress: bool = True,
               mass_factors=MASS_FACTORS, damping_ratios=DAMPING_RATIOS,
-              scheduler: str | None = None) -> dict:
+              scheduler: str | None = None, recycle_after: int = RECYCLE_AFTER) -> dict:
     """Run every cell on Dask (:class:`apc_drake.studies.runner.DaskRunner`: ``jobs``
     local worker processes, or the cluster at ``scheduler``), write each cell's folder
     as it arrives, then the summary and figures; return ``{Cell: metrics}``.
@@ -132,7 +132,8 @@ def run_sweep(base: Scenario, out_dir, jobs: int = 2, progress: bool = True,
     if todo:
         try:
             with DaskRunner(jobs=min(jobs, len(todo)), scheduler=scheduler,
-                            progress=progress, label="sweep") as runner:
+                            progress=progress, label="sweep",
+                            recycle_after=recycle_after) as runner:
                 runner.map(_run_cell, [(base_yaml, c) for c in todo], on_result, on_failure)
         except RunsInterrupted as exc:
             interrupted = exc.signal_name

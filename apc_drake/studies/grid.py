@@ -1,0 +1,286 @@
+"""A full-factorial grid over any scenario fields, for both controllers, on Dask.
+
+``apc grid SCENARIO --axis 'FIELD: [V1, V2, ...]' [--axis ...]`` runs every combination of
+the axis values (each a YAML value for the dotted scenario field, validated like a
+``--set``) with PAC and with SoTA, on :class:`apc_drake.studies.runner.DaskRunner`, and
+writes
+
+* ``runs/<cell>_<controller>/`` per run: the resolved ``scenario.yaml`` and
+  ``metrics.json`` (``signals.npz`` too with ``keep_signals``);
+* ``grid.csv`` and ``grid.md``: one row per run with the axis values and, on the wall,
+  first contact, contact losses after it, normal-force mean / std / peak-to-peak per
+  steady window, peak force, max pitch, time at a thrust or thrust-rate limit, failed and
+  inaccurate QPs, crash and its reason; and per cell the SoTA / PAC ratio of the steady
+  force standard deviation;
+* ``grid.json``: the axes, the rows and the study's wall time.
+
+Every cell is validated before anything runs; the same command again resumes (runs whose
+folder is complete with the same resolved scenario are not run again); SIGINT / SIGTERM
+stop it with the rows so far written.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import itertools
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from apc_drake import io as aio
+from apc_drake.config import ConfigError, Scenario, dump_scenario, load_scenario
+from apc_drake.studies.runner import RECYCLE_AFTER, DaskRunner, RunsInterrupted
+
+__all__ = ["parse_axis", "cell_overrides", "run_grid", "CONTROLLERS"]
+
+CONTROLLERS = ("pac", "sota")
+
+
+def parse_axis(text: str) -> tuple[str, list]:
+    """``'FIELD: [V1, V2]'`` -> (FIELD, [V1, V2]); a clear error for anything else."""
+    try:
+        node = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"--axis {text!r}: not YAML ({exc})", "--axis") from None
+    if not (isinstance(node, dict) and len(node) == 1):
+        raise ConfigError(f"--axis {text!r}: give one 'FIELD: [VALUE, ...]' per --axis",
+                          "--axis")
+    (field, values), = node.items()
+    if not (isinstance(field, str) and field):
+        raise ConfigError(f"--axis {text!r}: the field must be a dotted scenario path",
+                          "--axis")
+    if not (isinstance(values, list) and values):
+        raise ConfigError(f"--axis {text!r}: {field} needs a non-empty list of values",
+                          field)
+    if len(values) != len({json.dumps(v, sort_keys=True) for v in values}):
+        raise ConfigError(f"--axis {text!r}: {field} repeats a value", field)
+    return field, values
+
+
+def _nested(field: str, value) -> dict:
+    out = value
+    for part in reversed(field.split(".")):
+        out = {part: out}
+    return out
+
+
+def cell_overrides(axes: list[tuple[str, list]]) -> list[dict]:
+    """Every combination of the axis values: ``[{field: value, ...}, ...]``."""
+    fields = [f for f, _ in axes]
+    if len(set(fields)) != len(fields):
+        raise ConfigError(f"--axis: a field is given twice ({fields})", "--axis")
+    return [dict(zip(fields, combo)) for combo in itertools.product(*(v for _, v in axes))]
+
+
+def _short(value) -> str:
+    if isinstance(value, list):
+        value = value[0] if len(set(map(str, value))) == 1 else "-".join(map(str, value))
+    return str(value).replace("/", "_").replace(" ", "")
+
+
+def cell_name(cell: dict) -> str:
+    """A folder name for a cell: its values joined (``0.04_500.0_...``)."""
+    return "__".join(f"{k.split('.')[-1]}={_short(v)}" for k, v in cell.items())
+
+
+def cell_scenario(base_yaml: str, cell: dict, controller: str) -> Scenario:
+    """The scenario of one run: the base, the cell's values, the controller."""
+    snippets = [json.dumps(_nested(f, v)) for f, v in cell.items()]
+    snippets.append(json.dumps({"controller": controller}))
+    return load_scenario(data=base_yaml, overrides=snippets)
+
+
+def _run_one(args):
+    """On a Dask worker: one run; returns (record, files)."""
+    from apc_drake.analysis.signals import signals_bytes
+    from apc_drake.scenarios.run import _simulate, check_scenario
+
+    base_yaml, cell, controller, keep_signals = args
+    s = cell_scenario(base_yaml, cell, controller)
+    check_scenario(s)
+    result = _simulate(s, False, None, None)
+    files = {"scenario.yaml": dump_scenario(s).encode(),
+             "metrics.json": aio.json_text(result.metrics).encode()}
+    if keep_signals:
+        files["signals.npz"] = signals_bytes(result.signals)
+    return {"cell": cell, "controller": controller,
+            "metrics": json.loads(files["metrics.json"])}, files
+
+
+def _row(cell: dict, controller: str, m: dict) -> dict:
+    row = {k: v for k, v in cell.items()}
+    row["controller"] = controller
+    for key in ("first_contact_time", "contact_losses", "contact_loss_duration",
+                "peak_force", "max_pitch_deg", "thrust_saturated_fraction",
+                "any_limit_fraction", "qp_failures", "qp_inaccurate", "crashed",
+                "crash_time", "crash_reason", "tracking_error_max"):
+        row[key] = m.get(key)
+    for i, w in enumerate(m.get("steady_windows") or []):
+        row[f"w{i + 1}_force_mean"] = w["normal_force_mean"]
+        row[f"w{i + 1}_force_std"] = w["normal_force_std"]
+        row[f"w{i + 1}_force_p2p"] = w["normal_force_peak_to_peak"]
+    return row
+
+
+def _done(folder: Path, scenario_yaml: str) -> dict | None:
+    if not aio.is_complete(folder):
+        return None
+    try:
+        if (folder / "scenario.yaml").read_text() != scenario_yaml:
+            return None
+        return json.loads((folder / "metrics.json").read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def run_grid(base: Scenario, axes: list[tuple[str, list]], out_dir, jobs: int = 2,
+             scheduler: str | None = None, keep_signals: bool = False,
+             progress: bool = True, recycle_after: int = RECYCLE_AFTER,
+             controllers=CONTROLLERS) -> list[dict]:
+    """Run the grid (see the module docstring); returns the rows, one per run."""
+    if not axes:
+        raise ConfigError("--axis: give at least one axis", "--axis")
+    cells = cell_overrides(axes)
+    base_yaml = dump_scenario(base)
+    runs = []
+    for cell in cells:                              # every cell valid before running
+        for c in controllers:
+            runs.append((cell, c, dump_scenario(cell_scenario(base_yaml, cell, c))))
+    out_dir = aio.check_output_folder(out_dir)
+    (out_dir / "runs").mkdir(parents=True, exist_ok=True)
+    lock = aio.take_lock(out_dir / ".lock", f"{out_dir}: another study is writing this folder")
+    try:
+        rows, todo = [], []
+        for cell, c, text in runs:
+            metrics = _done(out_dir / "runs" / f"{cell_name(cell)}_{c}", text)
+            if metrics is not None:
+                rows.append(_row(cell, c, metrics))
+            else:
+                todo.append((base_yaml, cell, c, keep_signals))
+        if progress and rows:
+            print(f"[grid] {len(rows)} of {len(runs)} runs already complete in {out_dir}; "
+                  f"running the other {len(todo)}", file=sys.stderr, flush=True)
+        aio.write_text(out_dir / "scenario.yaml", base_yaml)
+        failed: dict = {}
+
+        def on_result(item, value):
+            record, files = value
+            name = f"{cell_name(record['cell'])}_{record['controller']}"
+            store_files(out_dir / "runs" / name, files,
+                        {"cell": record["cell"], "controller": record["controller"]},
+                        lock=False)
+            rows.append(_row(record["cell"], record["controller"], record["metrics"]))
+
+        def on_failure(item, message):
+            _, cell, c, _ = item
+            failed[f"{cell_name(cell)}_{c}"] = message
+            if progress:
+                print(f"[grid] {cell_name(cell)} {c}: FAILED: {message}", file=sys.stderr,
+                      flush=True)
+
+        from apc_drake.scenarios.run import store_files
+
+        t0 = time.perf_counter()
+        interrupted = None
+        if todo:
+            try:
+                with DaskRunner(jobs=jobs, scheduler=scheduler, progress=progress,
+                                label="grid", recycle_after=recycle_after) as runner:
+                    runner.map(_run_one, todo, on_result, on_failure)
+            except RunsInterrupted as exc:
+                interrupted = exc.signal_name
+        wall = time.perf_counter() - t0
+        order = {(json.dumps(cell, sort_keys=True), c): i for i, (cell, c, _) in enumerate(runs)}
+        rows.sort(key=lambda r: order[(json.dumps({f: r[f] for f, _ in axes}, sort_keys=True),
+                                       r["controller"])])
+        write_grid(rows, axes, out_dir, wall, failed, interrupted, len(runs))
+        if interrupted:
+            raise RunsInterrupted(interrupted)
+        return rows
+    finally:
+        os.close(lock)
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return f"{v:.3g}"
+    if isinstance(v, list):
+        return _short(v)
+    return str(v)
+
+
+def write_grid(rows, axes, out_dir: Path, wall: float, failed: dict, interrupted,
+               total: int) -> None:
+    """grid.csv, grid.md and grid.json (see the module docstring)."""
+    fields = [f for f, _ in axes]
+    keys = []
+    for r in rows:
+        keys += [k for k in r if k not in keys]
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=keys)
+    writer.writeheader()
+    for r in rows:
+        writer.writerow({k: (_short(v) if isinstance(v, list) else v) for k, v in r.items()})
+    aio.write_text(out_dir / "grid.csv", buf.getvalue())
+
+    windows = sorted({int(k[1:].split("_")[0]) for r in rows for k in r
+                      if k.startswith("w") and k.endswith("_force_std")})
+    head = [f.split(".")[-1] for f in fields] + ["ctrl", "losses", "peak N"]
+    head += [f"w{i} mean / std / p2p N" for i in windows]
+    head += ["max pitch deg", "at a limit", "QP failed / inacc.", "crashed"]
+    lines = [f"# Grid over {', '.join(fields)}", "",
+             f"{len(rows)} of {total} runs in {wall:.0f} s"
+             + (f"; interrupted by {interrupted}" if interrupted else "")
+             + (f"; {len(failed)} failed: {', '.join(sorted(failed))}" if failed else ""), "",
+             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        cells = [_fmt(r[f]) for f in fields] + [r["controller"], _fmt(r["contact_losses"]),
+                                                _fmt(r["peak_force"])]
+        for i in windows:
+            cells.append(" / ".join(_fmt(r.get(f"w{i}_force_{q}")) for q in ("mean", "std", "p2p")))
+        crash = "no" if not r["crashed"] else f"{r['crash_reason']} at {r['crash_time']:.2f} s"
+        cells += [_fmt(r["max_pitch_deg"]),
+                  f"{100 * (r['any_limit_fraction'] or 0):.1f} %",
+                  f"{r['qp_failures']} / {r['qp_inaccurate']}", crash]
+        lines.append("| " + " | ".join(cells) + " |")
+    ratios = _std_ratios(rows, fields, windows)
+    if ratios:
+        lines += ["", "Per cell, SoTA / PAC steady normal-force std "
+                      "(> 1: the baseline rings more):", "",
+                  "| " + " | ".join([f.split(".")[-1] for f in fields]
+                                    + [f"w{i}" for i in windows]) + " |",
+                  "|" + "---|" * (len(fields) + len(windows))]
+        for cell, values in ratios:
+            lines.append("| " + " | ".join([_fmt(cell[f]) for f in fields]
+                                           + [_fmt(v) for v in values]) + " |")
+    aio.write_text(out_dir / "grid.md", "\n".join(lines) + "\n")
+    aio.write_json(out_dir / "grid.json", {"axes": [[f, v] for f, v in axes], "rows": rows,
+                                           "wall_time": wall, "failed": failed,
+                                           "interrupted": interrupted})
+
+
+def _std_ratios(rows, fields, windows):
+    by = {}
+    for r in rows:
+        by.setdefault(json.dumps({f: r[f] for f in fields}, sort_keys=True), {})[
+            r["controller"]] = r
+    out = []
+    for key, pair in by.items():
+        if "pac" in pair and "sota" in pair:
+            values = []
+            for i in windows:
+                a, b = pair["pac"].get(f"w{i}_force_std"), pair["sota"].get(f"w{i}_force_std")
+                values.append(b / a if a and b is not None and np.isfinite(a) and a > 0
+                              else None)
+            out.append((json.loads(key), values))
+    return out
