@@ -248,6 +248,13 @@ def cmd_report(args) -> int:
     return 0
 
 
+def cmd_compare(args) -> int:
+    from apc_drake.analysis.report import compare_report
+
+    print(f"wrote {compare_report(args.runs, args.out)}")
+    return 0
+
+
 def cmd_capacity(args) -> int:
     from apc_drake.hexarotor.allocation import (RobotModel, allocation_condition_number,
                                                 push_capacity)
@@ -343,6 +350,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("report", help="write report.md for run or sweep folders")
     p.add_argument("folders", nargs="+", type=Path, help="results folders")
     p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("compare", help="wall runs side by side: Fig. 8 and 9 and a metrics "
+                                       "table (compare.md)")
+    p.add_argument("runs", nargs="+", type=Path, metavar="RUN_DIR",
+                   help="results folders of wall runs (first: the reference for ratios)")
+    p.add_argument("--out", type=Path, required=True, help="folder for the figures and page")
+    p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("capacity", help="allocation conditioning and push capacity of the robot")
     _add_scenario_args(p)

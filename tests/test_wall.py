@@ -96,6 +96,18 @@ def test_wall_scenario_metrics_and_report(tmp_path):
     assert "first_contact_time" in report and "fig8_wall.png" in report
     assert "```yaml" in report
     assert json.loads((tmp_path / "wall" / "metrics.json").read_text())["crashed"] is False
+    # apc compare: the same run twice side by side, then a folder that is not a run
+    from apc_drake.analysis.report import compare_report
+    from apc_drake.config import ConfigError
+
+    page = compare_report([tmp_path / "wall", tmp_path / "wall"], tmp_path / "cmp").read_text()
+    assert (tmp_path / "cmp" / "fig8_side_by_side.png").is_file()
+    assert (tmp_path / "cmp" / "fig9_side_by_side.png").is_file()
+    std = f"{window['normal_force_std']:.4f}"
+    assert page.count(std) == 2 and "| std / first run's, 3.0-5.0 s | 1.00 | 1.00 |" in page
+    assert f"| contact losses after first contact | {m['contact_losses']} |" in page
+    with pytest.raises(ConfigError, match="not a run folder"):
+        compare_report([tmp_path / "cmp"], tmp_path / "cmp2")
 
 
 def test_airframe_touching_the_wall_ends_the_run():

@@ -189,17 +189,14 @@ def _shade_contact(ax, t, in_contact):
         ax.axvspan(t[a], t[min(b, len(t) - 1)], color="0.85", lw=0, zorder=0)
 
 
-def plot_wall(scenario, signals: dict, out_dir) -> list[Path]:
-    """Fig. 8 (reference, modified reference, pitch, normal force, thrusts, contact shaded)
-    and Fig. 9 (the NMPC's predicted modified reference and position at successive
-    instants)."""
-    out_dir = Path(out_dir)
+def _draw_fig8(ax, scenario, signals: dict, legends: bool = True) -> None:
+    """Fig. 8 of one run into 4 axes: reference and modified reference with the tool tip
+    and the wall face, pitch, normal force, thrusts (contact shaded)."""
     st, ref, f, th = signals["state"], signals["reference"], signals["force"], signals["thrust"]
     n = min(len(st.t), len(ref.t), len(f.t))
     t = st.t[:n]
     normal = -f.data[:n, 0]
     contact = normal > CONTACT_THRESHOLD
-    fig, ax = subplots(4, 1, figsize=(8, 10), sharex=True)
     for a in ax:
         _shade_contact(a, t, contact)
     ax[0].plot(t, ref.data[:n, REF.p.start], "k:", label="reference $p_{r,x}$")
@@ -210,7 +207,6 @@ def plot_wall(scenario, signals: dict, out_dir) -> list[Path]:
     ax[0].plot(t, st.col("p_WE_x")[:n], color="tab:blue", label="tool tip $p_x$")
     ax[0].axhline(scenario.wall.face_x, color="tab:brown", lw=1.0, label="wall face")
     ax[0].set_ylabel("x (m)")
-    ax[0].legend(fontsize=8)
     ax[1].plot(t, np.rad2deg(pitch_angles(st.data[:n, 6:10])))
     ax[1].set_ylabel("pitch (deg)")
     ax[2].plot(t, normal)
@@ -222,33 +218,78 @@ def plot_wall(scenario, signals: dict, out_dir) -> list[Path]:
     ax[3].axhline(r.thrust_max, color="k", ls=":", lw=0.8)
     ax[3].set_ylabel("thrust (N)")
     ax[3].set_xlabel("t (s)  (shaded: in contact)")
-    ax[3].legend(fontsize=7, ncol=3)
+    if legends:
+        ax[0].legend(fontsize=8)
+        ax[3].legend(fontsize=7, ncol=3)
+
+
+def _draw_fig9(ax, scenario, signals: dict) -> bool:
+    """Fig. 9 of one run into one axis: the predicted position (solid) and predicted
+    modified reference (dashed) over the horizon at successive instants.  False when
+    the run logged no prediction."""
+    if "prediction" not in signals:
+        return False
+    pred, ref = signals["prediction"], signals["reference"]
+    N = scenario.nmpc.num_intervals
+    h = scenario.nmpc.interval
+    width = pred.data.shape[1] // (N + 1)
+    instants = [x for x in (1.0, 1.5, 2.0, 3.0, 12.0, 12.5, 13.0, 14.0) if x < pred.t[-1]]
+    for k, t0 in enumerate(instants):
+        i = int(np.argmin(np.abs(pred.t - t0)))
+        rows = pred.data[i].reshape(N + 1, width)
+        tt = pred.t[i] + h * np.arange(N + 1)
+        j = int(np.argmin(np.abs(ref.t - pred.t[i])))
+        p_r = ref.data[j].reshape(N + 1, REF.size)[:, REF.p.start]
+        color = f"C{k % 10}"
+        ax.plot(tt, rows[:, X.p.start], "-", color=color, label=f"t = {pred.t[i]:.1f} s")
+        ax.plot(tt, p_r + rows[:, X.size], "--", color=color)
+    ax.axhline(scenario.wall.face_x, color="tab:brown", lw=1.0)
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("x (m)")
+    ax.legend(fontsize=8, ncol=2)
+    return True
+
+
+def plot_wall(scenario, signals: dict, out_dir) -> list[Path]:
+    """Fig. 8 (reference, modified reference, pitch, normal force, thrusts, contact shaded)
+    and Fig. 9 (the NMPC's predicted modified reference and position at successive
+    instants)."""
+    out_dir = Path(out_dir)
+    fig, ax = subplots(4, 1, figsize=(8, 10), sharex=True)
+    _draw_fig8(ax, scenario, signals)
     fig.suptitle(f"Fig. 8: wall push, controller {scenario.controller}")
     paths = [out_dir / "fig8_wall.png"]
     save_figure(fig, paths[0])
-    if "prediction" in signals:
-        pred = signals["prediction"]
-        N = scenario.nmpc.num_intervals
-        h = scenario.nmpc.interval
-        width = pred.data.shape[1] // (N + 1)
-        instants = [x for x in (1.0, 1.5, 2.0, 3.0, 12.0, 12.5, 13.0, 14.0)
-                    if x < pred.t[-1]]
-        fig, ax = subplots(1, 1, figsize=(9, 5))
-        for k, t0 in enumerate(instants):
-            i = int(np.argmin(np.abs(pred.t - t0)))
-            rows = pred.data[i].reshape(N + 1, width)
-            tt = pred.t[i] + h * np.arange(N + 1)
-            j = int(np.argmin(np.abs(ref.t - pred.t[i])))
-            p_r = ref.data[j].reshape(N + 1, REF.size)[:, REF.p.start]
-            color = f"C{k % 10}"
-            ax.plot(tt, rows[:, X.p.start], "-", color=color, label=f"t = {pred.t[i]:.1f} s")
-            ax.plot(tt, p_r + rows[:, X.size], "--", color=color)
-        ax.axhline(scenario.wall.face_x, color="tab:brown", lw=1.0)
-        ax.set_xlabel("t (s)")
-        ax.set_ylabel("x (m)")
+    fig, ax = subplots(1, 1, figsize=(9, 5))
+    if _draw_fig9(ax, scenario, signals):
         ax.set_title("Fig. 9: predicted position (solid) and predicted modified reference "
                      "(dashed) over the horizon")
-        ax.legend(fontsize=8, ncol=2)
         paths.append(out_dir / "fig9_prediction.png")
+        save_figure(fig, paths[-1])
+    return paths
+
+
+def plot_wall_side_by_side(runs, out_dir) -> list[Path]:
+    """Fig. 8 and Fig. 9 of several wall runs side by side, one column per run, with
+    shared axes: ``runs`` is a list of (label, scenario, signals)."""
+    out_dir = Path(out_dir)
+    cols = len(runs)
+    fig, ax = subplots(4, cols, figsize=(6 * cols, 10), sharex=True, sharey="row",
+                       squeeze=False)
+    for c, (label, scenario, signals) in enumerate(runs):
+        _draw_fig8(ax[:, c], scenario, signals, legends=(c == 0))
+        ax[0, c].set_title(label)
+    fig.suptitle("Fig. 8: wall push")
+    paths = [out_dir / "fig8_side_by_side.png"]
+    save_figure(fig, paths[0])
+    fig, ax = subplots(1, cols, figsize=(7 * cols, 5), sharey=True, squeeze=False)
+    drawn = [_draw_fig9(ax[0, c], scenario, signals)
+             for c, (label, scenario, signals) in enumerate(runs)]
+    for c, (label, _, _) in enumerate(runs):
+        ax[0, c].set_title(label)
+    if any(drawn):
+        fig.suptitle("Fig. 9: predicted position (solid) and predicted modified reference "
+                     "(dashed) over the horizon")
+        paths.append(out_dir / "fig9_side_by_side.png")
         save_figure(fig, paths[-1])
     return paths

@@ -76,3 +76,73 @@ def write_report(folder) -> Path:
     path = folder / "report.md"
     aio.write_text(path, text)
     return path
+
+
+WALL_ROWS = (("first contact (s)", "first_contact_time"),
+             ("contact losses after first contact", "contact_losses"),
+             ("time out of contact after first contact (s)", "contact_loss_duration"),
+             ("peak normal force (N)", "peak_force"),
+             ("max pitch (deg)", "max_pitch_deg"),
+             ("time at a thrust limit", "thrust_saturated_fraction"),
+             ("time at a thrust or thrust-rate limit", "any_limit_fraction"),
+             ("failed QPs", "qp_failures"), ("inaccurate QPs", "qp_inaccurate"),
+             ("crashed", "crashed"), ("crash reason", "crash_reason"),
+             ("crash time (s)", "crash_time"))
+
+
+def _window(metrics: dict, i: int):
+    windows = metrics.get("steady_windows") or []
+    return windows[i] if i < len(windows) else None
+
+
+def compare_report(run_dirs, out_dir) -> Path:
+    """``apc compare``: wall runs (results folders with signals) side by side: Fig. 8 and
+    Fig. 9 in one figure each (``fig8_side_by_side.png``, ``fig9_side_by_side.png``) and
+    ``compare.md``, a table of the wall metrics per run with, per steady window, the
+    normal-force mean / std / peak-to-peak and each run's std over the first run's.
+    Returns the page's path."""
+    from apc_drake.analysis.plots import plot_wall_side_by_side
+    from apc_drake.analysis.signals import load_signals
+    from apc_drake.config import ConfigError, load_scenario
+
+    runs, metrics = [], []
+    for d in map(Path, run_dirs):
+        for name in ("scenario.yaml", "metrics.json", "signals.npz"):
+            if not (d / name).is_file():
+                raise ConfigError(f"{d}: not a run folder with signals (no {name}); "
+                                  "`apc run` writes one, `apc grid --keep-signals` too", str(d))
+        scenario = load_scenario(d / "scenario.yaml")
+        if not scenario.wall.enabled:
+            raise ConfigError(f"{d}: not a wall run (wall.enabled is false)", str(d))
+        runs.append((f"{d.name} ({scenario.controller})", scenario,
+                     load_signals(d / "signals.npz")))
+        metrics.append(json.loads((d / "metrics.json").read_text()))
+    out_dir = aio.check_output_folder(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    pngs = plot_wall_side_by_side(runs, out_dir)
+    labels = [label for label, _, _ in runs]
+    lines = ["# Wall runs side by side", "", "| | " + " | ".join(labels) + " |",
+             "|---|" + "---|" * len(runs)]
+    for title, key in WALL_ROWS:
+        values = []
+        for m in metrics:
+            v = m.get(key)
+            if key.endswith("_fraction") and isinstance(v, float):
+                v = f"{100 * v:.1f} %"
+            values.append("-" if v is None else _fmt(v))
+        lines.append(f"| {title} | " + " | ".join(values) + " |")
+    n_windows = max(len(m.get("steady_windows") or []) for m in metrics)
+    for i in range(n_windows):
+        ws = [_window(m, i) for m in metrics]
+        first = next((w for w in ws if w), None)
+        span = f"{first['start']:.1f}-{first['end']:.1f} s" if first else f"window {i + 1}"
+        lines.append(f"| steady force {span}: mean / std / p2p (N) | " + " | ".join(
+            f"{w['normal_force_mean']:.3f} / {w['normal_force_std']:.4f} / "
+            f"{w['normal_force_peak_to_peak']:.3f}" if w else "-" for w in ws) + " |")
+        base = ws[0]["normal_force_std"] if ws[0] else None
+        lines.append(f"| std / first run's, {span} | " + " | ".join(
+            f"{w['normal_force_std'] / base:.2f}" if (w and base) else "-" for w in ws) + " |")
+    lines += ["", "## Figures", ""] + [f"![{p.stem}]({p.name})" for p in pngs]
+    page = out_dir / "compare.md"
+    aio.write_text(page, "\n".join(lines) + "\n")
+    return page
