@@ -372,6 +372,11 @@ class MismatchConfig:
     ``thrust_scale - 1``."""
 
 
+CONTACT_MODELS = ("point", "hydroelastic_with_fallback")
+"""The plant contact models a scenario may use: point contact (the default), or the tool
+tip as a compliant hydroelastic sphere against the rigid hydroelastic wall
+(``models/hexarotor.sdf``), with point contact for the rest."""
+
 UNCERTAIN_FIELDS = ("mismatch.mass_scale", "mismatch.inertia_scale", "mismatch.com_offset",
                     "mismatch.tool_offset", "mismatch.thrust_scale", "sensors.mocap.latency",
                     "simulation.control_delay", "simulation.rotor_time_constant",
@@ -741,10 +746,10 @@ def validate(s: Scenario) -> Scenario:
               0.0)
     _one_of("simulation.plant.contact_surface_representation",
             sim.plant.contact_surface_representation, ("triangle", "polygon"))
-    if sim.plant.contact_model != "point":
-        raise ConfigError("simulation.plant.contact_model: only 'point' is supported (the "
-                          f"tool-force readout uses point-pair results), got "
-                          f"{sim.plant.contact_model!r}")
+    if sim.plant.contact_model not in CONTACT_MODELS:
+        raise ConfigError(f"simulation.plant.contact_model: one of {list(CONTACT_MODELS)}"
+                          " (strict 'hydroelastic' has no fallback for the airframe's "
+                          f"box), got {sim.plant.contact_model!r}")
     if not (np.isfinite(s.wall.tip_stiffness) and 0.0 <= s.wall.tip_stiffness <= 1e9):
         raise ConfigError(f"wall.tip_stiffness: must be in [0, 1e9] N/m (0: the model's "
                           f"value), got {s.wall.tip_stiffness}")

@@ -47,6 +47,7 @@ def test_defaults_validate_and_round_trip():
     ("{simulation: {duration: 0.0}}", "simulation.duration"),
     ("{simulation: {plant: {time_step: 0.003}}}", "simulation.plant.time_step"),
     ("{simulation: {plant: {contact_model: hydroelastic}}}", "simulation.plant.contact_model"),
+    ("{simulation: {plant: {contact_model: soft}}}", "simulation.plant.contact_model"),
     ("{reference: {waypoints: [[1.0, 0, 0, 1], [0.5, 0, 0, 1]]}}", "reference.waypoints[1]"),
     ("{reference: {waypoints: [[1.0, 0, 0]]}}", "reference.waypoints[0]"),
     ("{external_force: {force: [1.0, .nan, 0.0]}}", "external_force.force"),

@@ -21,11 +21,13 @@ from conftest import ROOT
 WALL = ROOT / "diagrams" / "wall_push.yaml"
 
 
-def _static_push(push_force: float, gap: float = 0.002, duration: float = 3.0):
+def _static_push(push_force: float, gap: float = 0.002, duration: float = 3.0,
+                 contact_model: str = "point"):
     """Open-loop rotors set to hover + push_force along +x_W; the tip starts ``gap`` from
     the wall.  Returns (times, tip x, contact force on the tool, FT wrench)."""
     scenario = load_scenario(WALL, overrides=[
-        "{simulation: {initial_position: [%r, 0.0, 1.0]}}" % (0.45 - 0.4 - gap)])
+        "{simulation: {initial_position: [%r, 0.0, 1.0]}}" % (0.45 - 0.4 - gap),
+        "{simulation: {plant: {contact_model: %s}}}" % contact_model])
     G_f, G_tau = allocation_matrices(scenario.robot)
     gamma = hover_thrusts(scenario.robot) + np.linalg.solve(
         np.vstack([G_f, G_tau]), [push_force, 0, 0, 0, 0, 0])
@@ -33,7 +35,8 @@ def _static_push(push_force: float, gap: float = 0.002, duration: float = 3.0):
     sim = scenario.simulation
     hx = add_hexarotor_plant(builder, scenario.robot, sim.plant, scenario.wall,
                              sim.initial_position, sim.initial_yaw_deg, initial_thrust=gamma)
-    contact = builder.AddSystem(ToolContactForce(hx.tool_tip.index()))
+    contact = builder.AddSystem(ToolContactForce(
+        hx.tool_tip.index(), hx.plant.GetCollisionGeometriesForBody(hx.tool_tip)))
     builder.Connect(hx.plant.get_contact_results_output_port(), contact.get_input_port(0))
     diagram = builder.Build()
     simulator = Simulator(diagram)
@@ -51,6 +54,38 @@ def _static_push(push_force: float, gap: float = 0.002, duration: float = 3.0):
         ft = hx.ft_wrench.get_output_port().Eval(hx.ft_wrench.GetMyContextFromRoot(ctx))
         rows.append(np.r_[t, p_tip[0], f, ft])
     return np.array(rows), scenario
+
+
+def test_hydroelastic_tip_pushes_as_its_pressure_field_says():
+    """The tip as a compliant hydroelastic sphere (modulus E, radius R) on the rigid
+    wall: the tool force read from the hydroelastic contact surfaces balances the push,
+    the FT joint agrees, and the penetration is the one of Drake's pressure field
+    p = E (1 - r/R) integrated over the contact disk by hand,
+    F(d) = E (pi a^2 - 2 pi (R^3 - (R - d)^3) / (3 R)), a^2 = R^2 - (R - d)^2."""
+    from scipy.optimize import brentq
+
+    E, R = 5.0e6, 0.015                              # models/hexarotor.sdf
+
+    def force(d):
+        h = R - d
+        return E * (np.pi * (R**2 - h**2) - 2 * np.pi * (R**3 - h**3) / (3 * R))
+
+    depth = {}
+    for push in (1.0, 5.0):
+        rows, scenario = _static_push(push, contact_model="hydroelastic_with_fallback")
+        t, x_tip, f, ft = rows[:, 0], rows[:, 1], rows[:, 2:5], rows[:, 5:11]
+        steady = t > 2.0
+        np.testing.assert_allclose(-f[steady, 0], push, atol=0.02)
+        m_tip = scenario.sensors.ft.tool_mass
+        np.testing.assert_allclose(ft[steady, 3:], -f[steady] + [0, 0, m_tip * GRAVITY],
+                                   atol=0.05)
+        depth[push] = np.mean(x_tip[steady]) - 0.45
+    expected = {p: brentq(lambda d: force(d) - p, 1e-9, R) for p in depth}
+    # the field lives on a tessellated sphere (mesh_resolution_hint 3 mm) whose faces lie
+    # about 0.1 mm inside the true sphere: that offsets both depths alike, so compare
+    # how much deeper 5 N pushes than 1 N (measured 0.311 against 0.312 mm)
+    assert depth[5.0] - depth[1.0] == pytest.approx(expected[5.0] - expected[1.0], rel=0.05)
+    assert 0.0 < depth[1.0] - expected[1.0] < 0.2e-3
 
 
 def test_static_push_gives_the_pushed_force():

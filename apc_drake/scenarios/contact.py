@@ -21,13 +21,15 @@ class ToolContactForce(LeafSystem):
         - force
 
     ``force`` (3, N, W): the total environment force on the tool tip (f_c of the model).
-    Reads point-pair contact results (the scenarios use point contact; config
-    validation rejects the other contact models).
+    Reads the point-pair contact results of the tool body and, for hydroelastic contact,
+    the contact surfaces that involve one of ``tool_geometries`` (the tip's collision
+    GeometryIds): ``F_Ac_W`` acts on the body of the surface's geometry M.
     """
 
-    def __init__(self, tool_body_index):
+    def __init__(self, tool_body_index, tool_geometries=()):
         super().__init__()
         self._tool = tool_body_index
+        self._geometries = frozenset(tool_geometries)
         self.DeclareAbstractInputPort("contact_results", Value(ContactResults()))
         self.DeclareVectorInputPort("external_force", 3)
         self.DeclareVectorOutputPort("force", 3, self._calc)
@@ -41,6 +43,13 @@ class ToolContactForce(LeafSystem):
                 f += info.contact_force()
             elif info.bodyA_index() == self._tool:
                 f -= info.contact_force()
+        for i in range(results.num_hydroelastic_contacts()):
+            info = results.hydroelastic_contact_info(i)
+            surface = info.contact_surface()
+            if surface.id_M() in self._geometries:       # F_Ac_W acts on M's body
+                f += info.F_Ac_W().translational()
+            elif surface.id_N() in self._geometries:
+                f -= info.F_Ac_W().translational()
         return f
 
     def _calc(self, context, output):

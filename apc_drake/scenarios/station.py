@@ -100,8 +100,8 @@ def make_hexarotor_station(scenario: Scenario, meshcat=None):
         np.asarray(robot.tool_offset, float) + np.asarray(scenario.mismatch.tool_offset)))
     builder.Connect(plant.get_state_output_port(), true_state.get_input_port())
     if scenario.wall.enabled:
-        true_force = builder.AddNamedSystem("true_force",
-                                            ToolContactForce(hx.tool_tip.index()))
+        true_force = builder.AddNamedSystem("true_force", ToolContactForce(
+            hx.tool_tip.index(), plant.GetCollisionGeometriesForBody(hx.tool_tip)))
         builder.Connect(plant.get_contact_results_output_port(),
                         true_force.GetInputPort("contact_results"))
         builder.ConnectInput(force_in, true_force.GetInputPort("external_force"))
