@@ -261,6 +261,10 @@ class FtConfig:
     """Butterworth order."""
     deadband: float = 0.2
     """Deadband half-width per axis after the filter (N)."""
+    latency: float = 0.0
+    """Time from a sample to its reading at the signal chain (s; a whole number of
+    sample periods): the sensor's internal filtering and its bus.  0 by default: the
+    paper gives none; a few ms is typical of a serial or EtherCAT FT sensor."""
     tool_mass: float = 0.02
     """Mass of the tool tip beyond the sensor (kg), whose weight the force path removes
     with the estimated attitude (a calibration value; the SDF's ``tool_tip`` link)."""
@@ -379,6 +383,7 @@ tip as a compliant hydroelastic sphere against the rigid hydroelastic wall
 
 UNCERTAIN_FIELDS = ("mismatch.mass_scale", "mismatch.inertia_scale", "mismatch.com_offset",
                     "mismatch.tool_offset", "mismatch.thrust_scale", "sensors.mocap.latency",
+                    "sensors.ft.latency",
                     "simulation.control_delay", "simulation.rotor_time_constant",
                     "wall.face_x", "external_force.force")
 """The fields an ``uncertainty`` entry may draw: the plant side only, so that the
@@ -547,7 +552,7 @@ def estimated_cost(s: "Scenario") -> dict:
                       + ((N + 1) * 28 / 0.1 if s.controller != "none" else 0.0))
     delays = 8.0 * 9 * sim.control_delay / max(sim.plant.time_step, 1e-12)
     if uses_estimation(s):
-        delays += 8.0 * 9 * se.mocap.latency / 1e-3
+        delays += 8.0 * 9 * se.mocap.latency / 1e-3 + 8.0 * 6 * se.ft.latency * se.ft.rate
     return {"events": T * sum(rates.values()), "rates": rates,
             "memory": qp + logs + delays, "qp": qp, "logs": logs, "delays": delays}
 
@@ -668,11 +673,18 @@ def validate(s: Scenario) -> Scenario:
     for name in ("imu.gyro_bias_random_walk", "imu.accel_bias_random_walk",
                  "imu.gyro_bias_initial", "imu.accel_bias_initial", "mocap.position_noise",
                  "mocap.attitude_noise", "mocap.latency", "ft.force_noise", "ft.torque_noise",
-                 "ft.deadband"):
+                 "ft.deadband", "ft.latency"):
         group, field = name.split(".")
         v = getattr(getattr(se, group), field)
         if not (np.isfinite(v) and v >= 0):
             raise ConfigError(f"sensors.{name}: must be finite and >= 0, got {v}")
+    if se.ft.latency > 1.0:
+        raise ConfigError(f"sensors.ft.latency: must be at most 1 s, got {se.ft.latency}")
+    ft_steps = se.ft.latency * se.ft.rate
+    if abs(ft_steps - round(ft_steps)) > 1e-6:
+        raise ConfigError(f"sensors.ft.latency: must be a whole number of sample periods "
+                          f"(1 / sensors.ft.rate = {1.0 / se.ft.rate:g} s), got "
+                          f"{se.ft.latency:g} s")
     if se.ft.cutoff >= 0.5 * se.ft.rate:
         raise ConfigError(f"sensors.ft.cutoff: must be below the Nyquist frequency "
                           f"{0.5 * se.ft.rate:g} Hz, got {se.ft.cutoff}")

@@ -143,6 +143,8 @@ SNIPPETS = [
     ("{simulator: {integration_scheme: warp}}", "simulator.integration_scheme"),
     ("{simulator: {target_realtime_rate: -1}}", "simulator.target_realtime_rate"),
     ("{simulation: {control_delay: -0.001}}", "simulation.control_delay"),
+    ("{sensors: {ft: {latency: 0.0015}}}", "sensors.ft.latency"),
+    ("{sensors: {ft: {latency: -0.001}}}", "sensors.ft.latency"),
     ("{wall: {tip_stiffness: -1.0}}", "wall.tip_stiffness"),
     ("{wall: {tip_relaxation_time: 2.0}}", "wall.tip_relaxation_time"),
     ("{wall: {tip_stiffness: .inf}}", "wall.tip_stiffness"),

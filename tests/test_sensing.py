@@ -360,3 +360,33 @@ def test_estimator_reinitializes_after_a_jump_of_the_mocap_frame():
     status, err, _ = _drive_estimator(UkfConfig(max_consecutive_rejections=0), accel=0.0,
                                       outage=0.0, jump=0.3)
     assert status["resets"] == 0 and err[-1] > 0.25
+
+
+def test_ft_latency_delivers_each_sample_whole_periods_late():
+    """sensors.ft.latency: the reading with 5 ms of latency is the one without, 5 ms
+    earlier (noise off), and zero before the first sample arrives."""
+    from pydrake.systems.analysis import Simulator
+    from pydrake.systems.framework import DiagramBuilder
+    from pydrake.systems.primitives import Sine
+
+    from apc_drake.config import FtConfig
+    from apc_drake.sensing.ft import make_ft_sensor
+
+    def readings(latency):
+        ft = FtConfig(force_noise=0.0, torque_noise=0.0, latency=latency)
+        builder = DiagramBuilder()
+        source = builder.AddSystem(Sine(np.full(6, 2.0), np.full(6, 7.0), np.arange(6.0), 6))
+        sensor = builder.AddSystem(make_ft_sensor(ft))
+        builder.Connect(source.get_output_port(0), sensor.get_input_port())
+        simulator = Simulator(builder.Build())
+        ctx = simulator.get_mutable_context()
+        out = []
+        for t in np.arange(0.0, 0.1, 0.001) + 0.0005:
+            simulator.AdvanceTo(t)
+            out.append(sensor.get_output_port().Eval(sensor.GetMyContextFromRoot(ctx)).copy())
+        return np.array(out)
+
+    now, late = readings(0.0), readings(0.005)
+    np.testing.assert_allclose(late[5:], now[:-5], atol=1e-12)
+    np.testing.assert_array_equal(late[:5], 0.0)
+    assert np.ptp(now[:, 3]) > 1.0                  # the signal does move

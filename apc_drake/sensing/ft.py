@@ -21,7 +21,8 @@ import numpy as np
 import scipy.signal
 from pydrake.common import RandomDistribution
 from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
-from pydrake.systems.primitives import Adder, LinearSystem, MatrixGain, RandomSource, ZeroOrderHold
+from pydrake.systems.primitives import (Adder, DiscreteTimeDelay, LinearSystem, MatrixGain,
+                                        RandomSource, ZeroOrderHold)
 
 from apc_drake.config import GRAVITY, FtConfig
 from apc_drake.hexarotor.rotation import rotation_matrix_one
@@ -31,10 +32,17 @@ from apc_drake.hexarotor.tool import ESTIMATED_STATE_SIZE
 def make_ft_sensor(ft: FtConfig) -> "Diagram":
     """The FT sensor: input ``wrench`` (6, [torque; force] of the joint reaction in E),
     output ``wrench`` (6, sampled at ``ft.rate`` with noise ``torque_noise``,
-    ``force_noise`` per axis, held between samples)."""
+    ``force_noise`` per axis, held between samples, ``ft.latency`` late: a Drake
+    ``DiscreteTimeDelay`` of whole sample periods, zero before its first sample)."""
     period = 1.0 / ft.rate
     builder = DiagramBuilder()
-    sample = builder.AddNamedSystem("sample", ZeroOrderHold(period, 6))
+    steps = int(round(ft.latency * ft.rate))
+    if steps > 0:       # a delay line samples and holds by itself (a ZOH before it would
+        # add one more period: both update at the same instants)
+        sample = builder.AddNamedSystem("sample_with_latency",
+                                        DiscreteTimeDelay(period, steps, 6))
+    else:
+        sample = builder.AddNamedSystem("sample", ZeroOrderHold(period, 6))
     builder.ExportInput(sample.get_input_port(), "wrench")
     noise = builder.AddNamedSystem("noise", RandomSource(RandomDistribution.kGaussian, 6, period))
     std = builder.AddNamedSystem("noise_std", MatrixGain(np.diag(
