@@ -23,6 +23,15 @@ def test_axes_parse_and_combine():
     s = cell_scenario(dump_scenario(base), cells[-1], "sota")
     assert s.simulation.rotor_time_constant == 0.03 and s.nmpc.weight_attitude == 500.0
     assert s.controller == "sota" and s.wall.face_x == base.wall.face_x
+    # values that are not numbers show by their place on the axis
+    from apc_drake.studies.grid import cell_name
+    slow = [[1.0, 0.40, 0.0, 1.0], [4.0, 0.57, 0.0, 1.0]]
+    fast = [[1.0, 0.40, 0.0, 1.0], [2.0, 0.57, 0.0, 1.0]]
+    axes = [parse_axis("reference.waypoints: %s" % [fast, slow]),
+            parse_axis("impedance.stiffness: [[25.0, 25.0, 25.0], [11.2, 11.2, 11.2]]")]
+    names = {cell_name(c, axes) for c in cell_overrides(axes)}
+    assert names == {f"waypoints={w}__stiffness={k}" for w in ("v1", "v2")
+                     for k in ("25.0", "11.2")}
 
 
 @pytest.mark.parametrize("text, field", [

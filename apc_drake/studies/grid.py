@@ -78,15 +78,29 @@ def cell_overrides(axes: list[tuple[str, list]]) -> list[dict]:
     return [dict(zip(fields, combo)) for combo in itertools.product(*(v for _, v in axes))]
 
 
+def _scalar(value) -> bool:
+    return isinstance(value, (int, float, str, bool))
+
+
 def _short(value) -> str:
-    if isinstance(value, list):
+    if isinstance(value, list) and all(_scalar(v) for v in value):
         value = value[0] if len(set(map(str, value))) == 1 else "-".join(map(str, value))
     return str(value).replace("/", "_").replace(" ", "")
 
 
-def cell_name(cell: dict) -> str:
-    """A folder name for a cell: its values joined (``0.04_500.0_...``)."""
-    return "__".join(f"{k.split('.')[-1]}={_short(v)}" for k, v in cell.items())
+def value_label(axes, field: str, value) -> str:
+    """How a value shows in folder names and tables: itself when it is a number, a
+    word or a list of equal numbers, else ``v<i>`` (its place on the axis)."""
+    if _scalar(value) or (isinstance(value, list) and all(_scalar(v) for v in value)):
+        return _short(value)
+    values = dict(axes)[field]
+    return f"v{values.index(value) + 1}"
+
+
+def cell_name(cell: dict, axes=None) -> str:
+    """A folder name for a cell: ``field=value`` joined by ``__``."""
+    axes = axes or [(f, [v]) for f, v in cell.items()]
+    return "__".join(f"{k.split('.')[-1]}={value_label(axes, k, v)}" for k, v in cell.items())
 
 
 def cell_scenario(base_yaml: str, cell: dict, controller: str) -> Scenario:
@@ -158,7 +172,7 @@ def run_grid(base: Scenario, axes: list[tuple[str, list]], out_dir, jobs: int = 
     try:
         rows, todo = [], []
         for cell, c, text in runs:
-            metrics = _done(out_dir / "runs" / f"{cell_name(cell)}_{c}", text)
+            metrics = _done(out_dir / "runs" / f"{cell_name(cell, axes)}_{c}", text)
             if metrics is not None:
                 rows.append(_row(cell, c, metrics))
             else:
@@ -171,7 +185,7 @@ def run_grid(base: Scenario, axes: list[tuple[str, list]], out_dir, jobs: int = 
 
         def on_result(item, value):
             record, files = value
-            name = f"{cell_name(record['cell'])}_{record['controller']}"
+            name = f"{cell_name(record['cell'], axes)}_{record['controller']}"
             store_files(out_dir / "runs" / name, files,
                         {"cell": record["cell"], "controller": record["controller"]},
                         lock=False)
@@ -179,10 +193,10 @@ def run_grid(base: Scenario, axes: list[tuple[str, list]], out_dir, jobs: int = 
 
         def on_failure(item, message):
             _, cell, c, _ = item
-            failed[f"{cell_name(cell)}_{c}"] = message
+            failed[f"{cell_name(cell, axes)}_{c}"] = message
             if progress:
-                print(f"[grid] {cell_name(cell)} {c}: FAILED: {message}", file=sys.stderr,
-                      flush=True)
+                print(f"[grid] {cell_name(cell, axes)} {c}: FAILED: {message}",
+                      file=sys.stderr, flush=True)
 
         from apc_drake.scenarios.run import store_files
 
@@ -230,7 +244,8 @@ def write_grid(rows, axes, out_dir: Path, wall: float, failed: dict, interrupted
     writer = csv.DictWriter(buf, fieldnames=keys)
     writer.writeheader()
     for r in rows:
-        writer.writerow({k: (_short(v) if isinstance(v, list) else v) for k, v in r.items()})
+        writer.writerow({k: (value_label(axes, k, v) if k in fields else
+                             _short(v) if isinstance(v, list) else v) for k, v in r.items()})
     aio.write_text(out_dir / "grid.csv", buf.getvalue())
 
     windows = sorted({int(k[1:].split("_")[0]) for r in rows for k in r
@@ -244,7 +259,8 @@ def write_grid(rows, axes, out_dir: Path, wall: float, failed: dict, interrupted
              + (f"; {len(failed)} failed: {', '.join(sorted(failed))}" if failed else ""), "",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
-        cells = [_fmt(r[f]) for f in fields] + [r["controller"], _fmt(r["contact_losses"]),
+        cells = [value_label(axes, f, r[f]) for f in fields] + [
+            r["controller"], _fmt(r["contact_losses"]),
                                                 _fmt(r["peak_force"])]
         for i in windows:
             cells.append(" / ".join(_fmt(r.get(f"w{i}_force_{q}")) for q in ("mean", "std", "p2p")))
@@ -261,8 +277,13 @@ def write_grid(rows, axes, out_dir: Path, wall: float, failed: dict, interrupted
                                     + [f"w{i}" for i in windows]) + " |",
                   "|" + "---|" * (len(fields) + len(windows))]
         for cell, values in ratios:
-            lines.append("| " + " | ".join([_fmt(cell[f]) for f in fields]
+            lines.append("| " + " | ".join([value_label(axes, f, cell[f]) for f in fields]
                                            + [_fmt(v) for v in values]) + " |")
+    legend = [f"- {f} {value_label(axes, f, v)}: `{json.dumps(v)}`" for f, vs in axes
+              for v in vs if value_label(axes, f, v).startswith("v")
+              and not (_scalar(v) or isinstance(v, list) and all(_scalar(x) for x in v))]
+    if legend:
+        lines += ["", "Values shown by their place on the axis:", ""] + legend
     aio.write_text(out_dir / "grid.md", "\n".join(lines) + "\n")
     aio.write_json(out_dir / "grid.json", {"axes": [[f, v] for f, v in axes], "rows": rows,
                                            "wall_time": wall, "failed": failed,
