@@ -280,3 +280,25 @@ def _spring_damper_impact(k, c, m, v0):
     r = solve_ivp(rhs, [0.0, 0.2], [0.0, v0], events=released, max_step=1e-5, rtol=1e-9,
                   atol=1e-12)
     return -r.y[1, -1] / v0, r.t[-1]
+
+
+@pytest.mark.slow
+def test_shipped_wall_push_baseline_rings_and_pac_holds(tmp_path):
+    """The README's wall table in brief, on the shipped scenario (base impedance, rotor
+    lag, control and FT latency): both hold contact and the designed mean force in both
+    steady windows, neither crashes, and the baseline's steady force deviates at least 3
+    times more than PAC's (measured: 6.2 and 11.0 times)."""
+    results = {}
+    for controller in ("pac", "sota"):
+        scenario = load_scenario(WALL, overrides=[f"controller: {controller}"])
+        results[controller] = run(scenario, progress=False, plots=False).metrics
+    for controller, m in results.items():
+        assert not m["crashed"], (controller, m["crash_reason"])
+        w1, w2 = m["steady_windows"]
+        assert w1["normal_force_mean"] == pytest.approx(11.2 * 0.12, abs=0.05)
+        assert w2["normal_force_mean"] == pytest.approx(11.2 * 0.20, abs=0.05)
+    pac, sota = results["pac"]["steady_windows"], results["sota"]["steady_windows"]
+    for p, s in zip(pac, sota):
+        assert p["normal_force_std"] < 0.1
+        assert s["normal_force_std"] > 3 * p["normal_force_std"]
+    assert results["sota"]["contact_losses"] > results["pac"]["contact_losses"]
