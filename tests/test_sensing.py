@@ -375,7 +375,7 @@ def test_ft_latency_delivers_each_sample_whole_periods_late():
     def readings(latency):
         ft = FtConfig(force_noise=0.0, torque_noise=0.0, latency=latency)
         builder = DiagramBuilder()
-        source = builder.AddSystem(Sine(np.full(6, 2.0), np.full(6, 7.0), np.arange(6.0), 6))
+        source = builder.AddSystem(Sine(np.full(6, 2.0), np.full(6, 7.0), np.arange(6.0)))
         sensor = builder.AddSystem(make_ft_sensor(ft))
         builder.Connect(source.get_output_port(0), sensor.get_input_port())
         simulator = Simulator(builder.Build())
