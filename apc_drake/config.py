@@ -385,7 +385,8 @@ UNCERTAIN_FIELDS = ("mismatch.mass_scale", "mismatch.inertia_scale", "mismatch.c
                     "mismatch.tool_offset", "mismatch.thrust_scale", "sensors.mocap.latency",
                     "sensors.ft.latency",
                     "simulation.control_delay", "simulation.rotor_time_constant",
-                    "wall.face_x", "external_force.force")
+                    "wall.face_x", "wall.tip_stiffness", "wall.tip_relaxation_time",
+                    "external_force.force")
 """The fields an ``uncertainty`` entry may draw: the plant side only, so that the
 controllers and the estimator keep their nominal models."""
 

@@ -150,3 +150,32 @@ def test_sweep_on_separate_dask_scheduler_and_worker_processes(tmp_path):
                 p.wait(timeout=20)
             except subprocess.TimeoutExpired:
                 p.kill()
+
+
+def test_wall_variant_draws_the_tip_and_the_wall_into_the_plant():
+    """diagrams/robustness_wall.yaml: the tip stiffness, tip relaxation time, rotor lag
+    and wall position are drawn in their stated ranges and reach Drake's plant."""
+    from pydrake.systems.framework import DiagramBuilder
+
+    from apc_drake.hexarotor.plant import add_hexarotor_plant
+
+    base = load_scenario(ROOT / "diagrams" / "robustness_wall.yaml")
+    draws = [draw_sample(base, k)[1] for k in range(200)]
+    k = np.array([d["wall.tip_stiffness"] for d in draws])
+    tau = np.array([d["wall.tip_relaxation_time"] for d in draws])
+    lag = np.array([d["simulation.rotor_time_constant"] for d in draws])
+    assert 1e4 <= k.min() and k.max() <= 3e4 and np.ptp(k) > 1.5e4
+    assert 0.001 <= tau.min() and tau.max() <= 0.010
+    assert 0.02 <= lag.min() and lag.max() <= 0.06
+    s, d = draw_sample(base, 7)
+    sim = s.simulation
+    hx = add_hexarotor_plant(DiagramBuilder(), s.robot, sim.plant, s.wall,
+                             sim.initial_position, sim.initial_yaw_deg)
+    inspector = hx.scene_graph.model_inspector()
+    (tip,) = hx.plant.GetCollisionGeometriesForBody(hx.tool_tip)
+    props = inspector.GetProximityProperties(tip)
+    assert props.GetProperty("material", "point_contact_stiffness") == d["wall.tip_stiffness"]
+    assert props.GetProperty("material", "relaxation_time") == d["wall.tip_relaxation_time"]
+    wall = hx.plant.GetBodyByName("wall")
+    assert hx.plant.EvalBodyPoseInWorld(hx.plant.CreateDefaultContext(),
+                                        wall).translation()[0] == d["wall.face_x"]
