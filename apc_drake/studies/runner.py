@@ -269,8 +269,11 @@ class DaskRunner:
             # the README).  Recycling the workers (RecyclingTask) bounds that; Dask's
             # memory limit would instead pause a worker at 80 % of its share and stall
             # the study, or kill and restart it mid-run.  So no memory limit.
+            # The scheduler's HTTP server always runs (dashboard_address=None does not
+            # stop it in distributed 2026.11): a free local port, so that two studies at
+            # once do not clash on 8787.
             self.cluster = LocalCluster(n_workers=self.jobs, threads_per_worker=1,
-                                        processes=True, dashboard_address=None,
+                                        processes=True, dashboard_address="127.0.0.1:0",
                                         silence_logs=logging.ERROR, memory_limit=0)
             self.client = Client(self.cluster)
             for plugin in _plugins():
