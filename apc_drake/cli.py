@@ -237,6 +237,12 @@ def cmd_report(args) -> int:
     from apc_drake.studies.montecarlo import rewrite_summary
 
     for folder in args.folders:
+        if (Path(folder) / "grid.json").is_file() and (Path(folder) / "grid.md").is_file():
+            # an `apc grid` study: its table is the page
+            page = Path(folder) / "report.md"
+            aio.write_text(page, (Path(folder) / "grid.md").read_text())
+            print(f"wrote {page}")
+            continue
         if (Path(folder) / "montecarlo.json").is_file():
             # a Monte Carlo study: its summary rebuilt from the stored runs is the page
             rewrite_summary(folder)
@@ -347,7 +353,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="render the hexarotor station alone instead of the closed loop")
     p.set_defaults(func=cmd_diagram)
 
-    p = sub.add_parser("report", help="write report.md for run or sweep folders")
+    p = sub.add_parser("report", help="write report.md for run, sweep, Monte Carlo or grid folders")
     p.add_argument("folders", nargs="+", type=Path, help="results folders")
     p.set_defaults(func=cmd_report)
 

@@ -77,3 +77,5 @@ def test_grid_runs_every_cell_for_both_controllers_and_resumes(tmp_path):
     again = run_grid(base, axes, out, jobs=2, progress=False)
     assert (folder / "metrics.json").stat().st_mtime_ns == stamp      # not run again
     assert again == rows
+    assert main(["report", str(out)]) == 0
+    assert (out / "report.md").read_text() == (out / "grid.md").read_text()
