@@ -106,6 +106,10 @@ SMOKE = {
         "mismatch: {mass_scale: 1.08, com_offset: [0.01, 0.0, 0.0], thrust_scale: 0.96}}",
         lambda m, s: s["measured_force"].col("f_x")[-1] < -3.0
         and np.diff(s["state"].col("p_WE_x")[[0, -1]])[0] < -0.02),
+    "robustness_wall.yaml": (  # a drawn wall and tip on top
+        "{simulation: {duration: 2.0}, wall: {face_x: 0.455, tip_stiffness: 1.2e4, "
+        "tip_relaxation_time: 0.008}, mismatch: {mass_scale: 0.93}}",
+        lambda m, s: m["first_contact_time"] is not None and m["peak_force"] > 1.0),
     "wall_push.yaml": ("{simulation: {duration: 2.0}}",
                        lambda m, s: m["first_contact_time"] is not None
                        and m["peak_force"] > 1.0),
