@@ -279,8 +279,9 @@ def bootstrap_interval(values: np.ndarray, statistic=np.median, resamples: int =
 
 def summarize(rows: list[dict]) -> dict:
     """Per controller: runs, success rate, median and 5-95 % range of each summary key
-    (successful runs); paired PAC - SoTA differences of e_p and e_v over the samples where
-    both succeeded, with bootstrap 95 % intervals of the median."""
+    (successful runs); paired PAC - SoTA differences of e_p and e_v (and on the wall of
+    the steady normal-force std and the contact losses) over the samples where both
+    succeeded, with bootstrap 95 % intervals of the median."""
     out = {"controllers": {}, "paired": {}}
     by = {c: [r for r in rows if r["controller"] == c] for c in CONTROLLERS}
     for c, rs in by.items():
@@ -294,9 +295,9 @@ def summarize(rows: list[dict]) -> dict:
     pac = {r["sample"]: r for r in by["pac"] if r["success"]}
     sota = {r["sample"]: r for r in by["sota"] if r["success"]}
     both = sorted(set(pac) & set(sota))
-    for key in ("e_p_rms_window", "e_v_rms_window"):
+    for key in ("e_p_rms_window", "e_v_rms_window", "force_std", "contact_losses"):
         d = np.array([pac[k][key] - sota[k][key] for k in both
-                      if pac[k][key] is not None and sota[k][key] is not None], float)
+                      if pac[k].get(key) is not None and sota[k].get(key) is not None], float)
         if d.size:
             lo, hi = bootstrap_interval(d)
             out["paired"][key] = {"samples": int(d.size), "median": float(np.median(d)),
@@ -338,7 +339,7 @@ def write_summary(rows, out_dir: Path, base: Scenario, samples: int, wall: float
     lines += ["", f"Success: not crashed, within {LOST_DISTANCE:g} m of the reference, the "
               "estimate never degraded, at most half the QPs failed.", "",
               "| controller | runs | success | e_p RMS median (mm) | e_p 5-95 % (mm) | "
-              "e_v RMS median (mm/s) | e_v 5-95 % (mm/s) | force std median (N) | "
+              "e_v RMS median (mm/s) | e_v 5-95 % (mm/s) | force std median (5-95 %) (N) | "
               "contact losses median |", "|---|---|---|---|---|---|---|---|---|"]
     for c, e in info["controllers"].items():
         ep, ev, fs, cl = (e.get(k) for k in ("e_p_rms_window", "e_v_rms_window", "force_std",
@@ -347,52 +348,73 @@ def write_summary(rows, out_dir: Path, base: Scenario, samples: int, wall: float
             f"| {c} | {e['runs']} | {100 * e['success_rate']:.0f} % | "
             f"{mm(ep and ep['median'])} | {mm(ep and ep['p5'])} - {mm(ep and ep['p95'])} | "
             f"{mm(ev and ev['median'])} | {mm(ev and ev['p5'])} - {mm(ev and ev['p95'])} | "
-            f"{'-' if not fs else format(fs['median'], '.3f')} | "
+            f"{_range3(fs)} | "
             f"{'-' if not cl else format(cl['median'], 'g')} |")
     lines += ["", "Paired differences PAC - SoTA (samples where both succeeded; negative: PAC "
               "better), median with a bootstrap 95 % interval:", ""]
+    units = {"e_p_rms_window": (mm, "mm"), "e_v_rms_window": (mm, "mm/s"),
+             "force_std": (lambda v: f"{v:.3f}", "N"),
+             "contact_losses": (lambda v: f"{v:g}", "losses")}
     for key, d in info["paired"].items():
-        unit = "mm" if key.startswith("e_p") else "mm/s"
-        lines.append(f"- {key}: {mm(d['median'])} {unit} [{mm(d['ci95'][0])}, "
-                     f"{mm(d['ci95'][1])}] over {d['samples']} samples; PAC better in "
+        fmt, unit = units[key]
+        lines.append(f"- {key}: {fmt(d['median'])} {unit} [{fmt(d['ci95'][0])}, "
+                     f"{fmt(d['ci95'][1])}] over {d['samples']} samples; PAC lower in "
                      f"{100 * d['pac_better_fraction']:.0f} %")
-    lines += ["", "![e_p per controller](box_e_p.png)", "",
-              "![e_p against each parameter](e_p_vs_parameters.png)", ""]
+    key, label, stem = _plotted(rows)
+    lines += ["", f"![{label} per controller](box_{stem}.png)", "",
+              f"![{label} against each parameter]({stem}_vs_parameters.png)", ""]
     aio.write_text(out_dir / "summary.md", "\n".join(lines))
     _plots(rows, drawn_keys, out_dir)
     return info
 
 
+def _range3(entry) -> str:
+    if not entry:
+        return "-"
+    return f"{entry['median']:.3f} ({entry['p5']:.3f} - {entry['p95']:.3f})"
+
+
+def _plotted(rows) -> tuple[str, str, str]:
+    """What the plots show: e_p (mm) when the runs have a force window, else (a wall
+    study) the steady normal-force std (N).  (key, label, file stem)."""
+    if any(r.get("e_p_rms_window") is not None for r in rows):
+        return "e_p_rms_window", "e_p", "e_p"
+    return "force_std", "steady normal-force std", "force_std"
+
+
 def _plots(rows, drawn_keys, out_dir: Path) -> None:
     colors = {"pac": "tab:blue", "sota": "tab:red"}
+    key, _, stem = _plotted(rows)
+    scale, ylabel = ((1e3, "$e_p$ RMS over the force window (mm)") if key == "e_p_rms_window"
+                     else (1.0, "steady normal-force std (N)"))
     fig, ax = subplots(1, 1, figsize=(5, 4))
-    data = [[1e3 * r["e_p_rms_window"] for r in rows if r["controller"] == c and r["success"]
-             and r["e_p_rms_window"] is not None] for c in CONTROLLERS]
+    data = [[scale * r[key] for r in rows if r["controller"] == c and r["success"]
+             and r.get(key) is not None] for c in CONTROLLERS]
     if all(data):
         ax.boxplot(data)
         ax.set_xticks([1, 2], ["PAC", "SoTA"])
-    ax.set_ylabel("$e_p$ RMS over the force window (mm)")
+    ax.set_ylabel(ylabel)
     ax.set_yscale("log")
-    save_figure(fig, out_dir / "box_e_p.png")
+    save_figure(fig, out_dir / f"box_{stem}.png")
     n = max(1, len(drawn_keys))
     cols = min(3, n)
     nrows = (n + cols - 1) // cols
     fig, axes = subplots(nrows, cols, figsize=(4 * cols, 3 * nrows), squeeze=False)
-    for i, key in enumerate(drawn_keys):
+    for i, param in enumerate(drawn_keys):
         a = axes[i // cols, i % cols]
         for c in CONTROLLERS:
-            pts = [(r[key], 1e3 * r["e_p_rms_window"]) for r in rows
-                   if r["controller"] == c and r["success"] and r["e_p_rms_window"] is not None]
+            pts = [(r[param], scale * r[key]) for r in rows
+                   if r["controller"] == c and r["success"] and r.get(key) is not None]
             if pts:
                 x, y = zip(*pts)
                 a.scatter(x, y, s=8, color=colors[c], label=c)
-        a.set_xlabel(key, fontsize=8)
+        a.set_xlabel(param, fontsize=8)
         a.set_yscale("log")
         if i % cols == 0:
-            a.set_ylabel("$e_p$ (mm)")
+            a.set_ylabel("$e_p$ (mm)" if key == "e_p_rms_window" else "force std (N)")
     if drawn_keys and axes[0, 0].get_legend_handles_labels()[0]:
         axes[0, 0].legend(fontsize=8)
-    save_figure(fig, out_dir / "e_p_vs_parameters.png")
+    save_figure(fig, out_dir / f"{stem}_vs_parameters.png")
 
 
 def deterministic(metrics: dict) -> dict:
