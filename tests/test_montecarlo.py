@@ -179,3 +179,31 @@ def test_wall_variant_draws_the_tip_and_the_wall_into_the_plant():
     wall = hx.plant.GetBodyByName("wall")
     assert hx.plant.EvalBodyPoseInWorld(hx.plant.CreateDefaultContext(),
                                         wall).translation()[0] == d["wall.face_x"]
+
+
+def test_wall_summaries_pair_the_force_std_and_the_contact_losses(tmp_path):
+    """A wall study (no force window: e_p is None) is summarized by the steady-force std
+    and the contact losses, paired per sample, and plotted by the force std."""
+    from apc_drake.studies.montecarlo import summarize, write_summary
+
+    rows = []
+    for k in range(12):
+        for c, std, losses in (("pac", 0.05 + 0.001 * k, 4), ("sota", 0.30 + 0.01 * k, 9)):
+            rows.append({"sample": k, "controller": c, "success": True, "e_p_rms_window": None,
+                         "e_v_rms_window": None, "e_p_max_window": None, "force_std": std,
+                         "contact_losses": losses, "crashed": False,
+                         "wall.face_x": 0.45 + 0.001 * k})
+    info = summarize(rows)
+    d = info["paired"]["force_std"]
+    assert d["samples"] == 12 and d["pac_better_fraction"] == 1.0
+    assert d["median"] == pytest.approx(np.median([0.05 + 0.001 * k - 0.30 - 0.01 * k
+                                                   for k in range(12)]))
+    assert d["ci95"][0] <= d["median"] <= d["ci95"][1]
+    assert info["paired"]["contact_losses"]["median"] == -5
+    assert "e_p_rms_window" not in info["paired"]
+    base = load_scenario(ROOT / "diagrams" / "robustness_wall.yaml")
+    write_summary(rows, tmp_path, base, 12, 1.0, 2, {}, None)
+    text = (tmp_path / "summary.md").read_text()
+    assert "force_std: -0.300 N" in text and "box_force_std.png" in text
+    assert (tmp_path / "box_force_std.png").is_file()
+    assert (tmp_path / "force_std_vs_parameters.png").is_file()
