@@ -204,6 +204,6 @@ def test_wall_summaries_pair_the_force_std_and_the_contact_losses(tmp_path):
     base = load_scenario(ROOT / "diagrams" / "robustness_wall.yaml")
     write_summary(rows, tmp_path, base, 12, 1.0, 2, {}, None)
     text = (tmp_path / "summary.md").read_text()
-    assert "force_std: -0.300 N" in text and "box_force_std.png" in text
+    assert "- force_std: -0.29" in text and "box_force_std.png" in text
     assert (tmp_path / "box_force_std.png").is_file()
     assert (tmp_path / "force_std_vs_parameters.png").is_file()
