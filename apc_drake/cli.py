@@ -69,24 +69,24 @@ def cmd_run(args) -> int:
     return 0
 
 
-def _non_negative_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
-    return value
-
-
-def _add_recycle_arg(p) -> None:
+def _add_dask_args(p, keep_signals: bool = True) -> None:
+    """The options of the commands that run on Dask (sweep, montecarlo, grid)."""
     from apc_drake.studies.runner import RECYCLE_AFTER
 
-    p.add_argument("--recycle-after", type=_non_negative_int, default=RECYCLE_AFTER,
+    p.add_argument("--jobs", type=_positive_int, default=2,
+                   help="local Dask worker processes (default 2)")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run on an existing Dask cluster (tcp://HOST:PORT) instead of local "
+                        "worker processes")
+    if keep_signals:
+        p.add_argument("--keep-signals", action="store_true",
+                       help="keep every run's signals (compressed signals.npz per run)")
+    p.add_argument("--recycle-after", type=_int_at_least(0), default=RECYCLE_AFTER,
                    metavar="RUNS",
                    help="each worker runs its runs in a child process replaced after this "
                         f"many runs, which bounds the memory Drake 1.51 leaks per run "
                         f"(default {RECYCLE_AFTER}; 0: run in the worker itself)")
+    p.add_argument("--quiet", action="store_true")
 
 
 def cmd_sweep(args) -> int:
@@ -167,20 +167,29 @@ def cmd_montecarlo(args) -> int:
     info = summarize(rows)
     print(f"Monte Carlo results in {out}")
     for c, e in info["controllers"].items():
-        ep = e["e_p_rms_window"]
-        print(f"  {c}: success {100 * e['success_rate']:.0f} %, e_p RMS median "
-              f"{'-' if ep is None else format(1e3 * ep['median'], '.2f')} mm")
+        ep, fs = e["e_p_rms_window"], e["force_std"]
+        shown = (f"e_p RMS median {1e3 * ep['median']:.2f} mm" if ep is not None else
+                 f"steady force std median {fs['median']:.3f} N" if fs is not None else
+                 "no metric to show")
+        print(f"  {c}: success {100 * e['success_rate']:.0f} %, {shown}")
     return 0
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
-    return value
+def _int_at_least(minimum: int):
+    """An argparse type: an integer >= ``minimum``."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
+        return value
+
+    return parse
+
+
+_positive_int = _int_at_least(1)
 
 
 def _factors(text: str) -> tuple:
@@ -295,17 +304,11 @@ def build_parser() -> argparse.ArgumentParser:
                                      "ratio) for both controllers, on Dask")
     _add_scenario_args(p)
     p.add_argument("--out", type=Path, help="results folder (default results/sweep_NAME)")
-    p.add_argument("--jobs", type=_positive_int, default=2,
-                   help="local Dask worker processes (default 2)")
     p.add_argument("--mass-factors", type=_factors, default=(0.1, 1.0, 10.0),
                    metavar="F,F,...", help="apparent mass / robot mass (default 0.1,1,10)")
     p.add_argument("--damping-ratios", type=_factors, default=(0.5, 1.0, 1.5),
                    metavar="Z,Z,...", help="damping ratios (default 0.5,1,1.5)")
-    p.add_argument("--scheduler", metavar="ADDRESS",
-                   help="run on an existing Dask cluster (tcp://HOST:PORT) instead of local "
-                        "worker processes")
-    _add_recycle_arg(p)
-    p.add_argument("--quiet", action="store_true")
+    _add_dask_args(p, keep_signals=False)
     p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("montecarlo", help="paired PAC/SoTA runs on randomly mismatched "
@@ -313,16 +316,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scenario_args(p)
     p.add_argument("--samples", type=_positive_int, required=True, help="paired samples")
     p.add_argument("--out", type=Path, help="results folder (default results/montecarlo_NAME)")
-    p.add_argument("--jobs", type=_positive_int, default=2,
-                   help="local Dask worker processes (default 2)")
-    p.add_argument("--scheduler", metavar="ADDRESS",
-                   help="run on an existing Dask cluster (tcp://HOST:PORT)")
-    p.add_argument("--keep-signals", action="store_true",
-                   help="keep every run's signals (compressed signals.npz per run)")
     p.add_argument("--sample", type=int, metavar="K",
                    help="run sample K alone, here, into OUT/rerun (reproduces its metrics)")
-    _add_recycle_arg(p)
-    p.add_argument("--quiet", action="store_true")
+    _add_dask_args(p)
     p.set_defaults(func=cmd_montecarlo)
 
     p = sub.add_parser("grid", help="every combination of some scenario fields' values, "
@@ -334,14 +330,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controllers", type=_controllers, default=("pac", "sota"),
                    metavar="pac,sota", help="controllers to run per cell (default both)")
     p.add_argument("--out", type=Path, help="results folder (default results/grid_NAME)")
-    p.add_argument("--jobs", type=_positive_int, default=2,
-                   help="local Dask worker processes (default 2)")
-    p.add_argument("--scheduler", metavar="ADDRESS",
-                   help="run on an existing Dask cluster (tcp://HOST:PORT)")
-    p.add_argument("--keep-signals", action="store_true",
-                   help="keep every run's signals (compressed signals.npz per run)")
-    _add_recycle_arg(p)
-    p.add_argument("--quiet", action="store_true")
+    _add_dask_args(p)
     p.set_defaults(func=cmd_grid)
 
     p = sub.add_parser("diagram", help="render the closed-loop diagram (Graphviz)")

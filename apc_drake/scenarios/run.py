@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses as dc
+import json
 import math
 import sys
 import time
@@ -28,7 +29,8 @@ from apc_drake import threads
 from apc_drake.analysis.metrics import (compute_metrics, contact_metrics, estimation_metrics,
                                         run_warnings, solve_time_table)
 from apc_drake.analysis.plots import plot_run
-from apc_drake.analysis.signals import Signal, load_signals, save_signals  # noqa: F401
+from apc_drake.analysis.signals import (Signal, load_signals, save_signals,  # noqa: F401
+                                        signals_bytes)
 from apc_drake.config import (ConfigError, ImpedanceConfig, ImuConfig, MocapConfig, NmpcConfig,
                               RobotConfig, Scenario, UkfConfig, dump_scenario, validate)
 from apc_drake.control.blocks import SOLVER_STATUS_FIELDS, TIMING_FIELDS, nmpc_systems
@@ -305,6 +307,31 @@ def run_to_files(scenario: Scenario, plots: bool = True) -> tuple[dict, dict]:
         write_results(result, Path(tmp), plots=plots)
         files = {p.name: p.read_bytes() for p in sorted(Path(tmp).iterdir()) if p.is_file()}
     return result.metrics, files
+
+
+def run_record(scenario: Scenario, keep_signals: bool = False) -> tuple[dict, dict]:
+    """Simulate ``scenario`` for a study: (metrics as they read back from JSON, files)
+    with the files ``scenario.yaml`` (resolved), ``metrics.json`` and, with
+    ``keep_signals``, the compressed ``signals.npz``; no plots."""
+    check_scenario(scenario)
+    result = _simulate(scenario, False, None, None)
+    files = {"scenario.yaml": dump_scenario(scenario).encode(),
+             "metrics.json": aio.json_text(result.metrics).encode()}
+    if keep_signals:
+        files["signals.npz"] = signals_bytes(result.signals)
+    return json.loads(files["metrics.json"]), files
+
+
+def stored_metrics(folder, scenario_yaml: str) -> dict | None:
+    """The metrics of a complete results folder whose resolved scenario is the text
+    ``scenario_yaml`` (what a resumed study need not run again); None otherwise."""
+    folder = Path(folder)
+    try:
+        if aio.is_complete(folder) and (folder / "scenario.yaml").read_text() == scenario_yaml:
+            return json.loads((folder / "metrics.json").read_text())
+    except (OSError, ValueError):
+        pass
+    return None
 
 
 def store_files(target, files: dict, manifest: dict | None = None, lock: bool = True) -> Path:

@@ -35,6 +35,7 @@ import yaml
 
 from apc_drake import io as aio
 from apc_drake.config import ConfigError, Scenario, dump_scenario, load_scenario
+from apc_drake.scenarios.run import run_record, stored_metrics, store_files
 from apc_drake.studies.runner import RECYCLE_AFTER, DaskRunner, RunsInterrupted
 
 __all__ = ["parse_axis", "cell_overrides", "run_grid", "CONTROLLERS"]
@@ -78,28 +79,29 @@ def cell_overrides(axes: list[tuple[str, list]]) -> list[dict]:
     return [dict(zip(fields, combo)) for combo in itertools.product(*(v for _, v in axes))]
 
 
-def _scalar(value) -> bool:
-    return isinstance(value, (int, float, str, bool))
+def _shown_as_is(value) -> bool:
+    """A number, a word, or a list of them: short enough for a folder name."""
+    scalar = (int, float, str, bool)
+    return isinstance(value, scalar) or (isinstance(value, list)
+                                         and all(isinstance(v, scalar) for v in value))
 
 
 def _short(value) -> str:
-    if isinstance(value, list) and all(_scalar(v) for v in value):
+    if isinstance(value, list):     # [25, 25, 25] -> 25; [1, 2] -> 1-2
         value = value[0] if len(set(map(str, value))) == 1 else "-".join(map(str, value))
     return str(value).replace("/", "_").replace(" ", "")
 
 
 def value_label(axes, field: str, value) -> str:
-    """How a value shows in folder names and tables: itself when it is a number, a
-    word or a list of equal numbers, else ``v<i>`` (its place on the axis)."""
-    if _scalar(value) or (isinstance(value, list) and all(_scalar(v) for v in value)):
+    """How a value shows in folder names and tables: itself (:func:`_short`) when it is
+    a number, a word or a list of them, else ``v<i>`` (its place on the axis)."""
+    if _shown_as_is(value):
         return _short(value)
-    values = dict(axes)[field]
-    return f"v{values.index(value) + 1}"
+    return f"v{dict(axes)[field].index(value) + 1}"
 
 
-def cell_name(cell: dict, axes=None) -> str:
+def cell_name(cell: dict, axes) -> str:
     """A folder name for a cell: ``field=value`` joined by ``__``."""
-    axes = axes or [(f, [v]) for f, v in cell.items()]
     return "__".join(f"{k.split('.')[-1]}={value_label(axes, k, v)}" for k, v in cell.items())
 
 
@@ -112,19 +114,9 @@ def cell_scenario(base_yaml: str, cell: dict, controller: str) -> Scenario:
 
 def _run_one(args):
     """On a Dask worker: one run; returns (record, files)."""
-    from apc_drake.analysis.signals import signals_bytes
-    from apc_drake.scenarios.run import _simulate, check_scenario
-
     base_yaml, cell, controller, keep_signals = args
-    s = cell_scenario(base_yaml, cell, controller)
-    check_scenario(s)
-    result = _simulate(s, False, None, None)
-    files = {"scenario.yaml": dump_scenario(s).encode(),
-             "metrics.json": aio.json_text(result.metrics).encode()}
-    if keep_signals:
-        files["signals.npz"] = signals_bytes(result.signals)
-    return {"cell": cell, "controller": controller,
-            "metrics": json.loads(files["metrics.json"])}, files
+    metrics, files = run_record(cell_scenario(base_yaml, cell, controller), keep_signals)
+    return {"cell": cell, "controller": controller, "metrics": metrics}, files
 
 
 def _row(cell: dict, controller: str, m: dict) -> dict:
@@ -140,17 +132,6 @@ def _row(cell: dict, controller: str, m: dict) -> dict:
         row[f"w{i + 1}_force_std"] = w["normal_force_std"]
         row[f"w{i + 1}_force_p2p"] = w["normal_force_peak_to_peak"]
     return row
-
-
-def _done(folder: Path, scenario_yaml: str) -> dict | None:
-    if not aio.is_complete(folder):
-        return None
-    try:
-        if (folder / "scenario.yaml").read_text() != scenario_yaml:
-            return None
-        return json.loads((folder / "metrics.json").read_text())
-    except (OSError, ValueError):
-        return None
 
 
 def run_grid(base: Scenario, axes: list[tuple[str, list]], out_dir, jobs: int = 2,
@@ -172,7 +153,7 @@ def run_grid(base: Scenario, axes: list[tuple[str, list]], out_dir, jobs: int = 
     try:
         rows, todo = [], []
         for cell, c, text in runs:
-            metrics = _done(out_dir / "runs" / f"{cell_name(cell, axes)}_{c}", text)
+            metrics = stored_metrics(out_dir / "runs" / f"{cell_name(cell, axes)}_{c}", text)
             if metrics is not None:
                 rows.append(_row(cell, c, metrics))
             else:
@@ -197,8 +178,6 @@ def run_grid(base: Scenario, axes: list[tuple[str, list]], out_dir, jobs: int = 
             if progress:
                 print(f"[grid] {cell_name(cell, axes)} {c}: FAILED: {message}",
                       file=sys.stderr, flush=True)
-
-        from apc_drake.scenarios.run import store_files
 
         t0 = time.perf_counter()
         interrupted = None
@@ -280,8 +259,7 @@ def write_grid(rows, axes, out_dir: Path, wall: float, failed: dict, interrupted
             lines.append("| " + " | ".join([value_label(axes, f, cell[f]) for f in fields]
                                            + [_fmt(v) for v in values]) + " |")
     legend = [f"- {f} {value_label(axes, f, v)}: `{json.dumps(v)}`" for f, vs in axes
-              for v in vs if value_label(axes, f, v).startswith("v")
-              and not (_scalar(v) or isinstance(v, list) and all(_scalar(x) for x in v))]
+              for v in vs if not _shown_as_is(v)]
     if legend:
         lines += ["", "Values shown by their place on the axis:", ""] + legend
     aio.write_text(out_dir / "grid.md", "\n".join(lines) + "\n")

@@ -34,9 +34,8 @@ from pydrake.common.schema import Gaussian, Uniform
 
 from apc_drake import io as aio
 from apc_drake.analysis.plots import save_figure, subplots
-from apc_drake.analysis.signals import signals_bytes
 from apc_drake.config import ConfigError, Scenario, dump_scenario, load_scenario, validate
-from apc_drake.scenarios.run import _simulate, check_scenario, store_files
+from apc_drake.scenarios.run import run_record, store_files, stored_metrics
 from apc_drake.studies.runner import RECYCLE_AFTER, DaskRunner, RunsInterrupted
 
 CONTROLLERS = ("pac", "sota")
@@ -106,15 +105,9 @@ def _run_one(args):
     base = load_scenario(data=base_yaml)
     s, drawn = draw_sample(base, k)
     s.controller = controller
-    check_scenario(s)
-    result = _simulate(s, False, None, None)
-    files = {"scenario.yaml": dump_scenario(s).encode(),
-             "metrics.json": aio.json_text(result.metrics).encode(),
-             "drawn.json": aio.json_text(drawn).encode()}
-    if keep_signals:
-        files["signals.npz"] = signals_bytes(result.signals)
-    return {"sample": k, "controller": controller, "drawn": drawn,
-            "metrics": json.loads(files["metrics.json"])}, files
+    metrics, files = run_record(s, keep_signals)
+    files["drawn.json"] = aio.json_text(drawn).encode()
+    return {"sample": k, "controller": controller, "drawn": drawn, "metrics": metrics}, files
 
 
 LOST_DISTANCE = 1.0
@@ -144,17 +137,6 @@ def _record_row(record: dict) -> dict:
     return row
 
 
-def _done(folder: Path, scenario_yaml: str) -> dict | None:
-    if not aio.is_complete(folder):
-        return None
-    try:
-        if (folder / "scenario.yaml").read_text() != scenario_yaml:
-            return None
-        return json.loads((folder / "metrics.json").read_text())
-    except (OSError, ValueError):
-        return None
-
-
 def run_montecarlo(base: Scenario, samples: int, out_dir, jobs: int = 2,
                    scheduler: str | None = None, keep_signals: bool = False,
                    progress: bool = True, recycle_after: int = RECYCLE_AFTER) -> list[dict]:
@@ -181,7 +163,7 @@ def _run_montecarlo(base, samples, out_dir, jobs, scheduler, keep_signals, progr
         s, drawn = draw_sample(base, k)                  # every draw valid before running
         for c in CONTROLLERS:
             s.controller = c
-            metrics = _done(out_dir / "samples" / run_name(k, c), dump_scenario(s))
+            metrics = stored_metrics(out_dir / "samples" / run_name(k, c), dump_scenario(s))
             if metrics is not None:
                 rows.append(_record_row({"sample": k, "controller": c, "drawn": drawn,
                                          "metrics": metrics}))

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses as dc
-import json
 import sys
 import time
 
@@ -22,7 +21,7 @@ from pathlib import Path
 from apc_drake import io as aio
 from apc_drake.analysis.plots import plot_sweep_figures
 from apc_drake.config import ImpedanceConfig, Scenario, dump_scenario, load_scenario, validate
-from apc_drake.scenarios.run import run_to_files, store_files
+from apc_drake.scenarios.run import run_to_files, store_files, stored_metrics
 from apc_drake.studies.runner import RECYCLE_AFTER, DaskRunner, RunsInterrupted
 
 MASS_FACTORS = (0.1, 1.0, 10.0)
@@ -66,17 +65,6 @@ def _run_cell(args):
     return metrics, files, time.perf_counter() - t0
 
 
-def _done(folder: Path, scenario: Scenario) -> dict | None:
-    """The metrics of a complete cell folder whose resolved scenario is ``scenario``."""
-    try:
-        if aio.is_complete(folder) and \
-                (folder / "scenario.yaml").read_text() == dump_scenario(scenario):
-            return json.loads((folder / "metrics.json").read_text())
-    except (OSError, ValueError):
-        pass
-    return None
-
-
 class SweepInterrupted(KeyboardInterrupt):
     """The sweep was stopped (SIGINT or SIGTERM); the partial summary is written."""
 
@@ -101,7 +89,7 @@ def run_sweep(base: Scenario, out_dir, jobs: int = 2, progress: bool = True,
     base_yaml = dump_scenario(base)
     results, failed, todo = {}, {}, []
     for c in cells(mass_factors, damping_ratios):
-        metrics = _done(out_dir / c.name, cell_scenario(base, c))
+        metrics = stored_metrics(out_dir / c.name, dump_scenario(cell_scenario(base, c)))
         if metrics is not None:
             results[c] = metrics
         else:
