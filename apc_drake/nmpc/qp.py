@@ -61,6 +61,19 @@ then agree with QR to 1e-7)."""
 MAX_ACTIVE_SET_ITERATIONS = 1000
 """Iterations of the compiled active-set method per round."""
 
+EXTENDED = np.finfo(np.longdouble).eps < np.finfo(np.float64).eps
+"""Whether ``np.longdouble`` is wider than double (80-bit x87 on x86-64 Linux and
+Intel macOS, 128-bit on aarch64 Linux; plain double on Windows and Apple silicon, where
+the extended-precision refinement below is skipped and such steps stay "inaccurate")."""
+EXTENDED_PRECISION_COND = 1e5
+"""A working-set subproblem whose least-squares matrix is conditioned beyond this, and
+whose double-precision verification fails, is refined in extended precision (see
+:meth:`CondensedQpSolver._verified_eqp`)."""
+EXTENDED_REFINEMENT_STEPS = 8
+"""Most refinement steps in extended precision (see :func:`_refine_extended`)."""
+EXTENDED_SETTLED = 1e-10
+"""Largest last correction, relative to the solution, of a refinement that succeeds."""
+
 PRIMAL_TOL = 1e-8
 """Allowed bound violation of an accepted solution (N or N/s)."""
 DUAL_TOL = 1e-9
@@ -151,12 +164,15 @@ class CondensedQpSolver:
         for key, value in values.items():
             self.options.SetOption(sid, key, value)
         self.stats = {"unconstrained": 0, "hot_start": 0, "active_set": 0, "failed": 0,
-                      "backend_not_solved": 0, "stable_refinement": 0, "fast_factor": 0}
+                      "backend_not_solved": 0, "stable_refinement": 0, "fast_factor": 0,
+                      "extended_precision": 0}
         """Counts of solves by path: ``unconstrained`` (exact Cholesky), ``hot_start``
         (the previous working set verified), ``active_set`` (OSQP, then the verified
         active-set refinement), ``failed`` (any status that is not ok);
         ``backend_not_solved``: constrained steps where OSQP (or the chosen back-end) did not report
-        "solved" (iteration cap, "solved inaccurate", ...) before the refinement."""
+        "solved" (iteration cap, "solved inaccurate", ...) before the refinement;
+        ``extended_precision``: working-set subproblems decided in extended precision
+        (see :func:`_refine_extended`)."""
 
     # ------------------------------------------------------------------ public
     def solve(self, M, c, lo_t, hi_t, lo_u, hi_u, working=(), identity_tail: float | None = None
@@ -383,9 +399,19 @@ class CondensedQpSolver:
                 ratio[dn] = (lo[dn] - Ax[dn]) / Ap[dn]
             i = int(np.argmin(ratio))
             alpha = min(1.0, max(0.0, float(ratio[i])))
-            x = x + alpha * p
             if ratio[i] < 1.0:
+                x = x + alpha * p
                 working[i] = 1 if Ap[i] > 0 else -1
+                continue
+            # a full step: x is the subproblem's solution, so decide at once (going round
+            # the loop would meet this working set again and read it as a cycle)
+            x = du
+            if verdict == _WRONG_SIGN:
+                del working[worst]
+                leaving = worst
+                continue
+            _, _, final = self._verified_eqp(working) if working else (None, None, _VERIFIED)
+            return du, working, it, final == _VERIFIED
         return x, working, max_iter, False
 
     def _kkt_signs(self, du, working: dict, lam) -> bool:
@@ -426,8 +452,10 @@ class CondensedQpSolver:
             return None, None, _DEPENDENT
         Q1, Q2 = Q[:, :m], Q[:, m:]
         x_p = Q1 @ scipy.linalg.solve_triangular(R1, b, trans="T", check_finite=False)
+        B = Qz = Rz = None
         if m < n:
-            Qz, Rz = scipy.linalg.qr(M @ Q2, mode="economic", check_finite=False)
+            B = M @ Q2
+            Qz, Rz = scipy.linalg.qr(B, mode="economic", check_finite=False)
             dz = np.abs(np.diag(Rz))
             if dz.min() <= 1e-14 * dz.max():
                 return None, None, _DEPENDENT
@@ -439,17 +467,37 @@ class CondensedQpSolver:
         lam = -scipy.linalg.solve_triangular(R1, Q1.T @ grad, check_finite=False)
         if not (np.all(np.isfinite(du)) and np.all(np.isfinite(lam))):
             return None, None, _DEPENDENT
+        k, verdict = self._kkt_verdict(du, lam, side, grad, Aa, check_feasible)
+        if (verdict != _VERIFIED and EXTENDED and m < n
+                and dz.max() > EXTENDED_PRECISION_COND * dz.min()):
+            # At this conditioning double precision cannot decide the KKT conditions:
+            # the gradient H du + g cancels terms of size ||M||^2 ||du|| (measured at a
+            # wall impact: cond(M) 1e10, multipliers of 1e-3 next to 1e2, and rounding of
+            # 1e-2 in each).  Refine the same subproblem with residuals in extended
+            # precision and decide again.
+            refined = _refine_extended(M, c, Q1, Q2, R1, x_p, B, Qz, Rz, y)
+            if refined is not None:
+                self.stats["extended_precision"] += 1
+                du, lam, grad = refined
+                k, verdict = self._kkt_verdict(du, lam, side, grad, Aa, check_feasible)
+        return du, (rows[k] if verdict == _WRONG_SIGN else None), verdict
+
+    def _kkt_verdict(self, du, lam, side, grad, Aa, check_feasible: bool):
+        """(index of the worst multiplier, verdict) of the KKT check of
+        :meth:`_verified_eqp`: bounds, multiplier signs, stationarity, in that order.
+        ``grad`` may be in extended precision (the residual is then computed in it)."""
         if check_feasible and not self._feasible(du):
-            return du, None, _INFEASIBLE_POINT
+            return 0, _INFEASIBLE_POINT
         signed = lam * side
         k = int(np.argmin(signed))
         if signed[k] < -DUAL_TOL * max(1.0, float(np.max(np.abs(lam)))):
-            return du, rows[k], _WRONG_SIGN
-        residual = np.linalg.norm(grad + Aa.T @ lam)
+            return k, _WRONG_SIGN
+        residual = float(np.linalg.norm(grad + Aa.T.astype(grad.dtype) @ lam.astype(grad.dtype)))
+        M, c = self._M, self._c
         scale = np.linalg.norm(M.T @ c) + np.linalg.norm(M.T @ (M @ du))
         if residual > 1e-8 * max(scale, 1e-300):
-            return du, None, _NOT_STATIONARY
-        return du, None, _VERIFIED
+            return k, _NOT_STATIONARY
+        return k, _VERIFIED
 
 
 _VERIFIED, _WRONG_SIGN, _INFEASIBLE_POINT, _NOT_STATIONARY, _DEPENDENT = range(5)
@@ -472,6 +520,50 @@ def _eqp_zspace(R, gt, A, lo, hi, working: dict):
         return None, None
     du = -scipy.linalg.solve_triangular(R, gt + W.T @ lam, check_finite=False)
     return du, lam
+
+
+def _refine_extended(M, c, Q1, Q2, R1, x_p, B, Qz, Rz, y0):
+    """The working-set subproblem of :meth:`CondensedQpSolver._verified_eqp`,
+    ``min ||M (x_p + Q2 y) + c||`` over ``y``, by iterative refinement of its augmented
+    system ``r + B y = f``, ``B' r = 0`` (``B = M Q2``, ``f = -(M x_p + c)``) with the
+    residuals in extended precision and the corrections from the double-precision QR
+    factorization ``B = Qz Rz`` (Bjorck's refinement for least squares), from the double
+    solution ``y0``.  Each step multiplies the error by about ``cond(B)`` times double's
+    unit roundoff, until it reaches the floor of about ``cond(B)`` times the extended
+    format's (measured at a wall impact, cond(M) = 1e10: corrections of 3e-2, 5e-11,
+    3e-12, then 1e-12 relative).  It stops when a correction no longer shrinks by 4x and
+    succeeds when the last one is below :data:`EXTENDED_SETTLED` relative.  Returns
+    (du (double), multipliers (double), gradient ``H du + g`` (extended)) or None."""
+    ld = np.longdouble
+    Ml, Q2l = M.astype(ld), Q2.astype(ld)
+    cl = c.astype(ld)
+    f = -(Ml @ x_p.astype(ld) + cl)
+    y = y0.astype(ld)
+    r = f - Ml @ (Q2l @ y)
+    previous = np.inf
+    for _ in range(EXTENDED_REFINEMENT_STEPS):
+        e1 = (f - r - Ml @ (Q2l @ y)).astype(float)
+        e2 = (-(Q2l.T @ (Ml.T @ r))).astype(float)
+        t = scipy.linalg.solve_triangular(Rz, e2, trans="T", check_finite=False)
+        dy = scipy.linalg.solve_triangular(Rz, Qz.T @ e1 - t, check_finite=False)
+        dr = e1 - B @ dy
+        if not (np.all(np.isfinite(dy)) and np.all(np.isfinite(dr))):
+            return None
+        y += dy
+        r += dr
+        step = float(np.max(np.abs(dy))) / max(1.0, float(np.max(np.abs(y))))
+        if step > 0.25 * previous:
+            break
+        previous = step
+    if step > EXTENDED_SETTLED:
+        return None
+    du = x_p.astype(ld) + Q2l @ y
+    # H du + g = -M' r with the refined residual r (accurate to the extended format
+    # itself, where M du + c would lose ||M|| ||du|| / ||r|| of it to cancellation)
+    grad = -(Ml.T @ r)
+    lam = -scipy.linalg.solve_triangular(R1, (Q1.T.astype(ld) @ grad).astype(float),
+                                         check_finite=False)
+    return du.astype(float), lam, grad
 
 
 def _pairs(working: dict) -> tuple:
