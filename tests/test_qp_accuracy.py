@@ -1,19 +1,27 @@
 """Every applied RTI step is the exact solution of its QP.
 
 QPs are recorded from closed-loop runs (the free-flight pulse, the saturated cell
-mbar = 0.1 m with zeta = 1.5, the wall impact) through ``RtiSolver.qp_observer`` and
-each solution is checked against an independent computation: the active set of the
-applied solution is taken as a guess, the equality-constrained least-squares problem
-on it is solved by a null-space method (SVD, scipy), its KKT multipliers are found by
-non-negative least squares, and the applied du_0 must agree with that verified exact
-solution to 1e-3 relative plus 1e-6 N/s.  A wrong active set shows up as a stationarity
-residual that NNLS cannot remove, a wrong point on the right face as a du_0 mismatch.
+mbar = 0.1 m with zeta = 1.5, the wall impact with the sensors and with perfect
+information) through ``RtiSolver.qp_observer`` and each solution is checked against an
+independent computation: the active set of the applied solution is taken as a guess,
+the equality-constrained least-squares problem on it is solved by a null-space method
+(SVD, scipy), its KKT multipliers are found by non-negative least squares, and the
+applied du_0 must agree with that verified exact solution to 1e-3 relative plus
+1e-6 N/s.  A wrong active set shows up as a stationarity residual that NNLS cannot
+remove, a wrong point on the right face as a du_0 mismatch.
+
+Beyond cond(M) = 1e8 (the wall impact: up to 6e11) double precision cannot decide that
+check, so those QPs are checked in 40-digit arithmetic (mpmath): the subproblem on the
+applied active set solved by its normal equations, its multipliers, their signs.
 """
 
+import mpmath
 import numpy as np
 import pytest
 import scipy.linalg
 import scipy.optimize
+
+from apc_drake.nmpc import qp as qp_module
 
 from apc_drake.config import load_scenario
 from apc_drake.control.blocks import nmpc_systems
@@ -52,11 +60,55 @@ def independent_solution(M, c, lo, hi, du):
     return x, residual, scale
 
 
+def _active_rows(du, lo, hi):
+    Ax = A_ALL @ du
+    tol = 1e-7 * np.maximum(1.0, np.maximum(np.abs(lo), np.abs(hi)))
+    assert np.all(Ax >= lo - tol) and np.all(Ax <= hi + tol), "the solution violates a bound"
+    upper = np.abs(Ax - hi) <= tol
+    rows = np.flatnonzero(upper | (np.abs(Ax - lo) <= tol))
+    return rows, np.where(upper[rows], 1.0, -1.0), np.where(upper[rows], hi[rows], lo[rows])
+
+
+def multiprecision_solution(M, c, lo, hi, du, digits: int = 40):
+    """(exact solution on the active set of ``du``, its multipliers times their sides,
+    relative stationarity residual), computed in ``digits``-digit arithmetic: the
+    subproblem ``min ||M (x_p + Z y) + c||`` over ``y`` by its normal equations (whose
+    condition number, cond(M)^2 up to 1e24 here, 40 digits absorb), then the multipliers
+    from ``A_a' lambda = -grad``.  ``x_p`` and the null-space basis ``Z`` are doubles."""
+    rows, side, b = _active_rows(du, lo, hi)
+    Aa = A_ALL[rows]
+    x_p = np.linalg.lstsq(Aa, b, rcond=None)[0]
+    Z = scipy.linalg.null_space(Aa)
+    with mpmath.workdps(digits):
+        mpf = np.vectorize(mpmath.mpf, otypes=[object])
+        Mm, cm, Zm, Am = mpf(M), mpf(c), mpf(Z), mpf(Aa)
+        B = Mm @ Zm
+        f = Mm @ mpf(x_p) + cm
+        y = mpmath.lu_solve(mpmath.matrix((B.T @ B).tolist()),
+                            mpmath.matrix((-(B.T @ f)).tolist()))
+        x = mpf(x_p) + Zm @ np.array(list(y), dtype=object)
+        grad = Mm.T @ (Mm @ x + cm)                           # H x + g
+        lam = mpmath.lu_solve(mpmath.matrix((Am @ Am.T).tolist()),
+                              mpmath.matrix((-(Am @ grad)).tolist()))
+        lam = np.array(list(lam), dtype=object)
+        res = grad + Am.T @ lam
+        relative = float(mpmath.sqrt(np.dot(res, res)) / mpmath.sqrt(np.dot(grad, grad)))
+        return (np.array([float(v) for v in x]), np.array([float(v) for v in lam]) * side,
+                relative)
+
+
 def _check(q):
     lo = np.r_[q["lo_t"], q["lo_u"]]
     hi = np.r_[q["hi_t"], q["hi_u"]]
-    x, residual, scale = independent_solution(q["M"], q["c"], lo, hi, q["du"])
-    assert residual <= 1e-6 * scale, f"KKT residual {residual:.3g} (scale {scale:.3g})"
+    s = np.linalg.svd(q["M"], compute_uv=False)
+    if s[0] > 1e8 * s[-1]:
+        x, signed, relative = multiprecision_solution(q["M"], q["c"], lo, hi, q["du"])
+        assert relative <= 1e-12, f"stationarity residual {relative:.3g} relative"
+        assert signed.min() >= -1e-9 * np.abs(signed).max(), \
+            f"multiplier of the wrong sign: {signed.min():.3g} (largest {np.abs(signed).max():.3g})"
+    else:
+        x, residual, scale = independent_solution(q["M"], q["c"], lo, hi, q["du"])
+        assert residual <= 1e-6 * scale, f"KKT residual {residual:.3g} (scale {scale:.3g})"
     err = np.linalg.norm(q["du"][:NU] - x[:NU])
     assert err <= 1e-3 * np.linalg.norm(x[:NU]) + 1e-6, (err, np.linalg.norm(x[:NU]))
     return bool(np.any(np.abs(A_ALL @ q["du"] - hi) <= 1e-7)
@@ -73,6 +125,10 @@ RUNS = {
                        "damping: [], stiffness: [], apparent_mass: 0.28, damping_ratio: 1.5}}"),
     # the shipped wall scenario (sensor chain): the first contact and its impact
     "wall_impact": ("wall_push.yaml", "{simulation: {duration: 2.2}}"),
+    # the same with perfect information: the raw impact force, the hardest QPs seen
+    # (cond(M) up to 6e11)
+    "wall_impact_perfect": ("wall_push.yaml",
+                            "{simulation: {duration: 2.2}, estimation: perfect}"),
 }
 
 
@@ -81,7 +137,8 @@ RUNS = {
 def test_every_applied_step_is_the_exact_qp_solution(name, monkeypatch):
     path, override = RUNS[name]
     scenario = load_scenario(ROOT / "diagrams" / path, overrides=[override])
-    seen = {"qps": 0, "checked": 0, "constrained": 0, "errors": [], "inaccurate": 0}
+    seen = {"qps": 0, "checked": 0, "constrained": 0, "errors": [], "inaccurate": 0,
+            "ill_conditioned": 0}
 
     def observe(q):
         seen["qps"] += 1
@@ -94,6 +151,8 @@ def test_every_applied_step_is_the_exact_qp_solution(name, monkeypatch):
             if q["status"] != QpStatus.OK_UNCONSTRAINED or seen["qps"] % 5 == 0:
                 seen["constrained"] += _check(q)
                 seen["checked"] += 1
+                s = np.linalg.svd(q["M"], compute_uv=False)
+                seen["ill_conditioned"] += bool(s[0] > 1e8 * s[-1])
         except AssertionError as exc:   # collected: raising inside Drake's loop hides it
             seen["errors"].append((seen["qps"], str(exc)))
 
@@ -107,13 +166,17 @@ def test_every_applied_step_is_the_exact_qp_solution(name, monkeypatch):
     monkeypatch.setattr(build, "make_controller", make_observed)
     result = run(scenario, progress=False, plots=False)
     assert not seen["errors"], seen["errors"][:5]
-    # every step reported accurate is exact; "inaccurate" (only ever seen at a wall
-    # impact, where the held impact force makes the prediction explode) is rare and
-    # counted in the metrics
+    # every step reported accurate is exact, and none is inaccurate (where long double
+    # is plain double, the wall impact's hardest QPs stay "inaccurate", and are counted)
     assert result.metrics["qp_failures"] == 0
-    assert result.metrics["qp_inaccurate"] == seen["inaccurate"] <= 0.01 * seen["qps"]
-    if name != "wall_impact":
+    assert result.metrics["qp_inaccurate"] == seen["inaccurate"]
+    if qp_module.EXTENDED or not name.startswith("wall"):
         assert seen["inaccurate"] == 0
+    else:
+        assert seen["inaccurate"] <= 0.01 * seen["qps"]
+    if name.startswith("wall"):
+        # the point of these runs: QPs beyond double precision's reach were met
+        assert seen["ill_conditioned"] >= 5, seen["ill_conditioned"]
     assert seen["qps"] >= result.metrics["controller_steps"] > 400
     if name != "free_flight_pulse":
         # the point of these runs: bounds are active on many steps
@@ -176,3 +239,39 @@ def test_condensed_qp_solver_statuses():
     sing = M.copy()
     sing[:, 7] = 0.0
     assert solver.solve(sing, c, lo_t, hi_t, lo_u, hi_u).status == QpStatus.NOT_CONVEX
+
+
+WALL_QPS = ROOT / "tests" / "data" / "wall_impact_qps.npz"
+"""Two QPs recorded at the shipped wall push's first impact, at cond(M) = 1.2e10 (with
+the sensors) and 3.3e11 (perfect information; it also needs the stable active-set
+method), where the held impact force makes the prediction's pitch mode grow 1e7-fold
+over the horizon."""
+
+
+@pytest.mark.parametrize("tag", ["sensors", "perfect"])
+def test_wall_impact_qps_are_solved_exactly(tag, monkeypatch):
+    data = np.load(WALL_QPS)
+    q = {k: data[f"{tag}_{k}"] for k in ("M", "c", "lo_t", "hi_t", "lo_u", "hi_u")}
+    s = np.linalg.svd(q["M"], compute_uv=False)
+    assert s[0] > 1e10 * s[-1]
+    if not qp_module.EXTENDED:
+        pytest.skip("np.longdouble is plain double on this platform")
+    solver = CondensedQpSolver(N, NU, H_INT)
+    sol = solver.solve(q["M"], q["c"], q["lo_t"], q["hi_t"], q["lo_u"], q["hi_u"])
+    assert sol.status == QpStatus.OK_CONSTRAINED, sol.status
+    assert solver.stats["extended_precision"] >= 1
+    # the perfect-information QP's compiled active-set result is wrong; the stable
+    # method (with its full-step decision) corrects it
+    assert solver.stats["stable_refinement"] == (tag == "perfect")
+    lo, hi = np.r_[q["lo_t"], q["lo_u"]], np.r_[q["hi_t"], q["hi_u"]]
+    x, signed, relative = multiprecision_solution(q["M"], q["c"], lo, hi, sol.du)
+    assert relative <= 1e-12
+    # every multiplier of the right sign: the 40-digit solution on this active set is
+    # the QP's optimum, and the applied du_0 is it (measured: within 4e-12 relative)
+    assert signed.min() > 0.0, signed.min()
+    np.testing.assert_allclose(sol.du[:NU], x[:NU], rtol=1e-9, atol=1e-9)
+    # double precision alone cannot decide these QPs: they come out "inaccurate"
+    monkeypatch.setattr(qp_module, "EXTENDED", False)
+    plain = CondensedQpSolver(N, NU, H_INT)
+    assert plain.solve(q["M"], q["c"], q["lo_t"], q["hi_t"], q["lo_u"],
+                       q["hi_u"]).status == QpStatus.INACCURATE
