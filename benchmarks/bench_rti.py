@@ -6,7 +6,7 @@ Both controllers are measured side by side in the same run, in lockstep (alterna
 steps), so machine noise affects both alike.  Prints, per controller, the
 median / p90 / p99 / max of (a) linearization, (b) condensing and QP update, (c) the QP
 solve, (d) the total RTI step, in ms, and OSQP iteration counts, then the PAC/tracking
-ratios.  Runs as ``apc`` runs: one thread per process (set before NumPy starts) and the
+ratios, and the solve times of two QPs recorded at a wall impact.  Runs as ``apc`` runs: one thread per process (set before NumPy starts) and the
 same warm-up (:func:`apc_drake.scenarios.run.warm_up`, which also loads the compiled
 active-set kernels that only constrained steps use).
 
@@ -19,6 +19,7 @@ threads.configure_environment()
 
 import argparse  # noqa: E402
 import time  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
@@ -159,6 +160,34 @@ def sparse_qp_times(scenario: Scenario, samples: int = 40):
     return np.array(times)
 
 
+WALL_QPS = Path(__file__).resolve().parents[1] / "tests" / "data" / "wall_impact_qps.npz"
+
+
+def wall_impact_qp_times(repeats: int = 10) -> list:
+    """Solve times (ms) of the two QPs recorded at the wall push's first impact
+    (cond(M) 1.2e10 and 3.3e11), with the extended-precision step and without it (then
+    both are "inaccurate"): rows (tag, extended, status, median, max)."""
+    from apc_drake.nmpc import qp as qp_module
+    data = np.load(WALL_QPS)
+    rows = []
+    extended = qp_module.EXTENDED
+    for tag in ("sensors", "perfect"):
+        q = [data[f"{tag}_{k}"] for k in ("M", "c", "lo_t", "hi_t", "lo_u", "hi_u")]
+        for use in ([True, False] if extended else [False]):
+            qp_module.EXTENDED = use
+            try:
+                solver = qp_module.CondensedQpSolver(15, 6, 0.1)
+                times = []
+                for _ in range(repeats):
+                    t0 = time.perf_counter()
+                    sol = solver.solve(*q)
+                    times.append(1e3 * (time.perf_counter() - t0))
+            finally:
+                qp_module.EXTENDED = extended
+            rows.append((tag, use, sol.status.name, float(np.median(times)), max(times)))
+    return rows
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=6.0)
@@ -191,6 +220,12 @@ def main():
         print(f"sparse multiple-shooting QP (PAC, {len(sp)} steps, build + OSQP): median "
               f"{np.median(sp):.3f} ms, p90 {np.percentile(sp, 90):.3f}, max {np.max(sp):.3f}; "
               f"condensed (b)+(c) median {np.median(cond[:, 1] + cond[:, 2]):.3f} ms")
+    with threads.limited():
+        hard = wall_impact_qp_times()
+    print("the wall impact's recorded QPs (tests/data/wall_impact_qps.npz), ms:")
+    for tag, use, status, med, mx in hard:
+        print(f"  {tag:8s} extended precision {'on ' if use else 'off'}: {status:15s} "
+              f"median {med:7.2f}  max {mx:7.2f}")
     pac, trk = results["PAC"][0], results["tracking"][0]
     print("ratio PAC / tracking of the median: " + ", ".join(
         f"{LABELS[f]} {np.median(pac[:, j]) / np.median(trk[:, j]):.2f}"

@@ -273,5 +273,10 @@ def test_wall_impact_qps_are_solved_exactly(tag, monkeypatch):
     # double precision alone cannot decide these QPs: they come out "inaccurate"
     monkeypatch.setattr(qp_module, "EXTENDED", False)
     plain = CondensedQpSolver(N, NU, H_INT)
-    assert plain.solve(q["M"], q["c"], q["lo_t"], q["hi_t"], q["lo_u"],
-                       q["hi_u"]).status == QpStatus.INACCURATE
+    fallback = plain.solve(q["M"], q["c"], q["lo_t"], q["hi_t"], q["lo_u"], q["hi_u"])
+    assert fallback.status == QpStatus.INACCURATE
+    # ... and then apply the best feasible point met, not OSQP's point made feasible
+    # (whose objective was 1e8-1e9 times the optimum on these QPs)
+    _active_rows(fallback.du, lo, hi)                  # feasible
+    objective = lambda v: float(np.sum(np.square(q["M"] @ v + q["c"])))  # noqa: E731
+    assert objective(fallback.du) <= 1.01 * objective(x)

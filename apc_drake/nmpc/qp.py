@@ -226,7 +226,9 @@ class CondensedQpSolver:
                 if du is not None and self._kkt_signs(du, previous, lam):
                     self.stats["hot_start"] += 1
                     return QpSolution(du, QpStatus.OK_CONSTRAINED, 0, 0, _pairs(previous))
-            du, _, verdict = self._verified_eqp(previous)
+            # (in double precision only: a hot start that fails is usually a working set
+            # that has changed, and the path below decides hard QPs in extended)
+            du, _, verdict = self._verified_eqp(previous, extended=False)
             if verdict == _VERIFIED:
                 self.stats["hot_start"] += 1
                 return QpSolution(du, QpStatus.OK_CONSTRAINED, 0, 0, _pairs(previous))
@@ -341,14 +343,22 @@ class CondensedQpSolver:
         # QP near the limit of double precision (measured at a wall impact: cond(M) up to
         # 4e11) its working set can be wrong.  Continue with the same method on the
         # orthogonal-factorization subproblem of _verified_eqp (slower, rarely needed).
-        if not self._feasible(x):
+        candidates = [x0]
+        if self._feasible(x):
+            candidates.append(x)
+        else:
             x, working = x0, {i: guess[i] for i in seed}
         du, working, more, ok = self._stable_active_set(x, working)
         self.stats["stable_refinement"] += 1
         if ok:
             return QpSolution(du, QpStatus.OK_CONSTRAINED, iterations, its + more,
                               _pairs(working))
-        return QpSolution(x0, QpStatus.INACCURATE, iterations, its + more)
+        # not verified: apply the best feasible point met (the primal active-set iterates
+        # stay feasible; OSQP's point made feasible is the last resort)
+        if du is not None and np.all(np.isfinite(du)) and self._feasible(du):
+            candidates.append(du)
+        best = min(candidates, key=lambda v: float(np.sum(np.square(self._M @ v + self._c))))
+        return QpSolution(best, QpStatus.INACCURATE, iterations, its + more)
 
     def _stable_active_set(self, x, working: dict, max_iter: int = 300):
         """The primal active-set method of :mod:`apc_drake.nmpc.active_set` with every
@@ -427,11 +437,13 @@ class CondensedQpSolver:
         tol = PRIMAL_TOL * np.maximum(1.0, np.maximum(np.abs(self._lo), np.abs(self._hi)))
         return bool(np.all(Ax >= self._lo - tol) and np.all(Ax <= self._hi + tol))
 
-    def _verified_eqp(self, working: dict, check_feasible: bool = True):
+    def _verified_eqp(self, working: dict, check_feasible: bool = True, extended: bool = True):
         """Solve the QP with the ``working`` rows held at their bounds by a null-space
         least-squares method on ``M`` (orthogonal factorizations only, so its accuracy
         follows cond(M), not cond(H)), then check the KKT conditions: every bound holds,
-        every multiplier pushes the right way and stationarity holds.
+        every multiplier pushes the right way and stationarity holds.  A check that fails
+        on an ill-conditioned subproblem is decided again in extended precision
+        (:func:`_refine_extended`) unless ``extended`` is False.
 
         Returns (du, row of the worst wrong-sign multiplier, verdict)."""
         M, c, A, lo, hi = self._M, self._c, self.A, self._lo, self._hi
@@ -468,7 +480,7 @@ class CondensedQpSolver:
         if not (np.all(np.isfinite(du)) and np.all(np.isfinite(lam))):
             return None, None, _DEPENDENT
         k, verdict = self._kkt_verdict(du, lam, side, grad, Aa, check_feasible)
-        if (verdict != _VERIFIED and EXTENDED and m < n
+        if (verdict != _VERIFIED and extended and EXTENDED and m < n
                 and dz.max() > EXTENDED_PRECISION_COND * dz.min()):
             # At this conditioning double precision cannot decide the KKT conditions:
             # the gradient H du + g cancels terms of size ||M||^2 ||du|| (measured at a
