@@ -30,6 +30,13 @@ How a step is solved (measured in ``benchmarks/bench_rti.py`` and
    OSQP's active set is not exactly right, a primal active-set refinement (Nocedal &
    Wright, Alg. 16.3) starts from OSQP's point made feasible and corrects the working
    set one constraint at a time until the KKT conditions hold.
+3. **Beyond double precision.**  At a wall impact the held impact force makes the
+   prediction's pitch mode grow about 1e7-fold over the horizon, and cond(M) reaches
+   1e10-6e11; double precision then cannot tell the sign of the smallest multipliers.
+   A working-set check that fails there is decided again with the subproblem refined
+   in extended precision (:func:`_refine_extended`; where ``np.longdouble`` is plain
+   double such steps stay "inaccurate").  ``tests/test_qp_accuracy.py`` checks these
+   QPs against 40-digit solutions.
 
 Every solve reports a :class:`QpStatus`; "inaccurate" (OSQP's own "solved inaccurate",
 or a result that fails the KKT verification), "iteration limit", "infeasible" and
