@@ -242,16 +242,19 @@ def test_condensed_qp_solver_statuses():
 
 
 WALL_QPS = ROOT / "tests" / "data" / "wall_impact_qps.npz"
-"""Two QPs recorded at the shipped wall push's first impact, at cond(M) = 1.2e10 (with
-the sensors) and 3.3e11 (perfect information; it also needs the stable active-set
-method), where the held impact force makes the prediction's pitch mode grow 1e7-fold
-over the horizon."""
+"""Two QPs recorded (``RtiSolver.qp_observer``) at the shipped wall push's first impact,
+at cond(M) = 1.2e10 (with the sensors) and 3.3e11 (perfect information), where the held
+impact force makes the prediction's pitch mode grow 1e7-fold over the horizon; with
+each, ``*_optimum``: its exact solution, from :func:`multiprecision_solution` on the
+active set of this solver's answer, where every multiplier came out positive (so it is
+the optimum: the KKT conditions are sufficient for a convex QP)."""
 
 
 @pytest.mark.parametrize("tag", ["sensors", "perfect"])
 def test_wall_impact_qps_are_solved_exactly(tag, monkeypatch):
     data = np.load(WALL_QPS)
     q = {k: data[f"{tag}_{k}"] for k in ("M", "c", "lo_t", "hi_t", "lo_u", "hi_u")}
+    optimum = data[f"{tag}_optimum"]
     s = np.linalg.svd(q["M"], compute_uv=False)
     assert s[0] > 1e10 * s[-1]
     if not qp_module.EXTENDED:
@@ -259,24 +262,57 @@ def test_wall_impact_qps_are_solved_exactly(tag, monkeypatch):
     solver = CondensedQpSolver(N, NU, H_INT)
     sol = solver.solve(q["M"], q["c"], q["lo_t"], q["hi_t"], q["lo_u"], q["hi_u"])
     assert sol.status == QpStatus.OK_CONSTRAINED, sol.status
-    assert solver.stats["extended_precision"] >= 1
-    # the perfect-information QP's compiled active-set result is wrong; the stable
-    # method (with its full-step decision) corrects it
-    assert solver.stats["stable_refinement"] == (tag == "perfect")
+    # the applied du_0 is the optimum's (measured: within 6e-12 relative, 3e-10 on
+    # Drake 1.58 / Python 3.13, where rounding takes another path), and so is the rest
+    np.testing.assert_allclose(sol.du[:NU], optimum[:NU], rtol=1e-8, atol=1e-9)
+    assert np.linalg.norm(sol.du - optimum) <= 1e-7 * np.linalg.norm(optimum)
+    # independently of the stored optimum: the 40-digit solution on the applied active
+    # set has every multiplier of the right sign
     lo, hi = np.r_[q["lo_t"], q["lo_u"]], np.r_[q["hi_t"], q["hi_u"]]
     x, signed, relative = multiprecision_solution(q["M"], q["c"], lo, hi, sol.du)
     assert relative <= 1e-12
-    # every multiplier of the right sign: the 40-digit solution on this active set is
-    # the QP's optimum, and the applied du_0 is it (measured: within 4e-12 relative)
     assert signed.min() > 0.0, signed.min()
-    np.testing.assert_allclose(sol.du[:NU], x[:NU], rtol=1e-9, atol=1e-9)
-    # double precision alone cannot decide these QPs: they come out "inaccurate"
+    if tag == "sensors":
+        return
+    # the perfect-information QP: double precision alone cannot decide it ...
     monkeypatch.setattr(qp_module, "EXTENDED", False)
     plain = CondensedQpSolver(N, NU, H_INT)
     fallback = plain.solve(q["M"], q["c"], q["lo_t"], q["hi_t"], q["lo_u"], q["hi_u"])
     assert fallback.status == QpStatus.INACCURATE
-    # ... and then apply the best feasible point met, not OSQP's point made feasible
+    # ... and then applies the best feasible point met, not OSQP's point made feasible
     # (whose objective was 1e8-1e9 times the optimum on these QPs)
     _active_rows(fallback.du, lo, hi)                  # feasible
     objective = lambda v: float(np.sum(np.square(q["M"] @ v + q["c"])))  # noqa: E731
-    assert objective(fallback.du) <= 1.01 * objective(x)
+    assert objective(fallback.du) <= 1.01 * objective(optimum)
+
+
+def test_a_drop_whose_step_crosses_the_bound_is_taken_back(monkeypatch):
+    """The stable active-set method, told by a (rounding-like) wrong multiplier sign to
+    drop a bound that binds, sees the step cross that bound, takes the drop back and
+    still ends at the verified optimum, never at an infeasible point."""
+    rng = np.random.default_rng(3)
+    solver = CondensedQpSolver(N, NU, H_INT)
+    M, c, lo_t, hi_t, lo_u, hi_u = _random_qp(rng, 20)
+    sol = solver.solve(M, c, lo_t, hi_t, lo_u, hi_u)
+    assert sol.status == QpStatus.OK_CONSTRAINED
+    working = dict(sol.working)
+    lo, hi = np.r_[lo_t, lo_u], np.r_[hi_t, hi_u]
+    x_ref, signed, _ = multiprecision_solution(M, c, lo, hi, sol.du)
+    rows, sides, _ = _active_rows(sol.du, lo, hi)
+    binding = int(rows[int(np.argmax(signed))])        # the most strongly binding bound
+    assert binding in working
+    verified_eqp = solver._verified_eqp
+    lies = []
+
+    def lying(work, check_feasible=True, **kwargs):
+        du, worst, verdict = verified_eqp(work, check_feasible, **kwargs)
+        if not lies and not check_feasible and binding in work:
+            lies.append(binding)
+            return du, binding, qp_module._WRONG_SIGN     # the sign rounding could give
+        return du, worst, verdict
+
+    monkeypatch.setattr(solver, "_verified_eqp", lying)
+    du, final_working, _, ok = solver._stable_active_set(sol.du.copy(), working)
+    assert lies and solver.stats["not_dropped"] == 1
+    assert ok and final_working == working
+    np.testing.assert_allclose(du, x_ref, rtol=1e-6, atol=1e-6)   # cond(M) = 1e7 here

@@ -87,6 +87,7 @@ DUAL_TOL = 1e-9
 """Allowed wrong-sign multiplier, relative to the largest multiplier (or 1)."""
 
 
+
 class QpStatus(enum.IntEnum):
     """Outcome of one QP solve (the values appear on the ``solver_status`` port)."""
 
@@ -172,14 +173,15 @@ class CondensedQpSolver:
             self.options.SetOption(sid, key, value)
         self.stats = {"unconstrained": 0, "hot_start": 0, "active_set": 0, "failed": 0,
                       "backend_not_solved": 0, "stable_refinement": 0, "fast_factor": 0,
-                      "extended_precision": 0}
+                      "extended_precision": 0, "not_dropped": 0}
         """Counts of solves by path: ``unconstrained`` (exact Cholesky), ``hot_start``
         (the previous working set verified), ``active_set`` (OSQP, then the verified
         active-set refinement), ``failed`` (any status that is not ok);
         ``backend_not_solved``: constrained steps where OSQP (or the chosen back-end) did not report
         "solved" (iteration cap, "solved inaccurate", ...) before the refinement;
         ``extended_precision``: working-set subproblems decided in extended precision
-        (see :func:`_refine_extended`)."""
+        (see :func:`_refine_extended`); ``not_dropped``: drops the stable active-set
+        method took back because the step crossed the dropped bound."""
 
     # ------------------------------------------------------------------ public
     def solve(self, M, c, lo_t, hi_t, lo_u, hi_u, working=(), identity_tail: float | None = None
@@ -370,10 +372,25 @@ class CondensedQpSolver:
     def _stable_active_set(self, x, working: dict, max_iter: int = 300):
         """The primal active-set method of :mod:`apc_drake.nmpc.active_set` with every
         subproblem solved by :meth:`_verified_eqp` (numpy).  ``x`` feasible, ``working``
-        tight at ``x``.  Returns (du, working, iterations, verified)."""
+        tight at ``x``.  Returns (du, working, iterations, verified).
+
+        Near the limit of the arithmetic (a wall impact, cond(M) 3e11) even an
+        extended-precision multiplier of about 1e-4 of the largest can have the wrong
+        sign.  The step after a drop measures the same sign independently: in exact
+        arithmetic it leaves the dropped bound into the feasible side (Nocedal & Wright,
+        Thm. 16.5).  A step that would cross the bound instead says that the computed
+        sign is rounding (measured at a wall impact, cond(M) = 3.3e11, before the
+        constraint residual was refined in extended precision: a multiplier of at
+        least 0 in 40-digit arithmetic came out as -0.24 of a largest 236, and the step
+        after dropping it crossed its bound by 0.31 N).  The row then goes back into the
+        working set, is not dropped again, and the next most negative multiplier is
+        dropped instead, so the iterate stays feasible and the method does not cycle.
+        The final check still holds every multiplier to :data:`DUAL_TOL`: a point
+        whose only wrong signs are on such rows is reported unverified."""
         A, lo, hi = self.A, self._lo, self._hi
         working = dict(working)
         leaving = None
+        weak: set = set()
         seen = set()
         for it in range(1, max_iter + 1):
             key = frozenset(working.items())
@@ -384,29 +401,39 @@ class CondensedQpSolver:
                 return x, working, it, False
             seen.add(key)
             if working:
-                du, worst, verdict = self._verified_eqp(working, check_feasible=False)
+                du, worst, verdict = self._verified_eqp(working, check_feasible=False,
+                                                        weak=weak)
                 if verdict == _DEPENDENT:
                     return x, working, it, False
             else:
                 du = self._unconstrained
                 worst, verdict = None, _VERIFIED
             p = du - x
+            if leaving is not None:
+                j, side_j = leaving
+                outward = side_j * float(A[j] @ p)
+                if outward > PRIMAL_TOL * max(1.0, float(np.max(np.abs(p)))):
+                    # the step would cross the bound just dropped: its multiplier was
+                    # zero within the rounding (see above)
+                    working[j] = side_j
+                    weak.add(j)
+                    self.stats["not_dropped"] += 1
+                    leaving = None
+                    seen.discard(frozenset(working.items()))
+                    continue
             if np.max(np.abs(p)) <= 1e-11 * max(1.0, float(np.max(np.abs(x)))):
                 if verdict == _WRONG_SIGN:
-                    del working[worst]
+                    leaving = (worst, working.pop(worst))
                     x = du
-                    leaving = worst
                     continue
-                _, _, final = self._verified_eqp(working) if working else (None, None,
-                                                                              _VERIFIED)
-                return du, working, it, final == _VERIFIED
+                return self._final(du, working, weak, it)
             Ax, Ap = A @ x, A @ p
             free = np.ones(A.shape[0], bool)
             free[list(working)] = False
             if leaving is not None:
-                # the row just dropped cannot block the first step away from it (in exact
-                # arithmetic the step leaves its bound; rounding must not say otherwise)
-                free[leaving] = False
+                # the row just dropped cannot block the first step away from it (the
+                # check above has made sure that the step does leave its bound)
+                free[leaving[0]] = False
                 leaving = None
             with np.errstate(divide="ignore", invalid="ignore"):
                 up = free & (Ap > 1e-14) & np.isfinite(hi)
@@ -424,12 +451,17 @@ class CondensedQpSolver:
             # the loop would meet this working set again and read it as a cycle)
             x = du
             if verdict == _WRONG_SIGN:
-                del working[worst]
-                leaving = worst
+                leaving = (worst, working.pop(worst))
                 continue
-            _, _, final = self._verified_eqp(working) if working else (None, None, _VERIFIED)
-            return du, working, it, final == _VERIFIED
+            return self._final(du, working, weak, it)
         return x, working, max_iter, False
+
+    def _final(self, du, working: dict, weak: set, it: int):
+        """The stable method's last check: (du, working, iterations, verified)."""
+        if not working:
+            return du, working, it, True
+        _, _, final = self._verified_eqp(working)
+        return du, working, it, final == _VERIFIED
 
     def _kkt_signs(self, du, working: dict, lam) -> bool:
         """Every bound holds at ``du`` and every multiplier of the working rows pushes
@@ -444,13 +476,15 @@ class CondensedQpSolver:
         tol = PRIMAL_TOL * np.maximum(1.0, np.maximum(np.abs(self._lo), np.abs(self._hi)))
         return bool(np.all(Ax >= self._lo - tol) and np.all(Ax <= self._hi + tol))
 
-    def _verified_eqp(self, working: dict, check_feasible: bool = True, extended: bool = True):
+    def _verified_eqp(self, working: dict, check_feasible: bool = True, extended: bool = True,
+                      weak: set = frozenset()):
         """Solve the QP with the ``working`` rows held at their bounds by a null-space
         least-squares method on ``M`` (orthogonal factorizations only, so its accuracy
         follows cond(M), not cond(H)), then check the KKT conditions: every bound holds,
         every multiplier pushes the right way and stationarity holds.  A check that fails
         on an ill-conditioned subproblem is decided again in extended precision
-        (:func:`_refine_extended`) unless ``extended`` is False.
+        (:func:`_refine_extended`) unless ``extended`` is False.  The multipliers of
+        rows in ``weak`` are not checked (see :meth:`_stable_active_set`).
 
         Returns (du, row of the worst wrong-sign multiplier, verdict)."""
         M, c, A, lo, hi = self._M, self._c, self.A, self._lo, self._hi
@@ -486,7 +520,8 @@ class CondensedQpSolver:
         lam = -scipy.linalg.solve_triangular(R1, Q1.T @ grad, check_finite=False)
         if not (np.all(np.isfinite(du)) and np.all(np.isfinite(lam))):
             return None, None, _DEPENDENT
-        k, verdict = self._kkt_verdict(du, lam, side, grad, Aa, check_feasible)
+        k, verdict = self._kkt_verdict(du, lam, side, grad, Aa, check_feasible,
+                                       [i in weak for i in rows])
         if (verdict != _VERIFIED and extended and EXTENDED and m < n
                 and dz.max() > EXTENDED_PRECISION_COND * dz.min()):
             # At this conditioning double precision cannot decide the KKT conditions:
@@ -494,22 +529,29 @@ class CondensedQpSolver:
             # wall impact: cond(M) 1e10, multipliers of 1e-3 next to 1e2, and rounding of
             # 1e-2 in each).  Refine the same subproblem with residuals in extended
             # precision and decide again.
-            refined = _refine_extended(M, c, Q1, Q2, R1, x_p, B, Qz, Rz, y)
+            refined = _refine_extended(M, c, Aa, b, Q1, Q2, R1, B, Qz, Rz, du)
             if refined is not None:
                 self.stats["extended_precision"] += 1
                 du, lam, grad = refined
-                k, verdict = self._kkt_verdict(du, lam, side, grad, Aa, check_feasible)
+                k, verdict = self._kkt_verdict(du, lam, side, grad, Aa, check_feasible,
+                                       [i in weak for i in rows])
         return du, (rows[k] if verdict == _WRONG_SIGN else None), verdict
 
-    def _kkt_verdict(self, du, lam, side, grad, Aa, check_feasible: bool):
+    def _kkt_verdict(self, du, lam, side, grad, Aa, check_feasible: bool, weak=None):
         """(index of the worst multiplier, verdict) of the KKT check of
         :meth:`_verified_eqp`: bounds, multiplier signs, stationarity, in that order.
-        ``grad`` may be in extended precision (the residual is then computed in it)."""
+        ``grad`` may be in extended precision (the residual is then computed in it);
+        ``weak`` flags rows whose sign is not held against the point (rows the stable
+        active-set method will not drop again)."""
         if check_feasible and not self._feasible(du):
             return 0, _INFEASIBLE_POINT
-        signed = lam * side
-        k = int(np.argmin(signed))
-        if signed[k] < -DUAL_TOL * max(1.0, float(np.max(np.abs(lam)))):
+        largest = max(1.0, float(np.max(np.abs(lam))))
+        tol = np.full(lam.shape, DUAL_TOL * largest)
+        if weak is not None and any(weak):
+            tol[np.asarray(weak, bool)] = np.inf
+        shortfall = lam * side + tol              # negative: a wrong sign beyond tolerance
+        k = int(np.argmin(shortfall))
+        if shortfall[k] < 0.0:
             return k, _WRONG_SIGN
         residual = float(np.linalg.norm(grad + Aa.T.astype(grad.dtype) @ lam.astype(grad.dtype)))
         M, c = self._M, self._c
@@ -541,45 +583,51 @@ def _eqp_zspace(R, gt, A, lo, hi, working: dict):
     return du, lam
 
 
-def _refine_extended(M, c, Q1, Q2, R1, x_p, B, Qz, Rz, y0):
+def _refine_extended(M, c, Aa, b, Q1, Q2, R1, B, Qz, Rz, du0):
     """The working-set subproblem of :meth:`CondensedQpSolver._verified_eqp`,
-    ``min ||M (x_p + Q2 y) + c||`` over ``y``, by iterative refinement of its augmented
-    system ``r + B y = f``, ``B' r = 0`` (``B = M Q2``, ``f = -(M x_p + c)``) with the
-    residuals in extended precision and the corrections from the double-precision QR
-    factorization ``B = Qz Rz`` (Bjorck's refinement for least squares), from the double
-    solution ``y0``.  Each step multiplies the error by about ``cond(B)`` times double's
-    unit roundoff, until it reaches the floor of about ``cond(B)`` times the extended
-    format's (measured at a wall impact, cond(M) = 1e10: corrections of 3e-2, 5e-11,
-    3e-12, then 1e-12 relative).  It stops when a correction no longer shrinks by 4x and
-    succeeds when the last one is below :data:`EXTENDED_SETTLED` relative.  Returns
-    (du (double), multipliers (double), gradient ``H du + g`` (extended)) or None."""
+    ``min ||M du + c||`` subject to ``Aa du = b``, by iterative refinement with the
+    residuals of all its equations in extended precision: with ``r = -(M du + c)``,
+
+        r + M du = -c,    Q2' M' r = 0,    Aa du = b,
+
+    the corrections from the double-precision factorizations (``Aa' = Q1 R1``, null-space
+    basis ``Q2``, ``B = M Q2 = Qz Rz``: Bjorck's refinement of the augmented
+    least-squares system, plus the constraint residual along ``Q1``), starting from the
+    double solution ``du0``, with ``du`` and ``r`` kept in extended precision.  The
+    constraint residual matters: the multipliers of constraints along the stiffest
+    directions of ``H`` react to it about ``||H||`` times over.  Each step multiplies
+    the error by about ``cond(B)`` times double's unit roundoff (measured at a wall
+    impact, cond(M) = 1e10: corrections of 3e-2, 5e-11, 3e-12 relative, then the floor).
+    It stops when a correction no longer shrinks by 4x and succeeds when the last is
+    below :data:`EXTENDED_SETTLED` relative.  Returns (du (double), multipliers
+    (double), gradient ``H du + g`` (extended)) or None."""
     ld = np.longdouble
-    Ml, Q2l = M.astype(ld), Q2.astype(ld)
-    cl = c.astype(ld)
-    f = -(Ml @ x_p.astype(ld) + cl)
-    y = y0.astype(ld)
-    r = f - Ml @ (Q2l @ y)
+    Ml, Al, bl, cl = M.astype(ld), Aa.astype(ld), b.astype(ld), c.astype(ld)
+    du = du0.astype(ld)
+    r = -(Ml @ du + cl)
     previous = np.inf
+    step = np.inf
     for _ in range(EXTENDED_REFINEMENT_STEPS):
-        e1 = (f - r - Ml @ (Q2l @ y)).astype(float)
-        e2 = (-(Q2l.T @ (Ml.T @ r))).astype(float)
+        e1 = (-(Ml @ du + cl) - r).astype(float)
+        e2 = (-(Q2.T.astype(ld) @ (Ml.T @ r))).astype(float)
+        e3 = (bl - Al @ du).astype(float)
+        d_p = Q1 @ scipy.linalg.solve_triangular(R1, e3, trans="T", check_finite=False)
+        h1 = e1 - M @ d_p
         t = scipy.linalg.solve_triangular(Rz, e2, trans="T", check_finite=False)
-        dy = scipy.linalg.solve_triangular(Rz, Qz.T @ e1 - t, check_finite=False)
-        dr = e1 - B @ dy
-        if not (np.all(np.isfinite(dy)) and np.all(np.isfinite(dr))):
+        dy = scipy.linalg.solve_triangular(Rz, Qz.T @ h1 - t, check_finite=False)
+        ddu = d_p + Q2 @ dy
+        dr = h1 - B @ dy
+        if not (np.all(np.isfinite(ddu)) and np.all(np.isfinite(dr))):
             return None
-        y += dy
+        du += ddu
         r += dr
-        step = float(np.max(np.abs(dy))) / max(1.0, float(np.max(np.abs(y))))
+        step = float(np.max(np.abs(ddu))) / max(1.0, float(np.max(np.abs(du))))
         if step > 0.25 * previous:
             break
         previous = step
     if step > EXTENDED_SETTLED:
         return None
-    du = x_p.astype(ld) + Q2l @ y
-    # H du + g = -M' r with the refined residual r (accurate to the extended format
-    # itself, where M du + c would lose ||M|| ||du|| / ||r|| of it to cancellation)
-    grad = -(Ml.T @ r)
+    grad = -(Ml.T @ r)                                          # H du + g, extended
     lam = -scipy.linalg.solve_triangular(R1, (Q1.T.astype(ld) @ grad).astype(float),
                                          check_finite=False)
     return du.astype(float), lam, grad
