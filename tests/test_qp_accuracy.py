@@ -242,21 +242,30 @@ def test_condensed_qp_solver_statuses():
 
 
 WALL_QPS = ROOT / "tests" / "data" / "wall_impact_qps.npz"
-"""Two QPs recorded (``RtiSolver.qp_observer``) at the shipped wall push's first impact,
-at cond(M) = 1.2e10 (with the sensors) and 3.3e11 (perfect information), where the held
-impact force makes the prediction's pitch mode grow 1e7-fold over the horizon; with
-each, ``*_optimum``: its exact solution, from :func:`multiprecision_solution` on the
-active set of this solver's answer, where every multiplier came out positive (so it is
-the optimum: the KKT conditions are sufficient for a convex QP)."""
+"""Three QPs recorded (``RtiSolver.qp_observer``) in wall runs, with their conditioning:
+
+* ``sensors``, ``perfect``: the shipped wall push's first impact, at cond(M) = 1.2e10
+  (with the sensors) and 3.3e11 (perfect information), where the held impact force
+  makes the prediction's pitch mode grow 1e7-fold over the horizon;
+* ``box``: a grid cell (K = 25 N/m, Q_q = 5e2, rotor lag 30 ms, delay 10 ms) at
+  cond(M) = 2e8 with 84 of its 90 variables' bounds active, where the first step after
+  dropping a thrust-rate bound crossed the same rate's other bound (both active-set
+  methods used to exempt the whole row from the ratio test; the step then ended
+  "inaccurate" with an objective of 2e10 against 1.03e4);
+
+with each, ``*_optimum``: its exact solution, from :func:`multiprecision_solution` on
+the active set of this solver's answer, where every multiplier came out positive (so it
+is the optimum: the KKT conditions are sufficient for a convex QP)."""
+WALL_QP_COND = {"sensors": 1e10, "perfect": 1e11, "box": 1e8}
 
 
-@pytest.mark.parametrize("tag", ["sensors", "perfect"])
+@pytest.mark.parametrize("tag", list(WALL_QP_COND))
 def test_wall_impact_qps_are_solved_exactly(tag, monkeypatch):
     data = np.load(WALL_QPS)
     q = {k: data[f"{tag}_{k}"] for k in ("M", "c", "lo_t", "hi_t", "lo_u", "hi_u")}
     optimum = data[f"{tag}_optimum"]
     s = np.linalg.svd(q["M"], compute_uv=False)
-    assert s[0] > 1e10 * s[-1]
+    assert s[0] > WALL_QP_COND[tag] * s[-1]
     if not qp_module.EXTENDED:
         pytest.skip("np.longdouble is plain double on this platform")
     solver = CondensedQpSolver(N, NU, H_INT)
@@ -272,7 +281,7 @@ def test_wall_impact_qps_are_solved_exactly(tag, monkeypatch):
     x, signed, relative = multiprecision_solution(q["M"], q["c"], lo, hi, sol.du)
     assert relative <= 1e-12
     assert signed.min() > 0.0, signed.min()
-    if tag == "sensors":
+    if tag != "perfect":
         return
     # the perfect-information QP: double precision alone cannot decide it ...
     monkeypatch.setattr(qp_module, "EXTENDED", False)

@@ -178,6 +178,7 @@ def primal_active_set(R, g, lo, hi, N, nu, h, x0, rows0, sides0, max_iter, tol_p
     xe = np.empty(n)
     lam = np.zeros(n)
     leaving = -1
+    leaving_side = 0
     it = 0
     while it < max_iter:
         it += 1
@@ -228,6 +229,7 @@ def primal_active_set(R, g, lo, hi, N, nu, h, x0, rows0, sides0, max_iter, tol_p
             _remove_row(J, T, m, kworst)
             inw[rows[kworst]] = False
             leaving = rows[kworst]
+            leaving_side = sides[kworst]
             for i in range(kworst, m - 1):
                 rows[i] = rows[i + 1]
                 sides[i] = sides[i + 1]
@@ -240,12 +242,14 @@ def primal_active_set(R, g, lo, hi, N, nu, h, x0, rows0, sides0, max_iter, tol_p
         alpha = 1.0
         block = -1
         for r in range(mt):
-            if inw[r] or r == leaving:
-                # the row just dropped cannot block the first step away from its bound
+            if inw[r]:
                 continue
-            if Ap[r] > 1e-14 and np.isfinite(hi[r]):
+            # the bound just dropped cannot block the first step away from it; the
+            # row's other bound can
+            if Ap[r] > 1e-14 and np.isfinite(hi[r]) and not (r == leaving and leaving_side > 0):
                 t = (hi[r] - Ax[r]) / Ap[r]
-            elif Ap[r] < -1e-14 and np.isfinite(lo[r]):
+            elif Ap[r] < -1e-14 and np.isfinite(lo[r]) and not (r == leaving
+                                                                 and leaving_side < 0):
                 t = (lo[r] - Ax[r]) / Ap[r]
             else:
                 continue

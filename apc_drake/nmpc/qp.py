@@ -428,16 +428,18 @@ class CondensedQpSolver:
                     continue
                 return self._final(du, working, weak, it)
             Ax, Ap = A @ x, A @ p
-            free = np.ones(A.shape[0], bool)
-            free[list(working)] = False
+            free_up = np.ones(A.shape[0], bool)
+            free_up[list(working)] = False
+            free_dn = free_up.copy()
             if leaving is not None:
-                # the row just dropped cannot block the first step away from it (the
-                # check above has made sure that the step does leave its bound)
-                free[leaving[0]] = False
+                # the bound just dropped cannot block the first step away from it (the
+                # check above has made sure that the step does leave it); the row's
+                # other bound can (a rate box crossed from one side to the other)
+                (free_up if leaving[1] > 0 else free_dn)[leaving[0]] = False
                 leaving = None
             with np.errstate(divide="ignore", invalid="ignore"):
-                up = free & (Ap > 1e-14) & np.isfinite(hi)
-                dn = free & (Ap < -1e-14) & np.isfinite(lo)
+                up = free_up & (Ap > 1e-14) & np.isfinite(hi)
+                dn = free_dn & (Ap < -1e-14) & np.isfinite(lo)
                 ratio = np.full(A.shape[0], np.inf)
                 ratio[up] = (hi[up] - Ax[up]) / Ap[up]
                 ratio[dn] = (lo[dn] - Ax[dn]) / Ap[dn]
