@@ -6,8 +6,8 @@ Both controllers are measured side by side in the same run, in lockstep (alterna
 steps), so machine noise affects both alike.  Prints, per controller, the
 median / p90 / p99 / max of (a) linearization, (b) condensing and QP update, (c) the QP
 solve, (d) the total RTI step, in ms, and OSQP iteration counts, then the PAC/tracking
-ratios, and the solve times of two QPs recorded at a wall impact.  Runs as ``apc`` runs: one thread per process (set before NumPy starts) and the
-same warm-up (:func:`apc_drake.scenarios.run.warm_up`, which also loads the compiled
+ratios, and the solve times of three QPs recorded in wall runs.  Runs as ``apc``
+runs: one thread per process (set before NumPy starts) and the same warm-up (:func:`apc_drake.scenarios.run.warm_up`, which also loads the compiled
 active-set kernels that only constrained steps use).
 
     python benchmarks/bench_rti.py [--seconds 6] [--solver osqp]
@@ -164,14 +164,15 @@ WALL_QPS = Path(__file__).resolve().parents[1] / "tests" / "data" / "wall_impact
 
 
 def wall_impact_qp_times(repeats: int = 10) -> list:
-    """Solve times (ms) of the two QPs recorded at the wall push's first impact
-    (cond(M) 1.2e10 and 3.3e11), with the extended-precision step and without it (then
-    both are "inaccurate"): rows (tag, extended, status, median, max)."""
+    """Solve times (ms) of the QPs recorded in wall runs (``tests/data``: the shipped wall
+    push's first impact at cond(M) 1.2e10 and 3.3e11, and a grid cell with 84 active
+    bounds), with the extended-precision step and without it: rows (tag, extended,
+    status, median, max)."""
     from apc_drake.nmpc import qp as qp_module
     data = np.load(WALL_QPS)
     rows = []
     extended = qp_module.EXTENDED
-    for tag in ("sensors", "perfect"):
+    for tag in ("sensors", "perfect", "box"):
         q = [data[f"{tag}_{k}"] for k in ("M", "c", "lo_t", "hi_t", "lo_u", "hi_u")]
         for use in ([True, False] if extended else [False]):
             qp_module.EXTENDED = use
@@ -222,7 +223,7 @@ def main():
               f"condensed (b)+(c) median {np.median(cond[:, 1] + cond[:, 2]):.3f} ms")
     with threads.limited():
         hard = wall_impact_qp_times()
-    print("the wall impact's recorded QPs (tests/data/wall_impact_qps.npz), ms:")
+    print("QPs recorded in wall runs (tests/data/wall_impact_qps.npz), ms:")
     for tag, use, status, med, mx in hard:
         print(f"  {tag:8s} extended precision {'on ' if use else 'off'}: {status:15s} "
               f"median {med:7.2f}  max {mx:7.2f}")
