@@ -6,7 +6,7 @@ Both controllers are measured side by side in the same run, in lockstep (alterna
 steps), so machine noise affects both alike.  Prints, per controller, the
 median / p90 / p99 / max of (a) linearization, (b) condensing and QP update, (c) the QP
 solve, (d) the total RTI step, in ms, and OSQP iteration counts, then the PAC/tracking
-ratios, and the solve times of three QPs recorded in wall runs.  Runs as ``apc``
+ratios, and the solve times of four QPs recorded in wall runs.  Runs as ``apc``
 runs: one thread per process (set before NumPy starts) and the same warm-up (:func:`apc_drake.scenarios.run.warm_up`, which also loads the compiled
 active-set kernels that only constrained steps use).
 
@@ -165,14 +165,14 @@ WALL_QPS = Path(__file__).resolve().parents[1] / "tests" / "data" / "wall_impact
 
 def wall_impact_qp_times(repeats: int = 10) -> list:
     """Solve times (ms) of the QPs recorded in wall runs (``tests/data``: the shipped wall
-    push's first impact at cond(M) 1.2e10 and 3.3e11, and a grid cell with 84 active
-    bounds), with the extended-precision step and without it: rows (tag, extended,
+    push's first impact at cond(M) 1.2e10 and 3.3e11, and two grid cells with 76-84
+    active bounds), with the extended-precision step and without it: rows (tag, extended,
     status, median, max)."""
     from apc_drake.nmpc import qp as qp_module
     data = np.load(WALL_QPS)
     rows = []
     extended = qp_module.EXTENDED
-    for tag in ("sensors", "perfect", "box"):
+    for tag in ("sensors", "perfect", "box", "dependent"):
         q = [data[f"{tag}_{k}"] for k in ("M", "c", "lo_t", "hi_t", "lo_u", "hi_u")]
         for use in ([True, False] if extended else [False]):
             qp_module.EXTENDED = use

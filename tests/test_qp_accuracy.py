@@ -242,7 +242,7 @@ def test_condensed_qp_solver_statuses():
 
 
 WALL_QPS = ROOT / "tests" / "data" / "wall_impact_qps.npz"
-"""Three QPs recorded (``RtiSolver.qp_observer``) in wall runs, with their conditioning:
+"""Four QPs recorded (``RtiSolver.qp_observer``) in wall runs, with their conditioning:
 
 * ``sensors``, ``perfect``: the shipped wall push's first impact, at cond(M) = 1.2e10
   (with the sensors) and 3.3e11 (perfect information), where the held impact force
@@ -252,11 +252,15 @@ WALL_QPS = ROOT / "tests" / "data" / "wall_impact_qps.npz"
   dropping a thrust-rate bound crossed the same rate's other bound (both active-set
   methods used to exempt the whole row from the ratio test; the step then ended
   "inaccurate" with an objective of 2e10 against 1.03e4);
+* ``dependent``: another grid cell (SoTA, K = 25 N/m, Q_q = 5e2, tip relaxation time
+  20 ms, an 83 N impact) at cond(M) = 5e6, where the compiled method stops at its
+  iteration cap and the stable method's step was blocked by a row it did not move
+  (a.p of rounding size), which made the working set dependent;
 
 with each, ``*_optimum``: its exact solution, from :func:`multiprecision_solution` on
 the active set of this solver's answer, where every multiplier came out positive (so it
 is the optimum: the KKT conditions are sufficient for a convex QP)."""
-WALL_QP_COND = {"sensors": 1e10, "perfect": 1e11, "box": 1e8}
+WALL_QP_COND = {"sensors": 1e10, "perfect": 1e11, "box": 1e8, "dependent": 1e6}
 
 
 @pytest.mark.parametrize("tag", list(WALL_QP_COND))

@@ -437,9 +437,14 @@ class CondensedQpSolver:
                 # other bound can (a rate box crossed from one side to the other)
                 (free_up if leaving[1] > 0 else free_dn)[leaving[0]] = False
                 leaving = None
+            # a row the step leaves unchanged up to rounding cannot block it: a row
+            # dependent on the working rows has a.p = 0 in exact arithmetic, and adding
+            # it would make the working set dependent (seen at a wall impact: a.p of
+            # 1e-13 on a step of 100)
+            small = 1e-12 * max(1.0, float(np.max(np.abs(p))))
             with np.errstate(divide="ignore", invalid="ignore"):
-                up = free_up & (Ap > 1e-14) & np.isfinite(hi)
-                dn = free_dn & (Ap < -1e-14) & np.isfinite(lo)
+                up = free_up & (Ap > small) & np.isfinite(hi)
+                dn = free_dn & (Ap < -small) & np.isfinite(lo)
                 ratio = np.full(A.shape[0], np.inf)
                 ratio[up] = (hi[up] - Ax[up]) / Ap[up]
                 ratio[dn] = (lo[dn] - Ax[dn]) / Ap[dn]
