@@ -253,9 +253,9 @@ WALL_QPS = ROOT / "tests" / "data" / "wall_impact_qps.npz"
   methods used to exempt the whole row from the ratio test; the step then ended
   "inaccurate" with an objective of 2e10 against 1.03e4);
 * ``dependent``: another grid cell (SoTA, K = 25 N/m, Q_q = 5e2, tip relaxation time
-  20 ms, an 83 N impact) at cond(M) = 5e6, where the compiled method stops at its
-  iteration cap and the stable method's step was blocked by a row it did not move
-  (a.p of rounding size), which made the working set dependent;
+  20 ms, an 83 N impact) at cond(M) = 5e6, where a row the step did not move (a.p of
+  rounding size) blocked it: the compiled method, refusing the dependent row, stalled
+  at its 1000-iteration cap, and the stable method made its working set dependent;
 
 with each, ``*_optimum``: its exact solution, from :func:`multiprecision_solution` on
 the active set of this solver's answer, where every multiplier came out positive (so it

@@ -241,14 +241,22 @@ def primal_active_set(R, g, lo, hi, N, nu, h, x0, rows0, sides0, max_iter, tol_p
         _a_times(p, N, nu, h, Ap)
         alpha = 1.0
         block = -1
+        # a row the step moves by rounding only cannot block it (a row dependent on the
+        # working rows has a.p = 0 in exact arithmetic; _add_row would refuse it and the
+        # iteration would stall at alpha = 0)
+        pmax = 1.0
+        for j in range(n):
+            if abs(p[j]) > pmax:
+                pmax = abs(p[j])
+        small = 1e-12 * pmax
         for r in range(mt):
             if inw[r]:
                 continue
             # the bound just dropped cannot block the first step away from it; the
             # row's other bound can
-            if Ap[r] > 1e-14 and np.isfinite(hi[r]) and not (r == leaving and leaving_side > 0):
+            if Ap[r] > small and np.isfinite(hi[r]) and not (r == leaving and leaving_side > 0):
                 t = (hi[r] - Ax[r]) / Ap[r]
-            elif Ap[r] < -1e-14 and np.isfinite(lo[r]) and not (r == leaving
+            elif Ap[r] < -small and np.isfinite(lo[r]) and not (r == leaving
                                                                  and leaving_side < 0):
                 t = (lo[r] - Ax[r]) / Ap[r]
             else:
