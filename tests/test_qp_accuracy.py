@@ -21,10 +21,9 @@ import pytest
 import scipy.linalg
 import scipy.optimize
 
-from apc_drake.nmpc import qp as qp_module
-
 from apc_drake.config import load_scenario
 from apc_drake.control.blocks import nmpc_systems
+from apc_drake.nmpc import qp as qp_module
 from apc_drake.nmpc.qp import CondensedQpSolver, QpStatus
 from apc_drake.scenarios import build
 from apc_drake.scenarios.run import run
@@ -98,10 +97,13 @@ def multiprecision_solution(M, c, lo, hi, du, digits: int = 40):
 
 
 def _check(q):
+    """Check the applied solution of the recorded QP ``q`` (asserts); returns (whether a
+    bound is active, whether cond(M) > 1e8 so that the 40-digit reference was used)."""
     lo = np.r_[q["lo_t"], q["lo_u"]]
     hi = np.r_[q["hi_t"], q["hi_u"]]
     s = np.linalg.svd(q["M"], compute_uv=False)
-    if s[0] > 1e8 * s[-1]:
+    ill_conditioned = bool(s[0] > 1e8 * s[-1])
+    if ill_conditioned:
         x, signed, relative = multiprecision_solution(q["M"], q["c"], lo, hi, q["du"])
         assert relative <= 1e-12, f"stationarity residual {relative:.3g} relative"
         assert signed.min() >= -1e-9 * np.abs(signed).max(), \
@@ -111,8 +113,9 @@ def _check(q):
         assert residual <= 1e-6 * scale, f"KKT residual {residual:.3g} (scale {scale:.3g})"
     err = np.linalg.norm(q["du"][:NU] - x[:NU])
     assert err <= 1e-3 * np.linalg.norm(x[:NU]) + 1e-6, (err, np.linalg.norm(x[:NU]))
-    return bool(np.any(np.abs(A_ALL @ q["du"] - hi) <= 1e-7)
-                or np.any(np.abs(A_ALL @ q["du"] - lo) <= 1e-7))
+    active = bool(np.any(np.abs(A_ALL @ q["du"] - hi) <= 1e-7)
+                  or np.any(np.abs(A_ALL @ q["du"] - lo) <= 1e-7))
+    return active, ill_conditioned
 
 
 RUNS = {
@@ -149,10 +152,10 @@ def test_every_applied_step_is_the_exact_qp_solution(name, monkeypatch):
             assert q["du"] is not None and QpStatus(q["status"]).ok, QpStatus(q["status"])
             # every constrained QP, and every 5th unconstrained one
             if q["status"] != QpStatus.OK_UNCONSTRAINED or seen["qps"] % 5 == 0:
-                seen["constrained"] += _check(q)
+                active, ill_conditioned = _check(q)
+                seen["constrained"] += active
+                seen["ill_conditioned"] += ill_conditioned
                 seen["checked"] += 1
-                s = np.linalg.svd(q["M"], compute_uv=False)
-                seen["ill_conditioned"] += bool(s[0] > 1e8 * s[-1])
         except AssertionError as exc:   # collected: raising inside Drake's loop hides it
             seen["errors"].append((seen["qps"], str(exc)))
 
@@ -208,8 +211,8 @@ def test_condensed_qp_solver_is_exact_on_random_ill_conditioned_qps(seed):
         M, c, lo_t, hi_t, lo_u, hi_u = _random_qp(rng, n_active)
         sol = solver.solve(M, c, lo_t, hi_t, lo_u, hi_u)
         assert sol.status == QpStatus.OK_CONSTRAINED, sol.status
-        active = _check(dict(M=M, c=c, lo_t=lo_t, hi_t=hi_t, lo_u=lo_u, hi_u=hi_u,
-                             du=sol.du))
+        active, _ = _check(dict(M=M, c=c, lo_t=lo_t, hi_t=hi_t, lo_u=lo_u, hi_u=hi_u,
+                                du=sol.du))
         assert active
         # a second solve of the same QP, hot-started with the first one's working set,
         # gives the exact point again without OSQP

@@ -87,7 +87,6 @@ DUAL_TOL = 1e-9
 """Allowed wrong-sign multiplier, relative to the largest multiplier (or 1)."""
 
 
-
 class QpStatus(enum.IntEnum):
     """Outcome of one QP solve (the values appear on the ``solver_status`` port)."""
 
@@ -527,8 +526,8 @@ class CondensedQpSolver:
         lam = -scipy.linalg.solve_triangular(R1, Q1.T @ grad, check_finite=False)
         if not (np.all(np.isfinite(du)) and np.all(np.isfinite(lam))):
             return None, None, _DEPENDENT
-        k, verdict = self._kkt_verdict(du, lam, side, grad, Aa, check_feasible,
-                                       [i in weak for i in rows])
+        skip = [i in weak for i in rows]
+        k, verdict = self._kkt_verdict(du, lam, side, grad, Aa, check_feasible, skip)
         if (verdict != _VERIFIED and extended and EXTENDED and m < n
                 and dz.max() > EXTENDED_PRECISION_COND * dz.min()):
             # At this conditioning double precision cannot decide the KKT conditions:
@@ -540,27 +539,27 @@ class CondensedQpSolver:
             if refined is not None:
                 self.stats["extended_precision"] += 1
                 du, lam, grad = refined
-                k, verdict = self._kkt_verdict(du, lam, side, grad, Aa, check_feasible,
-                                       [i in weak for i in rows])
+                k, verdict = self._kkt_verdict(du, lam, side, grad, Aa, check_feasible, skip)
         return du, (rows[k] if verdict == _WRONG_SIGN else None), verdict
 
-    def _kkt_verdict(self, du, lam, side, grad, Aa, check_feasible: bool, weak=None):
+    def _kkt_verdict(self, du, lam, side, grad, Aa, check_feasible: bool, skip):
         """(index of the worst multiplier, verdict) of the KKT check of
         :meth:`_verified_eqp`: bounds, multiplier signs, stationarity, in that order.
         ``grad`` may be in extended precision (the residual is then computed in it);
-        ``weak`` flags rows whose sign is not held against the point (rows the stable
+        ``skip`` flags rows whose sign is not held against the point (rows the stable
         active-set method will not drop again)."""
         if check_feasible and not self._feasible(du):
             return 0, _INFEASIBLE_POINT
         largest = max(1.0, float(np.max(np.abs(lam))))
         tol = np.full(lam.shape, DUAL_TOL * largest)
-        if weak is not None and any(weak):
-            tol[np.asarray(weak, bool)] = np.inf
+        tol[np.asarray(skip, bool)] = np.inf
         shortfall = lam * side + tol              # negative: a wrong sign beyond tolerance
         k = int(np.argmin(shortfall))
         if shortfall[k] < 0.0:
             return k, _WRONG_SIGN
-        residual = float(np.linalg.norm(grad + Aa.T.astype(grad.dtype) @ lam.astype(grad.dtype)))
+        dtype = grad.dtype                        # double, or extended after refinement
+        residual = float(np.linalg.norm(grad + Aa.T.astype(dtype, copy=False)
+                                        @ lam.astype(dtype, copy=False)))
         M, c = self._M, self._c
         scale = np.linalg.norm(M.T @ c) + np.linalg.norm(M.T @ (M @ du))
         if residual > 1e-8 * max(scale, 1e-300):
