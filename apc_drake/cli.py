@@ -149,7 +149,10 @@ def cmd_montecarlo(args) -> int:
             print(f"apc: --sample {args.sample}: must be in [0, --samples {args.samples})",
                   file=sys.stderr)
             return 2
-        target = out / "rerun"
+        from apc_drake import io as aio
+
+        aio.claim_folder(out, "montecarlo")
+        target = aio.subfolder(out, "rerun")
         metrics = rerun_sample(scenario, args.sample, target, keep_signals=True)
         print(f"sample {args.sample} in {target}")
         for c, m in metrics.items():
@@ -206,23 +209,25 @@ def _factors(text: str) -> tuple:
 
 
 def cmd_diagram(args) -> int:
+    from apc_drake import io as aio
     from apc_drake.scenarios.build import build_closed_loop
     from apc_drake.scenarios.station import make_hexarotor_station
 
     scenario = _load(args)
+    out = Path(args.output)
+    if out.suffix.lower() not in (".dot", ".svg", ".png"):
+        raise aio.OutputError(f"{out}: the diagram is written as .svg, .png or .dot")
+    dot_path = out.with_suffix(".dot")
+    aio.check_output_file(out)
+    aio.check_output_file(dot_path)
     system = (make_hexarotor_station(scenario) if args.station
               else build_closed_loop(scenario).diagram)
     dot = system.GetGraphvizString(max_depth=args.depth)
-    out = Path(args.output)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    from apc_drake import io as aio
-
     if out.suffix == ".dot":
-        aio.write_text(out, dot)
+        aio.write_owned_file(out, dot)
         print(f"wrote {out}")
         return 0
-    dot_path = out.with_suffix(".dot")
-    aio.write_text(dot_path, dot)
+    aio.write_owned_file(dot_path, dot)
     exe = shutil.which("dot")
     if exe is None:
         print(f"wrote {dot_path}; the Graphviz 'dot' program is missing, so no {out.suffix} "
@@ -233,8 +238,7 @@ def cmd_diagram(args) -> int:
     fmt = out.suffix[1:] or "svg"
     rendered = subprocess.run([exe, f"-T{fmt}", str(dot_path)], check=True,
                               capture_output=True).stdout
-    with aio.atomic_open(out, "wb") as f:
-        f.write(rendered)
+    aio.write_owned_file(out, rendered)
     print(f"wrote {out} (and {dot_path})")
     return 0
 
@@ -245,6 +249,13 @@ def cmd_report(args) -> int:
     from apc_drake import io as aio
     from apc_drake.studies.montecarlo import rewrite_summary
 
+    for folder in args.folders:                 # all checked before any is written
+        if not Path(folder).is_dir():
+            raise FileNotFoundError(f"{folder}: no such results folder")
+        problem = aio.foreign_content(folder)
+        if problem is not None:
+            raise aio.OutputError(f"{folder}: {problem}; apc report writes only into "
+                                  "results folders apc wrote")
     for folder in args.folders:
         if (Path(folder) / "grid.json").is_file() and (Path(folder) / "grid.md").is_file():
             # an `apc grid` study: its table is the page

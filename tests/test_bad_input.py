@@ -238,7 +238,7 @@ def _paths(tmp):
         (["run", HOVER, "--record", str(a_file / "r.html")], "a_file"),
         (["report", str(tmp / "no_such_run")], "no_such_run"),
         (["report", str(a_file)], "a_file"),
-        (["report", str(incomplete)], "COMPLETE"),
+        (["report", str(incomplete)], "apc did not write it"),  # no manifest
         (["sweep", PULSE, "--jobs", "0"], "--jobs"),
         (["sweep", PULSE, "--jobs", "two"], "--jobs"),
         (["sweep", PULSE, "--mass-factors", "1,x"], "--mass-factors"),

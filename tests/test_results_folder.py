@@ -49,11 +49,13 @@ def test_a_rerun_replaces_the_whole_folder(tmp_path, monkeypatch, umask_022, exc
     assert aio.is_complete(target) and (target / "fig8.png").is_file()
     _commit_write(target, {"metrics.json": '{"new": 1}'})
     # no stale file from the first run, the marker lists exactly what is there
-    assert sorted(p.name for p in target.iterdir()) == ["COMPLETE", "metrics.json"]
+    assert sorted(p.name for p in target.iterdir()) == [aio.MANIFEST, "COMPLETE",
+                                                        "metrics.json"]
     marker = json.loads((target / "COMPLETE").read_text())
     assert marker["files"] == ["metrics.json"] and marker["what"] == "test"
     assert json.loads((target / "metrics.json").read_text()) == {"new": 1}
     assert _siblings(target) == [".run.lock"]            # no temporary leftovers
+    assert aio.foreign_content(target, "run") is None     # the manifest: all apc's
     for p in target.iterdir():                            # readable by others
         assert (p.stat().st_mode & 0o777) == 0o644, (p, oct(p.stat().st_mode))
     assert (target.stat().st_mode & 0o777) == 0o755
@@ -83,11 +85,17 @@ def test_a_second_writer_is_refused(tmp_path):
 def test_leftovers_of_killed_runs_are_cleaned_and_a_lost_folder_restored(tmp_path):
     target = tmp_path / "run"
     _commit_write(target, {"metrics.json": "old"})
-    (tmp_path / ".run.tmp-123-abc").mkdir()
+    (tmp_path / ".run.tmp-123-abc").mkdir()               # a killed run's folder
+    aio.new_manifest(tmp_path / ".run.tmp-123-abc", "partial")
     (tmp_path / ".run.tmp-123-abc" / "signals.npz").write_text("partial")
+    (tmp_path / ".run.tmp-9-user").mkdir()                # the same name, the user's
+    (tmp_path / ".run.tmp-9-user" / "notes.txt").write_text("mine")
     with aio.ResultsFolder(target):
-        assert _siblings(target) != [".run.lock"]        # its own temporary folder
-    assert _siblings(target) == [".run.lock"]
+        assert len(_siblings(target)) == 3               # its own temporary folder
+    assert _siblings(target) == [".run.lock", ".run.tmp-9-user"]
+    assert (tmp_path / ".run.tmp-9-user" / "notes.txt").read_text() == "mine"
+    import shutil
+    shutil.rmtree(tmp_path / ".run.tmp-9-user")
     # killed between the two renames of the fallback path: the target is gone and the
     # old run sits in .run.old-<pid>; the next run puts it back before anything else
     os.rename(target, tmp_path / ".run.old-999")
@@ -121,7 +129,8 @@ def _state(target: Path):
     if not aio.is_complete(target):
         return f"incomplete: {sorted(p.name for p in target.iterdir())}"
     marker = json.loads((target / "COMPLETE").read_text())
-    names = sorted(p.name for p in target.iterdir() if p.name != "COMPLETE")
+    names = sorted(p.name for p in target.iterdir() if p.name not in ("COMPLETE",
+                                                                       aio.MANIFEST))
     if names != marker["files"]:
         return f"files {names} != marker {marker['files']}"
     duration = json.loads((target / "metrics.json").read_text())["sim_time"]

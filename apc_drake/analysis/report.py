@@ -117,8 +117,7 @@ def compare_report(run_dirs, out_dir) -> Path:
         runs.append((f"{d.name} ({scenario.controller})", scenario,
                      load_signals(d / "signals.npz")))
         metrics.append(json.loads((d / "metrics.json").read_text()))
-    out_dir = aio.check_output_folder(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = aio.claim_folder(out_dir, "compare")
     pngs = plot_wall_side_by_side(runs, out_dir)
     labels = [label for label, _, _ in runs]
     lines = ["# Wall runs side by side", "", "| | " + " | ".join(labels) + " |",

@@ -388,7 +388,7 @@ def _simulate(scenario: Scenario, progress: bool, meshcat, record) -> RunResult:
     if record is not None:
         meshcat.StopRecording()
         meshcat.PublishRecording()
-        aio.write_text(record, meshcat.StaticHtml())
+        aio.write_owned_file(record, meshcat.StaticHtml())
     wall = time.perf_counter() - t_wall0
     sim_time = context.get_time()
 

@@ -147,9 +147,9 @@ def run_grid(base: Scenario, axes: list[tuple[str, list]], out_dir, jobs: int = 
     for cell in cells:                              # every cell valid before running
         for c in controllers:
             runs.append((cell, c, dump_scenario(cell_scenario(base_yaml, cell, c))))
-    out_dir = aio.check_output_folder(out_dir)
-    (out_dir / "runs").mkdir(parents=True, exist_ok=True)
-    lock = aio.take_lock(out_dir / ".lock", f"{out_dir}: another study is writing this folder")
+    out_dir = aio.claim_folder(out_dir, "grid")
+    lock = aio.study_lock(out_dir)
+    aio.subfolder(out_dir, "runs")
     try:
         rows, todo = [], []
         for cell, c, text in runs:

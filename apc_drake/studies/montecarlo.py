@@ -145,9 +145,11 @@ def run_montecarlo(base: Scenario, samples: int, out_dir, jobs: int = 2,
     :class:`apc_drake.studies.runner.DaskRunner`."""
     if samples < 1:
         raise ConfigError(f"--samples: must be >= 1, got {samples}", "samples")
-    out_dir = aio.check_output_folder(out_dir)
-    (out_dir / "samples").mkdir(parents=True, exist_ok=True)
-    lock = aio.take_lock(out_dir / ".lock", f"{out_dir}: another study is writing this folder")
+    for k in range(samples):
+        draw_sample(base, k)                             # every draw valid before writing
+    out_dir = aio.claim_folder(out_dir, "montecarlo")
+    lock = aio.study_lock(out_dir)
+    aio.subfolder(out_dir, "samples")
     try:
         return _run_montecarlo(base, samples, out_dir, jobs, scheduler, keep_signals,
                                progress, recycle_after)
@@ -238,6 +240,9 @@ def rewrite_summary(out_dir) -> dict:
 def rerun_sample(base: Scenario, k: int, out_dir, keep_signals: bool = True) -> dict:
     """Run sample ``k`` alone (both controllers, in this process) into
     ``out_dir/<k>_<controller>``; returns ``{controller: metrics}``."""
+    draw_sample(base, k)                                 # valid before anything is written
+    for c in CONTROLLERS:
+        aio.check_folder_target(Path(out_dir) / run_name(k, c), "run")
     out = {}
     for c in CONTROLLERS:
         record, files = _run_one((dump_scenario(base), k, c, keep_signals))

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses as dc
+import os
 import sys
 import time
 
@@ -82,10 +83,19 @@ def run_sweep(base: Scenario, out_dir, jobs: int = 2, progress: bool = True,
     cells, and raises :class:`SweepInterrupted`.  A cell that fails is reported in the
     summary and the other cells go on.
     """
-    out_dir = aio.check_output_folder(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     for c in cells(mass_factors, damping_ratios):
         cell_scenario(base, c)                      # every cell valid before anything runs
+    out_dir = aio.claim_folder(out_dir, "sweep")
+    lock = aio.study_lock(out_dir)
+    try:
+        return _run_sweep(base, out_dir, jobs, progress, mass_factors, damping_ratios,
+                          scheduler, recycle_after)
+    finally:
+        os.close(lock)
+
+
+def _run_sweep(base, out_dir, jobs, progress, mass_factors, damping_ratios, scheduler,
+               recycle_after):
     base_yaml = dump_scenario(base)
     results, failed, todo = {}, {}, []
     for c in cells(mass_factors, damping_ratios):
