@@ -41,6 +41,57 @@ class ConfigError(ValueError):
             head if re.fullmatch(r"[A-Za-z_][\w.\[\]]*", head) else "")
 
 
+def ranged(default, low: float, high: float, unit: str, magnitude: bool = False,
+           zero_unused: bool = False):
+    """A dataclass field with its physical range ``[low, high]`` in ``unit``, checked by
+    :func:`check_ranges` (every element of a list field; with ``magnitude`` the absolute
+    value; with ``zero_unused`` the value 0, which means "not used" or "the model's
+    value", is also allowed).  The range is part of the field's documentation:
+    :func:`field_range` reads it back."""
+    meta = {"range": (float(low), float(high)), "unit": unit, "magnitude": magnitude,
+            "zero_unused": zero_unused}
+    if isinstance(default, list):
+        return dc.field(default_factory=lambda d=tuple(default): list(d), metadata=meta)
+    return dc.field(default=default, metadata=meta)
+
+
+def field_range(cls, name: str) -> dict | None:
+    """The physical range of field ``name`` of config dataclass ``cls`` (see
+    :func:`ranged`), or None if it has none."""
+    for f in dc.fields(cls):
+        if f.name == name:
+            return dict(f.metadata) if "range" in f.metadata else None
+    raise KeyError(name)
+
+
+def check_ranges(obj, path: str = "") -> None:
+    """Raise :class:`ConfigError` naming the field if any ranged field of the config tree
+    ``obj`` (see :func:`ranged`) is outside its physical range."""
+    if not dc.is_dataclass(obj):
+        return
+    for f in dc.fields(obj):
+        value = getattr(obj, f.name)
+        where = f"{path}.{f.name}" if path else f.name
+        meta = f.metadata
+        if "range" not in meta:
+            if dc.is_dataclass(value):
+                check_ranges(value, where)
+            continue
+        low, high = meta["range"]
+        for v in (value if isinstance(value, list) else [value]):
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                continue                      # types are checked by the loader
+            x = abs(v) if meta["magnitude"] else v
+            if meta["zero_unused"] and v == 0:
+                continue
+            if not low <= x <= high:
+                what = "|value|" if meta["magnitude"] else "value"
+                zero = " or 0" if meta["zero_unused"] else ""
+                raise ConfigError(f"{where}: {what} must be in [{low:g}, {high:g}] "
+                                  f"{meta['unit']}{zero} (its physical range), got "
+                                  f"{value!r}", where)
+
+
 @dc.dataclass
 class RobotConfig:
     """The fully actuated hexarotor with its rigid tool (paper Table I), as the
@@ -58,29 +109,29 @@ class RobotConfig:
     :class:`apc_drake.hexarotor.allocation.RobotModel`.
     """
 
-    mass: float = 2.8
+    mass: float = ranged(2.8, 0.05, 200.0, "kg")
     """Total mass (kg)."""
-    inertia: list[float] = dc.field(default_factory=lambda: [0.115, 0.114, 0.194])
+    inertia: list[float] = ranged([0.115, 0.114, 0.194], 1e-5, 100.0, "kg m^2")
     """Principal moments of inertia about the body origin, body axes (kg m^2)."""
-    arm_length: float = 0.35
+    arm_length: float = ranged(0.35, 0.02, 5.0, "m")
     """Distance from the body origin to each rotor centre (m)."""
     tilt_deg: float = 20.0
     """Magnitude of the alternating rotor tilt about the arm axis (deg)."""
-    thrust_coefficient: float = 11.75e-4
+    thrust_coefficient: float = ranged(11.75e-4, 1e-7, 1.0, "N/Hz^2")
     """c_t: thrust = c_t w^2 with w in Hz (N/Hz^2)."""
-    drag_coefficient: float = 2.388e-5
+    drag_coefficient: float = ranged(2.388e-5, 1e-9, 0.1, "N m/Hz^2")
     """c_d: drag torque = c_d w^2 (N m/Hz^2)."""
-    rotor_speed_min: float = 16.0
+    rotor_speed_min: float = ranged(16.0, 0.1, 2000.0, "Hz")
     """Minimum rotor speed (Hz)."""
-    rotor_speed_max: float = 110.0
+    rotor_speed_max: float = ranged(110.0, 1.0, 5000.0, "Hz")
     """Maximum rotor speed (Hz)."""
-    thrust_rate_limits: list[float] = dc.field(default_factory=lambda: [-20.0, 25.0])
+    thrust_rate_limits: list[float] = ranged([-20.0, 25.0], 0.01, 1e5, "N/s", magnitude=True)
     """Constant per-rotor thrust-rate bounds [min, max] (N/s); used when
     ``rotor_acceleration_limits`` is empty."""
-    rotor_acceleration_limits: list[float] = dc.field(default_factory=list)
+    rotor_acceleration_limits: list[float] = ranged([], 0.1, 1e7, "Hz/s", magnitude=True)
     """Optional rotor acceleration bounds [min, max] (Hz/s).  When given, the
     thrust-rate bounds depend on the thrust: d(gamma)/dt = 2 sqrt(c_t gamma) dw/dt."""
-    tool_offset: list[float] = dc.field(default_factory=lambda: [0.4, 0.0, 0.0])
+    tool_offset: list[float] = ranged([0.4, 0.0, 0.0], 0.0, 5.0, "m", magnitude=True)
     """o_BE: end-effector (tool tip, FT sensor frame E) position in body frame B (m)."""
 
 
@@ -94,17 +145,17 @@ class ImpedanceConfig:
     :func:`apc_drake.hexarotor.model.impedance_diagonals`).
     """
 
-    mass: list[float] = dc.field(default_factory=lambda: [2.8, 2.8, 2.8])
+    mass: list[float] = ranged([2.8, 2.8, 2.8], 1e-3, 1e4, "kg")
     """M diagonal (kg)."""
-    damping: list[float] = dc.field(default_factory=lambda: [11.2, 11.2, 11.2])
+    damping: list[float] = ranged([11.2, 11.2, 11.2], 1e-3, 1e6, "N s/m")
     """D diagonal (N s/m)."""
-    stiffness: list[float] = dc.field(default_factory=lambda: [11.2, 11.2, 11.2])
+    stiffness: list[float] = ranged([11.2, 11.2, 11.2], 1e-3, 1e7, "N/m")
     """K diagonal (N/m)."""
-    apparent_mass: float = 0.0
+    apparent_mass: float = ranged(0.0, 1e-3, 1e4, "kg", zero_unused=True)
     """mbar (kg) for eq. 11; used only when ``mass`` is empty."""
-    natural_frequency: float = 2.0
+    natural_frequency: float = ranged(2.0, 1e-3, 1e3, "rad/s")
     """w_n (rad/s) for eq. 11."""
-    damping_ratio: float = 1.0
+    damping_ratio: float = ranged(1.0, 1e-3, 100.0, "-")
     """zeta (-) for eq. 11."""
 
     @staticmethod
@@ -192,11 +243,11 @@ class WallConfig:
     enabled: bool = False
     face_x: float = 1.0
     """World x of the wall face (m)."""
-    tip_stiffness: float = 0.0
+    tip_stiffness: float = ranged(0.0, 1.0, 1e9, "N/m", zero_unused=True)
     """Point-contact stiffness of the tool tip (N/m); 0 keeps the model's value
     (``models/hexarotor.sdf``: 2e4).  The wall is 50x stiffer, so the pair's compliance
     is the tip's."""
-    tip_relaxation_time: float = 0.0
+    tip_relaxation_time: float = ranged(0.0, 1e-5, 1.0, "s", zero_unused=True)
     """SAP relaxation time of the tool tip (s), its contact dissipation (the pair's is
     the sum of both, the wall's is 2 ms); 0 keeps the model's 2 ms.  Larger is more
     dissipative: see ``tests/test_wall.py`` for the restitution each gives."""
@@ -210,19 +261,19 @@ class ImuConfig:
     raised about 3x for rotor vibration.
     """
 
-    rate: float = 500.0
+    rate: float = ranged(500.0, 1.0, 1e5, "Hz")
     """Sample rate (Hz)."""
-    gyro_noise_density: float = 5.0e-4
+    gyro_noise_density: float = ranged(5.0e-4, 0.0, 1.0, "rad/s/sqrt(Hz)")
     """rad/s/sqrt(Hz)."""
-    accel_noise_density: float = 5.0e-3
+    accel_noise_density: float = ranged(5.0e-3, 0.0, 10.0, "m/s^2/sqrt(Hz)")
     """m/s^2/sqrt(Hz)."""
-    gyro_bias_random_walk: float = 2.0e-5
+    gyro_bias_random_walk: float = ranged(2.0e-5, 0.0, 1.0, "rad/s^2/sqrt(Hz)")
     """rad/s^2/sqrt(Hz)."""
-    accel_bias_random_walk: float = 2.0e-4
+    accel_bias_random_walk: float = ranged(2.0e-4, 0.0, 10.0, "m/s^3/sqrt(Hz)")
     """m/s^3/sqrt(Hz)."""
-    gyro_bias_initial: float = 0.005
+    gyro_bias_initial: float = ranged(0.005, 0.0, 1.0, "rad/s")
     """Standard deviation of the initial gyro bias per axis (rad/s)."""
-    accel_bias_initial: float = 0.05
+    accel_bias_initial: float = ranged(0.05, 0.0, 10.0, "m/s^2")
     """Standard deviation of the initial accelerometer bias per axis (m/s^2)."""
     faults: list[list[float]] = dc.field(default_factory=list)
     """[start, end] windows (s) in which every IMU sample is NaN (a failed sensor or
@@ -233,13 +284,13 @@ class ImuConfig:
 class MocapConfig:
     """Motion capture of the body pose."""
 
-    rate: float = 150.0
+    rate: float = ranged(150.0, 1.0, 1e4, "Hz")
     """Sample rate (Hz)."""
-    position_noise: float = 5.0e-4
+    position_noise: float = ranged(5.0e-4, 0.0, 0.1, "m")
     """Standard deviation per axis (m)."""
-    attitude_noise: float = 0.2
+    attitude_noise: float = ranged(0.2, 0.0, 10.0, "deg")
     """Standard deviation per axis of the attitude error (deg)."""
-    latency: float = 0.0
+    latency: float = ranged(0.0, 0.0, 1.0, "s")
     """Delay of each sample (s)."""
     dropouts: list[list[float]] = dc.field(default_factory=list)
     """[start, end] windows (s) with no samples."""
@@ -249,23 +300,23 @@ class MocapConfig:
 class FtConfig:
     """6-axis force/torque sensor at E and its signal chain."""
 
-    rate: float = 1000.0
+    rate: float = ranged(1000.0, 1.0, 1e5, "Hz")
     """Sample rate (Hz)."""
-    force_noise: float = 0.05
+    force_noise: float = ranged(0.05, 0.0, 10.0, "N")
     """Standard deviation per axis (N)."""
-    torque_noise: float = 0.005
+    torque_noise: float = ranged(0.005, 0.0, 1.0, "N m")
     """Standard deviation per axis (N m)."""
-    cutoff: float = 10.0
+    cutoff: float = ranged(10.0, 0.01, 1e4, "Hz")
     """Butterworth cut-off (Hz)."""
     order: int = 2
     """Butterworth order."""
-    deadband: float = 0.2
+    deadband: float = ranged(0.2, 0.0, 10.0, "N")
     """Deadband half-width per axis after the filter (N)."""
-    latency: float = 0.0
+    latency: float = ranged(0.0, 0.0, 1.0, "s")
     """Time from a sample to its reading at the signal chain (s; a whole number of
     sample periods): the sensor's internal filtering and its bus.  0 by default: the
     paper gives none; a few ms is typical of a serial or EtherCAT FT sensor."""
-    tool_mass: float = 0.02
+    tool_mass: float = ranged(0.02, 0.0, 10.0, "kg")
     """Mass of the tool tip beyond the sensor (kg), whose weight the force path removes
     with the estimated attitude (a calibration value; the SDF's ``tool_tip`` link)."""
     deadband_mode: str = "hard"
@@ -288,18 +339,18 @@ class UkfConfig:
     """Sigma-point spread (scaled unscented transform)."""
     beta: float = 2.0
     kappa: float = 0.0
-    initial_position_std: float = 0.01
-    initial_velocity_std: float = 0.05
-    initial_attitude_std: float = 2.0
+    initial_position_std: float = ranged(0.01, 1e-6, 10.0, "m")
+    initial_velocity_std: float = ranged(0.05, 1e-6, 10.0, "m/s")
+    initial_attitude_std: float = ranged(2.0, 1e-4, 180.0, "deg")
     """deg."""
     process_noise_scale: float = 1.0
     """Multiplies the IMU noise densities in the process noise."""
-    imu_outage_accel_density: float = 2.0
+    imu_outage_accel_density: float = ranged(2.0, 0.0, 100.0, "m/s^2/sqrt(Hz)")
     """While the IMU sample is stale (non-finite samples: the last finite one is held),
     the process noise of the velocity grows by this density squared (m/s^2/sqrt(Hz)), so
     that the covariance covers what the held sample misses (2.0: 0.63 m/s after 0.1 s)
     and the motion-capture gate keeps accepting the samples that correct it."""
-    imu_outage_gyro_density: float = 0.5
+    imu_outage_gyro_density: float = ranged(0.5, 0.0, 100.0, "rad/s/sqrt(Hz)")
     """The same for the attitude (rad/s/sqrt(Hz); 0.5: 9 deg after 0.1 s)."""
     max_consecutive_rejections: int = 10
     """After this many motion-capture samples in a row rejected by the gate (10: 67 ms at
@@ -307,9 +358,9 @@ class UkfConfig:
     set to it, the covariance back to its initial value with the velocity standard
     deviation raised to ``reset_velocity_std`` (counted in ``estimator_status.resets``).
     0 never re-initializes."""
-    reset_velocity_std: float = 0.5
+    reset_velocity_std: float = ranged(0.5, 1e-6, 10.0, "m/s")
     """Velocity standard deviation (m/s) after a re-initialization."""
-    degraded_after: float = 0.1
+    degraded_after: float = ranged(0.1, 1e-4, 100.0, "s")
     """``estimator_status.degraded`` is 1 while the IMU sample is stale or the last fused
     motion-capture sample is older than this (s)."""
 
@@ -587,6 +638,7 @@ def validate(s: Scenario) -> Scenario:
     Returns the scenario so calls can be chained.
     """
     _finite_everywhere(s)
+    check_ranges(s)
     if not (isinstance(s.name, str) and NAME_PATTERN.match(s.name)):
         raise ConfigError(f"name: must be a plain file name (letters, digits, '_', '-', '.', "
                           f"'+', at most 100, not starting with '.'), got {s.name!r}", "name")
@@ -663,6 +715,9 @@ def validate(s: Scenario) -> Scenario:
         if len(wp) != 4 or not np.all(np.isfinite(wp)):
             raise ConfigError(f"reference.waypoints[{i}]: needs 4 finite numbers [t, x, y, z], "
                               f"got {wp!r}")
+        if wp[0] < 0.0:
+            raise ConfigError(f"reference.waypoints[{i}]: times count from the start of the "
+                              f"run and must be >= 0, got t = {wp[0]}", "reference.waypoints")
         if wp[0] <= last_t:
             raise ConfigError(f"reference.waypoints[{i}]: times must increase, got t = {wp[0]}")
         last_t = wp[0]
@@ -696,9 +751,9 @@ def validate(s: Scenario) -> Scenario:
         raise ConfigError(f"sensors.ft.order: must be in [1, {MAX_FILTER_ORDER}] (see "
                           f"apc_drake.config.MAX_FILTER_ORDER), got {se.ft.order}")
     for i, w in enumerate(se.mocap.dropouts):
-        if len(w) != 2 or not w[0] < w[1]:
+        if len(w) != 2 or not 0.0 <= w[0] < w[1]:
             raise ConfigError(f"sensors.mocap.dropouts[{i}]: needs [start, end] with "
-                              f"start < end, got {w!r}")
+                              f"0 <= start < end, got {w!r}", "sensors.mocap.dropouts")
     for i, w in enumerate(se.imu.faults):
         if len(w) != 2 or not 0.0 <= w[0] < w[1]:
             raise ConfigError(f"sensors.imu.faults[{i}]: needs [start, end] with "
@@ -731,6 +786,9 @@ def validate(s: Scenario) -> Scenario:
     _length("external_force.force", ef.force, 3)
     if not np.all(np.isfinite(ef.force)):
         raise ConfigError(f"external_force.force: must be finite, got {ef.force!r}")
+    if ef.enabled and ef.start < 0.0:
+        raise ConfigError(f"external_force.start: times count from the start of the run "
+                          f"and must be >= 0, got {ef.start}", "external_force.start")
     if ef.enabled and ef.end < ef.start:
         raise ConfigError(f"external_force.end: must be >= external_force.start "
                           f"({ef.end} < {ef.start})")
@@ -809,6 +867,30 @@ def validate(s: Scenario) -> Scenario:
     _validate_mismatch(s)
     _resource_limits(s)
     return s
+
+
+def scenario_warnings(s: Scenario) -> list[str]:
+    """What a valid scenario asks for that its run will not reach: time windows (the
+    external-force pulse, sensor faults and dropouts, waypoints) that begin after the
+    end of the run (a run shortened with ``--set``, usually).  Printed by ``apc run`` and
+    kept in ``metrics.json``."""
+    end = s.simulation.duration
+    out = []
+    ef = s.external_force
+    if ef.enabled and ef.start >= end:
+        out.append(f"external_force: the pulse starts at {ef.start:g} s, after the end of "
+                   f"the run ({end:g} s): no force is applied")
+    for label, windows in (("sensors.imu.faults", s.sensors.imu.faults),
+                           ("sensors.mocap.dropouts", s.sensors.mocap.dropouts)):
+        late = [i for i, w in enumerate(windows) if len(w) == 2 and w[0] >= end]
+        if late and uses_estimation(s):
+            out.append(f"{label}: window(s) {late} start after the end of the run "
+                       f"({end:g} s)")
+    late = [i for i, wp in enumerate(s.reference.waypoints) if wp and wp[0] > end]
+    if late:
+        out.append(f"reference.waypoints: {len(late)} waypoint(s) after the end of the run "
+                   f"({end:g} s) are not reached")
+    return out
 
 
 def _validate_mismatch(s: Scenario) -> None:

@@ -32,7 +32,8 @@ from apc_drake.analysis.plots import plot_run
 from apc_drake.analysis.signals import (Signal, load_signals, save_signals,  # noqa: F401
                                         signals_bytes)
 from apc_drake.config import (ConfigError, ImpedanceConfig, ImuConfig, MocapConfig, NmpcConfig,
-                              RobotConfig, Scenario, UkfConfig, dump_scenario, validate)
+                              RobotConfig, Scenario, UkfConfig, dump_scenario, scenario_warnings,
+                              validate)
 from apc_drake.control.blocks import SOLVER_STATUS_FIELDS, TIMING_FIELDS, nmpc_systems
 from apc_drake.hexarotor import kernels
 from apc_drake.hexarotor.allocation import RobotModel
@@ -410,7 +411,7 @@ def _simulate(scenario: Scenario, progress: bool, meshcat, record) -> RunResult:
     metrics["crashed"] = monitor.crash_reason is not None
     metrics["crash_time"] = monitor.crash_time
     metrics["crash_reason"] = monitor.crash_reason
-    metrics["warnings"] = run_warnings(metrics)
+    metrics["warnings"] = scenario_warnings(scenario) + run_warnings(metrics)
     result = RunResult(scenario, signals, metrics, None, monitor.crash_reason)
     if progress:
         print(f"[{scenario.name}/{scenario.controller}] done: {sim_time:.2f} s simulated in "
