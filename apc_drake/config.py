@@ -253,6 +253,63 @@ class WallConfig:
     dissipative: see ``tests/test_wall.py`` for the restitution each gives."""
 
 
+
+@dc.dataclass
+class SurfaceEstimatorConfig:
+    """Online estimate of the contact surface as a Kelvin-Voigt plane
+    (:class:`apc_drake.sensing.surface.SurfaceEstimator`): normal ``n`` (into the
+    surface), offset ``s`` along it, stiffness ``k`` and damping ``d``, such that the
+    force on the tool is ``-n max(0, k (n.p - s) + d n.v)`` while ``n.p > s``.  Fitted by
+    recursive least squares with forgetting from the contact force the controller reads
+    and its tool-tip state; updated only in contact and only when the motion since the
+    last update excites the fit.  Off by default; when on, its output is logged as
+    ``surface_estimate`` whatever the controller does."""
+
+    enabled: bool = False
+    rate: float = ranged(250.0, 1.0, 1e4, "Hz")
+    """Update rate (the controller's by default)."""
+    normal: list[float] = ranged([1.0, 0.0, 0.0], 0.0, 1.0, "-", magnitude=True)
+    """Prior surface normal into the surface, in W (normalized)."""
+    point: list[float] = dc.field(default_factory=list)
+    """A point of the prior surface in W (m); empty: ``[wall.face_x, 0, 0]``."""
+    stiffness: float = ranged(2.0e4, 1.0, 1e9, "N/m")
+    """Prior stiffness: the tool tip's point-contact stiffness in ``models/hexarotor.sdf``
+    (the wall is 50x stiffer, so the pair's compliance is the tip's)."""
+    damping: float = ranged(80.0, 0.0, 1e6, "N s/m")
+    """Prior damping: stiffness times the pair's SAP relaxation time (2 ms tip + 2 ms
+    wall, see ``wall.tip_relaxation_time``)."""
+    position_std: float = ranged(0.05, 1e-5, 10.0, "m")
+    """Prior standard deviation of the surface offset."""
+    stiffness_std: float = ranged(2.0e4, 1e-3, 1e9, "N/m")
+    damping_std: float = ranged(100.0, 1e-3, 1e6, "N s/m")
+    force_noise: float = ranged(0.3, 1e-4, 100.0, "N")
+    """Standard deviation of the normal-force residual (sensor noise after the filter plus
+    what the plane model misses)."""
+    forgetting_factor: float = ranged(0.995, 0.5, 1.0, "-")
+    """RLS forgetting per accepted update (1: none); the covariance is capped at its prior
+    so that it cannot wind up."""
+    contact_force: float = ranged(1.0, 0.0, 1e4, "N")
+    """In contact while the force magnitude exceeds this (above the FT deadband)."""
+    min_displacement: float = ranged(2.0e-4, 0.0, 1.0, "m")
+    """Excitation check: an update needs the penetration to have moved this much since
+    the last accepted update, or a normal speed above ``min_speed``."""
+    min_speed: float = ranged(5.0e-3, 0.0, 10.0, "m/s")
+    normal_time_constant: float = ranged(0.2, 1e-4, 100.0, "s")
+    """Low-pass time constant of the normal estimate (from the force direction)."""
+    state_noise: list[float] = ranged([2.0e-4, 2.0e-3], 0.0, 10.0, "m, m/s")
+    """With ``estimation: true``: standard deviations of the estimated tool-tip position
+    and velocity along the normal (measured on the shipped wall push: 0.19 mm and
+    1.9 mm/s).  The fit's residual variance is ``force_noise^2 + (k sigma_p)^2 +
+    (d sigma_v)^2``, so that the estimate's noise, comparable to the sub-millimetre
+    penetrations of a steady push, weighs the data down instead of biasing ``k`` to
+    small values (errors in variables)."""
+    align_with_force_path: bool = True
+    """With ``estimation: true``, pass the tool state through the same Butterworth filter
+    as the force before the fit (the model is linear in its parameters, so filtering both
+    sides keeps it exact), and use a sample only once contact has lasted four force-path
+    delays (:func:`apc_drake.sensing.ft.force_path_delay`: 4 x 23.5 ms with the defaults
+    and 1 ms latency): the filtered force of an impact outlasts the contact."""
+
 @dc.dataclass
 class ImuConfig:
     """IMU (gyroscope + accelerometer) at the body origin, axes of B.
@@ -479,6 +536,9 @@ class Scenario:
     reference: ReferenceConfig = dc.field(default_factory=ReferenceConfig)
     external_force: ExternalForceConfig = dc.field(default_factory=ExternalForceConfig)
     wall: WallConfig = dc.field(default_factory=WallConfig)
+    surface_estimator: SurfaceEstimatorConfig = dc.field(
+        default_factory=SurfaceEstimatorConfig)
+    """The online contact-surface estimate (logged; see :class:`SurfaceEstimatorConfig`)."""
     estimation: typing.Union[bool, str] = "perfect"
     """``perfect``: the controller reads the plant's true state and the true force;
     ``true``: the UKF estimate and the filtered force/torque-sensor reading."""
@@ -864,6 +924,13 @@ def validate(s: Scenario) -> Scenario:
                 raise ConfigError(f"sensors.{name}: {rate:g} Hz is above the plant rate "
                                   f"{plant_rate:g} Hz (1 / simulation.plant.time_step): the "
                                   "sensors sample the plant, which changes once per step")
+    se_ = s.surface_estimator
+    _length("surface_estimator.normal", se_.normal, 3)
+    if float(np.linalg.norm(se_.normal)) < 0.5:
+        raise ConfigError(f"surface_estimator.normal: needs a direction (length near 1), got "
+                          f"{se_.normal}", "surface_estimator.normal")
+    if se_.point:
+        _length("surface_estimator.point", se_.point, 3)
     _validate_mismatch(s)
     _resource_limits(s)
     return s

@@ -32,7 +32,9 @@ LOG_SIGNALS = ("state", "thrust", "force", "reference", "ideal_impedance",
                "command", "impedance_state", "solver_status", "prediction",
                # with estimation: true
                "estimated_state", "body_estimate", "covariance", "estimate_time",
-               "estimator_status", "plant_state", "imu_bias", "measured_force")
+               "estimator_status", "plant_state", "imu_bias", "measured_force",
+               # with surface_estimator.enabled
+               "surface_estimate")
 
 
 @dc.dataclass
@@ -117,6 +119,16 @@ def add_closed_loop(builder: DiagramBuilder, scenario: Scenario,
         log("impedance_state", controller.GetOutputPort("impedance_state"), period)
         log("solver_status", controller.GetOutputPort("solver_status"), period)
         log("prediction", controller.GetOutputPort("prediction"), prediction_log_period)
+
+    if scenario.surface_estimator.enabled:
+        from apc_drake.sensing.surface import make_surface_estimator
+
+        surface = builder.AddNamedSystem("surface_estimator", make_surface_estimator(scenario))
+        builder.Connect(station.GetOutputPort("estimated_state"),
+                        surface.GetInputPort("estimated_state"))
+        builder.Connect(station.GetOutputPort("measured_force"),
+                        surface.GetInputPort("contact_force"))
+        log("surface_estimate", surface.GetOutputPort("surface"), log_period)
 
     log("state", station.GetOutputPort("true_state"), log_period)
     log("thrust", station.GetOutputPort("thrust"), log_period)

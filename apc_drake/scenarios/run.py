@@ -80,6 +80,10 @@ def _columns(name: str, width: int, N: int) -> list:
         return [f"b_g_{a}" for a in xyz] + [f"b_a_{a}" for a in xyz]
     if name == "covariance":
         return [f"P_{i}_{j}" for i in range(15) for j in range(15)]
+    if name == "surface_estimate":
+        from apc_drake.sensing.surface import SURFACE_FIELDS
+
+        return list(SURFACE_FIELDS)
     per_node = width // (N + 1)
     return [f"k{k}_{i}" for k in range(N + 1) for i in range(per_node)]
 

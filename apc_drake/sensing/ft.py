@@ -64,6 +64,14 @@ def butterworth_state_space(ft: FtConfig):
     return scipy.signal.tf2ss(b, a)
 
 
+def force_path_delay(ft: FtConfig) -> float:
+    """The delay of the force path at low frequency (s): the Butterworth filter's group
+    delay at DC plus ``ft.latency``; what a slowly varying force lags the motion by."""
+    b, a = scipy.signal.butter(ft.order, ft.cutoff, btype="low", fs=ft.rate)
+    _, samples = scipy.signal.group_delay((b, a), w=[1e-6], fs=ft.rate)
+    return float(samples[0]) / ft.rate + ft.latency
+
+
 def make_butterworth(ft: FtConfig, channels: int = 6) -> LinearSystem:
     """The Butterworth low-pass of every channel as one discrete Drake ``LinearSystem``
     at the sensor rate (coefficients from ``scipy.signal.butter``)."""
