@@ -90,7 +90,8 @@ def _add_dask_args(p, keep_signals: bool = True) -> None:
 
 
 def cmd_sweep(args) -> int:
-    from apc_drake.studies.sweep import SweepInterrupted, run_sweep
+    from apc_drake.studies.runner import RunsInterrupted
+    from apc_drake.studies.sweep import run_sweep
 
     scenario = _load(args)
     out = args.out or Path("results") / f"sweep_{scenario.name}"
@@ -98,9 +99,10 @@ def cmd_sweep(args) -> int:
         run_sweep(scenario, out, jobs=args.jobs, progress=not args.quiet,
                   mass_factors=args.mass_factors, damping_ratios=args.damping_ratios,
                   scheduler=args.scheduler, recycle_after=args.recycle_after)
-    except SweepInterrupted as exc:
-        print(f"apc: {exc} (partial summary in {out})", file=sys.stderr)
-        return 143 if "SIGTERM" in str(exc) else 130
+    except RunsInterrupted as exc:
+        print(f"apc: sweep interrupted ({exc.signal_name}); the cells missing are listed in "
+              f"{out / 'summary.md'}; run the same command again to resume", file=sys.stderr)
+        return 143 if exc.signal_name == "SIGTERM" else 130
     print(f"sweep results in {out}")
     return 0
 

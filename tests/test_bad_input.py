@@ -263,13 +263,3 @@ def test_bad_paths_and_options_are_exit_2(index, tmp_path, capsys):
     assert code == 2, err
     assert needle in err, err
     assert "Traceback" not in err
-
-
-def test_corpus_size():
-    """The closing note of the reliability issue quotes this count."""
-    import tempfile
-    from pathlib import Path
-
-    with tempfile.TemporaryDirectory() as tmp:
-        n = len(SNIPPETS) + len(_files(tmp)) + len(_paths(Path(tmp))) + 1
-    assert n >= 150

@@ -253,15 +253,17 @@ def rerun_sample(base: Scenario, k: int, out_dir, keep_signals: bool = True) -> 
 
 def bootstrap_interval(values: np.ndarray, statistic=np.median, resamples: int = 2000,
                        seed: int = 0, level: float = 0.95) -> tuple[float, float]:
-    """Percentile bootstrap interval of ``statistic(values)``."""
+    """Percentile bootstrap interval of ``statistic(values)`` (``scipy.stats.bootstrap``,
+    seeded: the same values give the same interval)."""
+    from scipy.stats import bootstrap
+
     values = np.asarray(values, float)
     if values.size < 2:
         return float("nan"), float("nan")
-    rng = np.random.default_rng(seed)
-    idx = rng.integers(0, values.size, size=(resamples, values.size))
-    stats = statistic(values[idx], axis=1)
-    a = (1.0 - level) / 2.0
-    return float(np.quantile(stats, a)), float(np.quantile(stats, 1.0 - a))
+    res = bootstrap((values,), statistic, n_resamples=resamples, confidence_level=level,
+                    method="percentile", random_state=np.random.default_rng(seed),
+                    vectorized=True)
+    return float(res.confidence_interval.low), float(res.confidence_interval.high)
 
 
 def summarize(rows: list[dict]) -> dict:

@@ -66,10 +66,6 @@ def _run_cell(args):
     return metrics, files, time.perf_counter() - t0
 
 
-class SweepInterrupted(KeyboardInterrupt):
-    """The sweep was stopped (SIGINT or SIGTERM); the partial summary is written."""
-
-
 def run_sweep(base: Scenario, out_dir, jobs: int = 2, progress: bool = True,
               mass_factors=MASS_FACTORS, damping_ratios=DAMPING_RATIOS,
               scheduler: str | None = None, recycle_after: int = RECYCLE_AFTER) -> dict:
@@ -80,7 +76,7 @@ def run_sweep(base: Scenario, out_dir, jobs: int = 2, progress: bool = True,
     Resumable: a cell whose folder is complete and holds the same resolved scenario is
     not run again.  SIGINT or SIGTERM cancels the queued cells, ends the local workers
     (they also die with this process), writes a partial summary that lists the missing
-    cells, and raises :class:`SweepInterrupted`.  A cell that fails is reported in the
+    cells, and raises :class:`apc_drake.studies.runner.RunsInterrupted`.  A cell that fails is reported in the
     summary and the other cells go on.
     """
     for c in cells(mass_factors, damping_ratios):
@@ -141,9 +137,7 @@ def _run_sweep(base, out_dir, jobs, progress, mass_factors, damping_ratios, sche
                   mass_factors=mass_factors, damping_ratios=damping_ratios,
                   missing=missing, failed=failed, interrupted=interrupted)
     if interrupted:
-        raise SweepInterrupted(f"sweep interrupted ({interrupted}): {len(missing)} of "
-                               f"{len(all_cells)} cells missing; run the same command again "
-                               "to resume")
+        raise RunsInterrupted(interrupted)
     plot_sweep_figures(out_dir, base, mass_factors, damping_ratios,
                        lambda c, m, z: Cell(c, m, z).name)
     if not missing:
