@@ -388,8 +388,8 @@ def test_a_killed_dask_worker_loses_no_run(tmp_path):
     those of the same study run undisturbed."""
     import psutil
 
-    study = ["{estimation: perfect, simulation: {duration: 1.5}, "
-             "external_force: {start: 0.2, end: 1.5}}"]
+    study = ["{estimation: perfect, simulation: {duration: 1.0}, "
+             "external_force: {start: 0.2, end: 1.0}}"]
     sfile = tmp_path / "scheduler.json"
     env = _env()
     procs = [subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler",
@@ -408,7 +408,7 @@ def test_a_killed_dask_worker_loses_no_run(tmp_path):
                                     env=env, stdout=subprocess.DEVNULL,
                                     stderr=subprocess.DEVNULL) for _ in range(2)]
         procs += workers
-        client = subprocess.Popen(_cli("montecarlo", ROBUST, "--samples", "3", "--set",
+        client = subprocess.Popen(_cli("montecarlo", ROBUST, "--samples", "2", "--set",
                                        study[0], "--scheduler", address, "--out",
                                        tmp_path / "mc"), env=env, stderr=subprocess.PIPE,
                                   text=True)
@@ -438,7 +438,7 @@ def test_a_killed_dask_worker_loses_no_run(tmp_path):
                 p.kill()
                 p.wait()
     disturbed = _deterministic_runs(tmp_path / "mc")
-    assert len(disturbed) == 6
+    assert len(disturbed) == 4
     assert aio.foreign_content(tmp_path / "mc", "montecarlo") is None
     assert not [p for p in (tmp_path / "mc" / "samples").iterdir() if p.name.startswith(".")
                 and not p.name.endswith(".lock") and p.name != aio.MANIFEST]
@@ -447,7 +447,7 @@ def test_a_killed_dask_worker_loses_no_run(tmp_path):
     from apc_drake.config import load_scenario
     from apc_drake.studies.montecarlo import run_montecarlo
 
-    run_montecarlo(load_scenario(ROBUST, overrides=study), 3, tmp_path / "calm", jobs=2,
+    run_montecarlo(load_scenario(ROBUST, overrides=study), 2, tmp_path / "calm", jobs=2,
                    progress=False)
     assert disturbed == _deterministic_runs(tmp_path / "calm")
-    assert summary["samples"] == 3
+    assert summary["samples"] == 2

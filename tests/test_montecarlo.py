@@ -84,11 +84,12 @@ def test_montecarlo_on_a_local_cluster_and_sample_rerun(tmp_path):
     assert info["workers"] == 2 and info["runs"] == 4
     for name in ("summary.md", "summary.csv", "box_e_p.png", "e_p_vs_parameters.png"):
         assert (out / name).is_file(), name
-    runs = sorted(p.name for p in (out / "samples").iterdir())
+    runs = sorted(p.name for p in (out / "samples").iterdir() if p.name != aio.MANIFEST)
     assert runs == ["00000_pac", "00000_sota", "00001_pac", "00001_sota"]
     for r in runs:                        # metrics and the resolved scenario, no signals
         assert sorted(p.name for p in (out / "samples" / r).iterdir()) == [
-            "COMPLETE", "drawn.json", "metrics.json", "scenario.yaml"]
+            aio.MANIFEST, "COMPLETE", "drawn.json", "metrics.json", "scenario.yaml"]
+    assert aio.foreign_content(out, "montecarlo") is None
     again = rerun_sample(base, 1, tmp_path / "rerun")
     for c in ("pac", "sota"):
         stored = json.loads((out / "samples" / f"00001_{c}" / "metrics.json").read_text())
