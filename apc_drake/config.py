@@ -247,6 +247,14 @@ class WallConfig:
     """Point-contact stiffness of the tool tip (N/m); 0 keeps the model's value
     (``models/hexarotor.sdf``: 2e4).  The wall is 50x stiffer, so the pair's compliance
     is the tip's."""
+    tilt_deg: float = ranged(0.0, 0.0, 45.0, "deg", magnitude=True)
+    """The wall turned about the world y axis through ``[face_x, 0, tilt_height]``:
+    positive turns its face upward (the face at height z is at
+    ``x = face_x + (z - tilt_height) tan(tilt)``, its normal into the wall
+    ``[cos, 0, -sin]``); see :func:`wall_normal`."""
+    tilt_height: float = ranged(1.0, 0.0, 100.0, "m")
+    """Height of the tilt axis (m): the tool's height in the shipped scenarios, so that the
+    contact point stays where the untilted wall has it."""
     tip_relaxation_time: float = ranged(0.0, 1e-5, 1.0, "s", zero_unused=True)
     """SAP relaxation time of the tool tip (s), its contact dissipation (the pair's is
     the sum of both, the wall's is 2 ms); 0 keeps the model's 2 ms.  Larger is more
@@ -568,6 +576,17 @@ ESTIMATION = ("perfect", "true")
 def uses_estimation(s: "Scenario") -> bool:
     """Whether the controller reads the estimator and the sensor chain (``estimation: true``)."""
     return s.estimation is True or s.estimation == "true"
+
+
+def wall_normal(wall: "WallConfig") -> np.ndarray:
+    """The unit normal of the wall's face pointing into the wall, in W."""
+    a = math.radians(wall.tilt_deg)
+    return np.array([math.cos(a), 0.0, -math.sin(a)])
+
+
+def wall_face_x(wall: "WallConfig", z: float) -> float:
+    """The x of the wall's face at height ``z``."""
+    return wall.face_x + (z - wall.tilt_height) * math.tan(math.radians(wall.tilt_deg))
 
 
 def _positive(path: str, value) -> None:

@@ -302,3 +302,32 @@ def test_shipped_wall_push_baseline_rings_and_pac_holds(tmp_path):
         assert p["normal_force_std"] < 0.1
         assert s["normal_force_std"] > 3 * p["normal_force_std"]
     assert results["sota"]["contact_losses"] > results["pac"]["contact_losses"]
+
+
+@pytest.mark.parametrize("tilt", [0.0, 10.0, -7.5])
+def test_a_tilted_wall_is_where_its_fields_say(tilt):
+    """The welded wall's face, queried through SceneGraph's signed distance, is the plane
+    through [face_x, 0, tilt_height] with normal wall_normal(): points in front of it and
+    behind it at several heights."""
+    from pydrake.geometry import QueryObject
+    from apc_drake.config import RobotConfig, WallConfig, wall_face_x, wall_normal
+    from pydrake.multibody.plant import MultibodyPlantConfig
+
+    wall = WallConfig(enabled=True, face_x=0.5, tilt_deg=tilt, tilt_height=1.0)
+    builder = DiagramBuilder()
+    hx = add_hexarotor_plant(builder, RobotConfig(), MultibodyPlantConfig(time_step=0.001),
+                             wall, initial_position=(-1.0, 0.0, 1.0))
+    diagram = builder.Build()
+    context = diagram.CreateDefaultContext()
+    sg_context = hx.scene_graph.GetMyContextFromRoot(context)
+    query = hx.scene_graph.get_query_output_port().Eval(sg_context)
+    inspector = query.inspector()
+    wall_ids = [g for g in inspector.GetAllGeometryIds()
+                if "wall" in inspector.GetName(g) and inspector.GetProximityProperties(g)]
+    n_in = wall_normal(wall)
+    for z in (0.6, 1.0, 1.4):
+        for gap in (-0.02, 0.03):                      # in front of it, and inside
+            p = np.array([wall_face_x(wall, z), 0.0, z]) - gap * n_in
+            d = [r.distance for r in query.ComputeSignedDistanceToPoint(p, 1.0)
+                 if r.id_G in wall_ids]
+            assert d and d[0] == pytest.approx(gap, abs=1e-9), (z, gap, d)

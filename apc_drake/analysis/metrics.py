@@ -130,6 +130,9 @@ def compute_metrics(scenario: Scenario, signals: dict, wall_time: float,
 
 
 
+TIP_RADIUS = 0.015
+"""Radius of the tool's spherical tip (m; ``models/hexarotor.sdf``, centre 0.015 m behind
+E along the body x axis)."""
 CONTACT_THRESHOLD = 0.05
 """Normal force (N) above which the tool counts as in contact."""
 SETTLE_TIME = 1.0
@@ -163,8 +166,11 @@ def steady_windows(scenario: Scenario, t_end: float) -> list[tuple[float, float]
 
 def contact_metrics(scenario: Scenario, signals: dict) -> dict:
     """Wall-contact metrics: first contact, contact losses, steady normal force, pitch."""
+    from apc_drake.config import wall_normal
+
     f = signals["force"]
-    normal = -f.data[:, 0]            # the wall pushes the tool along -x_W
+    n_in = wall_normal(scenario.wall)
+    normal = -f.data @ n_in           # the wall pushes the tool out, along -n_in
     t = f.t
     in_contact = normal > CONTACT_THRESHOLD
     m: dict = {}
@@ -191,6 +197,14 @@ def contact_metrics(scenario: Scenario, signals: dict) -> dict:
                         "normal_force_peak_to_peak": float(np.ptp(fn))})
     m["steady_windows"] = windows
     st = signals["state"]
+    # the deepest point of the tip sphere (models/hexarotor.sdf: radius TIP_RADIUS, its
+    # centre TIP_RADIUS behind E along x_B) beyond the face, along the normal
+    q = st.data[:, 6:10]
+    w, x, y, z = q.T
+    x_B = np.stack([1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)], 1)
+    deepest = st.data[:, 0:3] - TIP_RADIUS * x_B + TIP_RADIUS * n_in
+    pivot = np.array([scenario.wall.face_x, 0.0, scenario.wall.tilt_height])
+    m["max_penetration"] = float(np.max((deepest - pivot) @ n_in, initial=-np.inf))
     m["max_pitch_deg"] = float(np.rad2deg(np.max(np.abs(pitch_angles(st.data[:, 6:10])))))
     return m
 

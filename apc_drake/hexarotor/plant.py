@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 from pydrake.common.value import Value
-from pydrake.math import RigidTransform, RollPitchYaw
+from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 from pydrake.multibody.math import SpatialForce
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.tree import RotationalInertia, SpatialInertia
@@ -359,8 +359,11 @@ def add_hexarotor_plant(builder: DiagramBuilder, robot: RobotConfig,
     (hexarotor,) = parser.AddModels(url=robot_model_url)
     if wall is not None and wall.enabled:
         (wall_model,) = parser.AddModels(url=WALL_URL)
+        # turned about y through the pivot [face_x, 0, tilt_height] (WallConfig.tilt_deg)
+        R = RotationMatrix.MakeYRotation(np.radians(wall.tilt_deg))
+        pivot = np.array([wall.face_x, 0.0, wall.tilt_height])
         plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("wall", wall_model),
-                         RigidTransform([wall.face_x, 0.0, 0.0]))
+                         RigidTransform(R, pivot + R @ np.array([0.0, 0.0, -wall.tilt_height])))
     body = plant.GetBodyByName("body", hexarotor)
     tool_tip = plant.GetBodyByName("tool_tip", hexarotor)
     if wall is not None:

@@ -33,7 +33,7 @@ from apc_drake.analysis.signals import (Signal, load_signals, save_signals,  # n
                                         signals_bytes)
 from apc_drake.config import (ConfigError, ImpedanceConfig, ImuConfig, MocapConfig, NmpcConfig,
                               RobotConfig, Scenario, UkfConfig, dump_scenario, scenario_warnings,
-                              validate)
+                              validate, wall_face_x)
 from apc_drake.control.blocks import SOLVER_STATUS_FIELDS, TIMING_FIELDS, nmpc_systems
 from apc_drake.hexarotor import kernels
 from apc_drake.hexarotor.allocation import RobotModel
@@ -135,7 +135,7 @@ def check_scenario(scenario: Scenario) -> Scenario:
     check_robot_model(scenario.robot, scenario.simulation.robot_model)
     if scenario.wall.enabled:
         sim = scenario.simulation
-        face = scenario.wall.face_x
+        face = wall_face_x(scenario.wall, sim.initial_position[2])
         reach = max(float(np.linalg.norm(scenario.robot.tool_offset)), AIRFRAME_RADIUS)
         x0 = sim.initial_position[0]
         if x0 - reach <= face + WALL_THICKNESS and face <= x0 + reach:
