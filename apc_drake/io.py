@@ -578,10 +578,21 @@ def take_lock(lock_path: Path, busy: str) -> int:
     return fd
 
 
-def study_lock(folder: Path) -> int:
-    """The lock of a study folder (``.lock`` inside it, listed in its manifest)."""
+@contextlib.contextmanager
+def study_folder(target, kind: str, container: str | None = None):
+    """``with study_folder(out, "grid", "runs") as out:`` claims ``out`` as a study
+    folder of ``kind`` (:func:`claim_folder`), holds its lock (``.lock`` inside it,
+    listed in its manifest: a second study into it gets :class:`OutputError`) and makes
+    the ``container`` subfolder for its runs (:func:`subfolder`)."""
+    folder = claim_folder(target, kind)
     _update_entries(folder, {".lock": {"type": "lock"}})
-    return take_lock(folder / ".lock", f"{folder}: another study is writing this folder")
+    lock = take_lock(folder / ".lock", f"{folder}: another study is writing this folder")
+    try:
+        if container is not None:
+            subfolder(folder, container)
+        yield folder
+    finally:
+        os.close(lock)
 
 
 def _fsync_dir(path: Path) -> None:

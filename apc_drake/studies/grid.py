@@ -25,7 +25,6 @@ import csv
 import io
 import itertools
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -147,10 +146,7 @@ def run_grid(base: Scenario, axes: list[tuple[str, list]], out_dir, jobs: int = 
     for cell in cells:                              # every cell valid before running
         for c in controllers:
             runs.append((cell, c, dump_scenario(cell_scenario(base_yaml, cell, c))))
-    out_dir = aio.claim_folder(out_dir, "grid")
-    lock = aio.study_lock(out_dir)
-    aio.subfolder(out_dir, "runs")
-    try:
+    with aio.study_folder(out_dir, "grid", "runs") as out_dir:
         rows, todo = [], []
         for cell, c, text in runs:
             metrics = stored_metrics(out_dir / "runs" / f"{cell_name(cell, axes)}_{c}", text)
@@ -196,8 +192,6 @@ def run_grid(base: Scenario, axes: list[tuple[str, list]], out_dir, jobs: int = 
         if interrupted:
             raise RunsInterrupted(interrupted)
         return rows
-    finally:
-        os.close(lock)
 
 
 def _fmt(v) -> str:

@@ -23,7 +23,6 @@ from __future__ import annotations
 import copy
 import csv
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -147,14 +146,9 @@ def run_montecarlo(base: Scenario, samples: int, out_dir, jobs: int = 2,
         raise ConfigError(f"--samples: must be >= 1, got {samples}", "samples")
     for k in range(samples):
         draw_sample(base, k)                             # every draw valid before writing
-    out_dir = aio.claim_folder(out_dir, "montecarlo")
-    lock = aio.study_lock(out_dir)
-    aio.subfolder(out_dir, "samples")
-    try:
+    with aio.study_folder(out_dir, "montecarlo", "samples") as out_dir:
         return _run_montecarlo(base, samples, out_dir, jobs, scheduler, keep_signals,
                                progress, recycle_after)
-    finally:
-        os.close(lock)
 
 
 def _run_montecarlo(base, samples, out_dir, jobs, scheduler, keep_signals, progress,

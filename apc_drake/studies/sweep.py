@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses as dc
-import os
 import sys
 import time
 
@@ -81,13 +80,9 @@ def run_sweep(base: Scenario, out_dir, jobs: int = 2, progress: bool = True,
     """
     for c in cells(mass_factors, damping_ratios):
         cell_scenario(base, c)                      # every cell valid before anything runs
-    out_dir = aio.claim_folder(out_dir, "sweep")
-    lock = aio.study_lock(out_dir)
-    try:
+    with aio.study_folder(out_dir, "sweep") as out_dir:
         return _run_sweep(base, out_dir, jobs, progress, mass_factors, damping_ratios,
                           scheduler, recycle_after)
-    finally:
-        os.close(lock)
 
 
 def _run_sweep(base, out_dir, jobs, progress, mass_factors, damping_ratios, scheduler,
