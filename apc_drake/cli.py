@@ -58,7 +58,8 @@ def cmd_run(args) -> int:
     keys = ("e_p_rms_window", "e_p_own_rms_window", "e_v_rms_window", "e_p_rms", "e_v_rms",
             "solve_ms_median", "solve_ms_p99", "qp_failures", "qp_inaccurate",
             "thrust_saturated_fraction", "first_contact_time", "contact_losses", "peak_force",
-            "max_pitch_deg", "realtime_factor", "crashed")
+            "max_penetration", "max_pitch_deg", "surface_offset_error",
+            "surface_normal_error_deg", "realtime_factor", "crashed")
     for k in keys:
         if k not in m:
             continue

@@ -190,3 +190,25 @@ def test_on_the_wall_push_it_finds_the_wall(estimation, tmp_path):
     assert final[COL["point_x"]] == pytest.approx(s.wall.face_x, abs=2e-3)
     assert final[0] > 0.995
     assert 5e3 < final[COL["k"]] < 6e4
+
+
+def test_surface_metrics_against_the_true_wall():
+    """The run metric of the estimate: offset error along the true (tilted) normal and
+    the normal's angle, from a surface_estimate signal built by hand."""
+    from apc_drake.analysis.metrics import surface_metrics
+    from apc_drake.analysis.signals import Signal
+    from apc_drake.config import Scenario, WallConfig, wall_normal
+
+    s = Scenario(wall=WallConfig(enabled=True, face_x=0.5, tilt_deg=10.0))
+    n = wall_normal(s.wall)
+    t = np.array([0.0, 1.0, 2.0])
+    rows = np.zeros((3, len(SURFACE_FIELDS)))
+    rows[:, 0:3] = [1.0, 0.0, 0.0]                         # a vertical estimate
+    pivot = np.array([0.5, 0.0, 1.0])
+    for i, off in enumerate([0.01, 0.002, 0.0005]):
+        rows[i, 3:6] = pivot + np.array([0.0, 0.3, 0.0]) + off * n  # on the face, off by off
+    rows[:, COL["k"]] = 2e4
+    m = surface_metrics(s, {"surface_estimate": Signal(t, rows, list(SURFACE_FIELDS))})
+    assert m["surface_offset_error"] == pytest.approx(0.0005)
+    assert m["surface_normal_error_deg"] == pytest.approx(10.0)
+    assert m["surface_within_1mm_from"] == 2.0

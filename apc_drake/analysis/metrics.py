@@ -209,6 +209,35 @@ def contact_metrics(scenario: Scenario, signals: dict) -> dict:
     return m
 
 
+def surface_metrics(scenario: Scenario, signals: dict) -> dict:
+    """The contact-surface estimate (``surface_estimate``) against the true wall: at the
+    end of the run the offset error of the estimated surface point along the true normal
+    (m), the angle between the normals (deg), the stiffness and damping, the accepted
+    and refused samples, and the first time after which the offset error stays below
+    1 mm (None if it never does)."""
+    from apc_drake.config import wall_normal
+    from apc_drake.sensing.surface import SURFACE_FIELDS
+
+    s = signals["surface_estimate"]
+    col = {name: i for i, name in enumerate(SURFACE_FIELDS)}
+    n_true = wall_normal(scenario.wall)
+    pivot = np.array([scenario.wall.face_x, 0.0, scenario.wall.tilt_height])
+    point = s.data[:, col["point_x"]:col["point_z"] + 1]
+    error = (point - pivot) @ n_true
+    final = s.data[-1]
+    cos = float(np.clip(final[0:3] @ n_true, -1.0, 1.0))
+    bad = np.nonzero(np.abs(error) >= 1e-3)[0]
+    settled = (float(s.t[0]) if bad.size == 0 else
+               float(s.t[bad[-1] + 1]) if bad[-1] + 1 < len(s.t) else None)
+    return {"surface_offset_error": float(error[-1]),
+            "surface_normal_error_deg": float(np.degrees(np.arccos(cos))),
+            "surface_stiffness": float(final[col["k"]]),
+            "surface_damping": float(final[col["d"]]),
+            "surface_updates": int(final[col["updates"]]),
+            "surface_refused": int(final[col["refused"]]),
+            "surface_within_1mm_from": settled}
+
+
 def estimation_errors(signals: dict) -> dict:
     """UKF against the truth: errors (n,15) in the error-state coordinates, NEES (n,)."""
     est, truth_plant, bias = (signals["body_estimate"], signals["plant_state"],

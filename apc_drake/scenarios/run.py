@@ -27,7 +27,7 @@ from pydrake.systems.framework import DiagramBuilder, EventStatus, LeafSystem
 from apc_drake import io as aio
 from apc_drake import threads
 from apc_drake.analysis.metrics import (compute_metrics, contact_metrics, estimation_metrics,
-                                        run_warnings, solve_time_table)
+                                        run_warnings, solve_time_table, surface_metrics)
 from apc_drake.analysis.plots import plot_run
 from apc_drake.analysis.signals import (Signal, load_signals, save_signals,  # noqa: F401
                                         signals_bytes)
@@ -410,6 +410,8 @@ def _simulate(scenario: Scenario, progress: bool, meshcat, record) -> RunResult:
     metrics = compute_metrics(scenario, signals, wall, sim_time)
     if scenario.wall.enabled:
         metrics.update(contact_metrics(scenario, signals))
+        if "surface_estimate" in signals:
+            metrics.update(surface_metrics(scenario, signals))
     if "body_estimate" in signals:
         metrics.update(estimation_metrics(signals))
     metrics["crashed"] = monitor.crash_reason is not None
