@@ -254,9 +254,14 @@ def bootstrap_interval(values: np.ndarray, statistic=np.median, resamples: int =
     values = np.asarray(values, float)
     if values.size < 2:
         return float("nan"), float("nan")
+    import inspect
+
+    generator = np.random.default_rng(seed)
+    # SciPy 1.15 renamed random_state to rng (SPEC 7); take whichever this SciPy has
+    seeding = ({"rng": generator} if "rng" in inspect.signature(bootstrap).parameters
+               else {"random_state": generator})
     res = bootstrap((values,), statistic, n_resamples=resamples, confidence_level=level,
-                    method="percentile", random_state=np.random.default_rng(seed),
-                    vectorized=True)
+                    method="percentile", vectorized=True, **seeding)
     return float(res.confidence_interval.low), float(res.confidence_interval.high)
 
 
