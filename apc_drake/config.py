@@ -31,14 +31,13 @@ GRAVITY = 9.81
 
 
 class ConfigError(ValueError):
-    """A scenario field has a bad value.  The message starts with the field's dotted path
-    (also in :attr:`path`); :func:`load_scenario` adds where the value came from."""
+    """A scenario field has a bad value.  :attr:`path` is the field's dotted path, given
+    by the rule that raised it (the message starts with it too); :func:`load_scenario`
+    adds where the value came from."""
 
-    def __init__(self, message: str, path: str | None = None):
+    def __init__(self, message: str, path: str = ""):
         super().__init__(message)
-        head = message.split(":", 1)[0]
-        self.path = path if path is not None else (
-            head if re.fullmatch(r"[A-Za-z_][\w.\[\]]*", head) else "")
+        self.path = path
 
 
 def ranged(default, low: float, high: float, unit: str, magnitude: bool = False,
@@ -592,12 +591,12 @@ def wall_face_x(wall: "WallConfig", z: float) -> float:
 def _positive(path: str, value) -> None:
     values = np.atleast_1d(np.asarray(value, dtype=float))
     if values.size == 0 or not np.all(np.isfinite(values)) or np.any(values <= 0):
-        raise ConfigError(f"{path}: must be finite and > 0, got {value!r}")
+        raise ConfigError(f"{path}: must be finite and > 0, got {value!r}", path)
 
 
 def _length(path: str, value, n: int) -> None:
     if len(value) != n:
-        raise ConfigError(f"{path}: needs {n} entries, got {len(value)}")
+        raise ConfigError(f"{path}: needs {n} entries, got {len(value)}", path)
 
 
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]{0,99}$")
@@ -692,7 +691,8 @@ def _resource_limits(s: "Scenario") -> None:
     n, sim = s.nmpc, s.simulation
     if n.num_intervals > MAX_INTERVALS:
         raise ConfigError(f"nmpc.num_intervals: at most {MAX_INTERVALS} (a {6 * n.num_intervals}"
-                          f"-variable dense QP every control step), got {n.num_intervals}")
+                          f"-variable dense QP every control step), got {n.num_intervals}",
+                          "nmpc.num_intervals")
     cost = estimated_cost(s)
     if cost["events"] > MAX_EVENTS:
         worst = max(cost["rates"], key=cost["rates"].get)
@@ -729,25 +729,30 @@ def validate(s: Scenario) -> Scenario:
     _positive("robot.inertia", r.inertia)
     _length("robot.tool_offset", r.tool_offset, 3)
     if not np.all(np.isfinite(r.tool_offset)):
-        raise ConfigError(f"robot.tool_offset: must be finite, got {r.tool_offset!r}")
+        raise ConfigError(f"robot.tool_offset: must be finite, got {r.tool_offset!r}",
+                          "robot.tool_offset")
     if not 0.0 <= r.tilt_deg < 60.0:
-        raise ConfigError(f"robot.tilt_deg: must be in [0, 60) deg, got {r.tilt_deg}")
+        raise ConfigError(f"robot.tilt_deg: must be in [0, 60) deg, got {r.tilt_deg}",
+                          "robot.tilt_deg")
     if r.rotor_speed_max <= r.rotor_speed_min:
         raise ConfigError("robot.rotor_speed_max: must exceed robot.rotor_speed_min "
-                          f"({r.rotor_speed_max} <= {r.rotor_speed_min})")
+                          f"({r.rotor_speed_max} <= {r.rotor_speed_min})", "robot.rotor_speed_max")
     Ix, Iy, Iz = r.inertia
     if Ix + Iy < Iz or Iy + Iz < Ix or Ix + Iz < Iy:
-        raise ConfigError(f"robot.inertia: violates the triangle inequality: {r.inertia}")
+        raise ConfigError(f"robot.inertia: violates the triangle inequality: {r.inertia}",
+                          "robot.inertia")
     _length("robot.thrust_rate_limits", r.thrust_rate_limits, 2)
     lo, hi = r.thrust_rate_limits
     if not (lo < 0.0 < hi):
-        raise ConfigError(f"robot.thrust_rate_limits: need min < 0 < max, got {r.thrust_rate_limits}")
+        raise ConfigError(f"robot.thrust_rate_limits: need min < 0 < max, got {r.thrust_rate_limits}",
+                          "robot.thrust_rate_limits")
     if r.rotor_acceleration_limits:
         _length("robot.rotor_acceleration_limits", r.rotor_acceleration_limits, 2)
         lo, hi = r.rotor_acceleration_limits
         if not (lo < 0.0 < hi):
             raise ConfigError("robot.rotor_acceleration_limits: need min < 0 < max, "
-                              f"got {r.rotor_acceleration_limits}")
+                              f"got {r.rotor_acceleration_limits}",
+                              "robot.rotor_acceleration_limits")
     imp = s.impedance
     if imp.mass or imp.damping or imp.stiffness:
         for name in ("mass", "damping", "stiffness"):
@@ -760,45 +765,53 @@ def validate(s: Scenario) -> Scenario:
     n = s.nmpc
     _positive("nmpc.horizon", n.horizon)
     if n.num_intervals < 1:
-        raise ConfigError(f"nmpc.num_intervals: must be >= 1, got {n.num_intervals}")
+        raise ConfigError(f"nmpc.num_intervals: must be >= 1, got {n.num_intervals}",
+                          "nmpc.num_intervals")
     _positive("nmpc.rate", n.rate)
     steps = n.interval * n.rate
     if abs(steps - round(steps)) > 1e-9:
         raise ConfigError(
-            f"nmpc.horizon: the shooting interval horizon/num_intervals = {n.interval:g} s "
-            f"is not a whole number of control periods (1/{n.rate:g} s)")
+            f"nmpc.horizon: the shooting interval nmpc.horizon / nmpc.num_intervals = "
+            f"{n.interval:g} s is not a whole number of control periods (1 / nmpc.rate = "
+            f"{1.0 / n.rate:g} s)", "nmpc.horizon")
     for name in ("weight_position", "weight_velocity", "weight_acceleration", "weight_attitude",
                  "weight_angular_velocity", "weight_angular_acceleration"):
         w = getattr(n, name)
         if not (np.isfinite(w) and w >= 0):
-            raise ConfigError(f"nmpc.{name}: must be finite and >= 0, got {w}")
+            raise ConfigError(f"nmpc.{name}: must be finite and >= 0, got {w}", f"nmpc.{name}")
     if not (np.isfinite(n.input_weight) and n.input_weight >= 0):
-        raise ConfigError(f"nmpc.input_weight: must be finite and >= 0, got {n.input_weight}")
+        raise ConfigError(f"nmpc.input_weight: must be finite and >= 0, got {n.input_weight}",
+                          "nmpc.input_weight")
     for name in ("qp_eps_abs", "qp_eps_rel"):
         v = getattr(n, name)
         if not (np.isfinite(v) and v > 0):
-            raise ConfigError(f"nmpc.{name}: must be finite and > 0, got {v}")
+            raise ConfigError(f"nmpc.{name}: must be finite and > 0, got {v}", f"nmpc.{name}")
     if n.qp_solver not in ("osqp", "clarabel"):
-        raise ConfigError(f"nmpc.qp_solver: must be osqp or clarabel, got {n.qp_solver!r}")
+        raise ConfigError(f"nmpc.qp_solver: must be osqp or clarabel, got {n.qp_solver!r}",
+                          "nmpc.qp_solver")
     if not 1 <= n.qp_max_iter <= 100000:
-        raise ConfigError(f"nmpc.qp_max_iter: must be in [1, 100000], got {n.qp_max_iter}")
+        raise ConfigError(f"nmpc.qp_max_iter: must be in [1, 100000], got {n.qp_max_iter}",
+                          "nmpc.qp_max_iter")
     _at_least("nmpc.max_consecutive_failures", n.max_consecutive_failures, 1)
 
     if s.controller not in CONTROLLERS:
-        raise ConfigError(f"controller: must be one of {CONTROLLERS}, got {s.controller!r}")
+        raise ConfigError(f"controller: must be one of {CONTROLLERS}, got {s.controller!r}",
+                          "controller")
 
     if not (s.estimation is True or s.estimation in ESTIMATION):
-        raise ConfigError(f"estimation: must be true or perfect, got {s.estimation!r}")
+        raise ConfigError(f"estimation: must be true or perfect, got {s.estimation!r}",
+                          "estimation")
     last_t = -np.inf
     for i, wp in enumerate(s.reference.waypoints):
         if len(wp) != 4 or not np.all(np.isfinite(wp)):
             raise ConfigError(f"reference.waypoints[{i}]: needs 4 finite numbers [t, x, y, z], "
-                              f"got {wp!r}")
+                              f"got {wp!r}", f"reference.waypoints[{i}]")
         if wp[0] < 0.0:
             raise ConfigError(f"reference.waypoints[{i}]: times count from the start of the "
                               f"run and must be >= 0, got t = {wp[0]}", "reference.waypoints")
         if wp[0] <= last_t:
-            raise ConfigError(f"reference.waypoints[{i}]: times must increase, got t = {wp[0]}")
+            raise ConfigError(f"reference.waypoints[{i}]: times must increase, got t = {wp[0]}",
+                              f"reference.waypoints[{i}]")
         last_t = wp[0]
     se = s.sensors
     for name in ("imu.rate", "imu.gyro_noise_density", "imu.accel_noise_density",
@@ -812,23 +825,27 @@ def validate(s: Scenario) -> Scenario:
         group, field = name.split(".")
         v = getattr(getattr(se, group), field)
         if not (np.isfinite(v) and v >= 0):
-            raise ConfigError(f"sensors.{name}: must be finite and >= 0, got {v}")
+            raise ConfigError(f"sensors.{name}: must be finite and >= 0, got {v}",
+                              f"sensors.{name}")
     if se.ft.latency > 1.0:
-        raise ConfigError(f"sensors.ft.latency: must be at most 1 s, got {se.ft.latency}")
+        raise ConfigError(f"sensors.ft.latency: must be at most 1 s, got {se.ft.latency}",
+                          "sensors.ft.latency")
     ft_steps = se.ft.latency * se.ft.rate
     if abs(ft_steps - round(ft_steps)) > 1e-6:
         raise ConfigError(f"sensors.ft.latency: must be a whole number of sample periods "
                           f"(1 / sensors.ft.rate = {1.0 / se.ft.rate:g} s), got "
-                          f"{se.ft.latency:g} s")
+                          f"{se.ft.latency:g} s", "sensors.ft.latency")
     if se.ft.cutoff >= 0.5 * se.ft.rate:
         raise ConfigError(f"sensors.ft.cutoff: must be below the Nyquist frequency "
-                          f"{0.5 * se.ft.rate:g} Hz, got {se.ft.cutoff}")
+                          f"sensors.ft.rate / 2 = {0.5 * se.ft.rate:g} Hz, got {se.ft.cutoff}",
+                          "sensors.ft.cutoff")
     if se.ft.deadband_mode not in ("hard", "shifted"):
         raise ConfigError(f"sensors.ft.deadband_mode: must be hard or shifted, got "
-                          f"{se.ft.deadband_mode!r}")
+                          f"{se.ft.deadband_mode!r}", "sensors.ft.deadband_mode")
     if not 1 <= se.ft.order <= MAX_FILTER_ORDER:
         raise ConfigError(f"sensors.ft.order: must be in [1, {MAX_FILTER_ORDER}] (see "
-                          f"apc_drake.config.MAX_FILTER_ORDER), got {se.ft.order}")
+                          f"apc_drake.config.MAX_FILTER_ORDER), got {se.ft.order}",
+                          "sensors.ft.order")
     for i, w in enumerate(se.mocap.dropouts):
         if len(w) != 2 or not 0.0 <= w[0] < w[1]:
             raise ConfigError(f"sensors.mocap.dropouts[{i}]: needs [start, end] with "
@@ -836,20 +853,21 @@ def validate(s: Scenario) -> Scenario:
     for i, w in enumerate(se.imu.faults):
         if len(w) != 2 or not 0.0 <= w[0] < w[1]:
             raise ConfigError(f"sensors.imu.faults[{i}]: needs [start, end] with "
-                              f"0 <= start < end, got {w!r}")
+                              f"0 <= start < end, got {w!r}", f"sensors.imu.faults[{i}]")
     u = se.ukf
     if not 1e-4 <= u.alpha <= 10.0:
         raise ConfigError(f"sensors.ukf.alpha: must be in [1e-4, 10] (sigma-point spread; "
-                          f"1e-3 to 1 is usual), got {u.alpha}")
+                          f"1e-3 to 1 is usual), got {u.alpha}", "sensors.ukf.alpha")
     if not 0.0 <= u.beta <= 100.0:
         raise ConfigError(f"sensors.ukf.beta: must be in [0, 100] (2 is optimal for "
-                          f"Gaussians), got {u.beta}")
+                          f"Gaussians), got {u.beta}", "sensors.ukf.beta")
     if not -15.0 < u.kappa <= 1000.0:
         raise ConfigError(f"sensors.ukf.kappa: must be in (-15, 1000] (the error state has "
-                          f"15 dimensions and 15 + kappa must be positive), got {u.kappa}")
+                          f"15 dimensions and 15 + kappa must be positive), got {u.kappa}",
+                          "sensors.ukf.kappa")
     if not 0.0 < u.process_noise_scale <= 1000.0:
         raise ConfigError(f"sensors.ukf.process_noise_scale: must be in (0, 1000], got "
-                          f"{u.process_noise_scale}")
+                          f"{u.process_noise_scale}", "sensors.ukf.process_noise_scale")
     for name in ("initial_position_std", "initial_velocity_std", "initial_attitude_std",
                  "reset_velocity_std", "degraded_after"):
         _positive(f"sensors.ukf.{name}", getattr(u, name))
@@ -864,25 +882,28 @@ def validate(s: Scenario) -> Scenario:
     ef = s.external_force
     _length("external_force.force", ef.force, 3)
     if not np.all(np.isfinite(ef.force)):
-        raise ConfigError(f"external_force.force: must be finite, got {ef.force!r}")
+        raise ConfigError(f"external_force.force: must be finite, got {ef.force!r}",
+                          "external_force.force")
     if ef.enabled and ef.start < 0.0:
         raise ConfigError(f"external_force.start: times count from the start of the run "
                           f"and must be >= 0, got {ef.start}", "external_force.start")
     if ef.enabled and ef.end < ef.start:
         raise ConfigError(f"external_force.end: must be >= external_force.start "
-                          f"({ef.end} < {ef.start})")
+                          f"({ef.end} < {ef.start})", "external_force.end")
     if ef.enabled and 0.0 < ef.end - ef.start < PULSE_RESOLUTION:
         raise ConfigError(f"external_force.end: the pulse must last at least "
                           f"{PULSE_RESOLUTION:g} s or not at all (end = external_force.start), "
-                          f"got {ef.end - ef.start:g} s")
+                          f"got {ef.end - ef.start:g} s", "external_force.end")
     if ef.enabled and 0.0 < ef.start < PULSE_RESOLUTION:
         raise ConfigError(f"external_force.start: must be 0 or at least {PULSE_RESOLUTION:g} "
-                          f"s, got {ef.start:g}")
+                          f"s, got {ef.start:g}", "external_force.start")
 
     if not (isinstance(s.random_seed, int) and 0 <= s.random_seed < 2**32):
-        raise ConfigError(f"random_seed: must be an integer in [0, 2^32), got {s.random_seed!r}")
+        raise ConfigError(f"random_seed: must be an integer in [0, 2^32), got {s.random_seed!r}",
+                          "random_seed")
     if not (np.isfinite(se.ft.tool_mass) and se.ft.tool_mass >= 0):
-        raise ConfigError(f"sensors.ft.tool_mass: must be finite and >= 0, got {se.ft.tool_mass}")
+        raise ConfigError(f"sensors.ft.tool_mass: must be finite and >= 0, got {se.ft.tool_mass}",
+                          "sensors.ft.tool_mass")
     sim = s.simulation
     _positive("simulation.duration", sim.duration)
     _positive("simulation.plant.time_step", sim.plant.time_step)
@@ -899,32 +920,35 @@ def validate(s: Scenario) -> Scenario:
     if sim.plant.contact_model not in CONTACT_MODELS:
         raise ConfigError(f"simulation.plant.contact_model: one of {list(CONTACT_MODELS)}"
                           " (strict 'hydroelastic' has no fallback for the airframe's "
-                          f"box), got {sim.plant.contact_model!r}")
+                          f"box), got {sim.plant.contact_model!r}",
+                          "simulation.plant.contact_model")
     if not (np.isfinite(s.wall.tip_stiffness) and 0.0 <= s.wall.tip_stiffness <= 1e9):
         raise ConfigError(f"wall.tip_stiffness: must be in [0, 1e9] N/m (0: the model's "
-                          f"value), got {s.wall.tip_stiffness}")
+                          f"value), got {s.wall.tip_stiffness}", "wall.tip_stiffness")
     if not (np.isfinite(s.wall.tip_relaxation_time) and 0.0 <= s.wall.tip_relaxation_time <= 1.0):
         raise ConfigError(f"wall.tip_relaxation_time: must be in [0, 1] s (0: the model's "
-                          f"value), got {s.wall.tip_relaxation_time}")
+                          f"value), got {s.wall.tip_relaxation_time}", "wall.tip_relaxation_time")
     if not 0.0 <= sim.rotor_time_constant <= 1.0:
         raise ConfigError(f"simulation.rotor_time_constant: must be in [0, 1] s, got "
-                          f"{sim.rotor_time_constant}")
+                          f"{sim.rotor_time_constant}", "simulation.rotor_time_constant")
     if not (np.isfinite(sim.control_delay) and sim.control_delay >= 0):
         raise ConfigError(f"simulation.control_delay: must be finite and >= 0, got "
-                          f"{sim.control_delay}")
+                          f"{sim.control_delay}", "simulation.control_delay")
     if sim.plant.time_step > 0:
         steps = sim.control_delay / sim.plant.time_step
         if abs(steps - round(steps)) > 1e-9:
             raise ConfigError("simulation.control_delay: must be a whole number of plant "
-                              f"steps ({sim.plant.time_step:g} s), got {sim.control_delay:g} s")
+                              f"steps (simulation.plant.time_step = {sim.plant.time_step:g} s), "
+                              f"got {sim.control_delay:g} s",
+                              "simulation.control_delay")
     ctrl_steps = 1.0 / (n.rate * sim.plant.time_step)
     if abs(ctrl_steps - round(ctrl_steps)) > 1e-9:
         raise ConfigError("simulation.plant.time_step: the control period 1/nmpc.rate must be a "
                           f"whole number of plant steps, got {1.0 / n.rate:g} s / "
-                          f"{sim.plant.time_step:g} s")
+                          f"{sim.plant.time_step:g} s", "simulation.plant.time_step")
     if not isinstance(sim.robot_model, str) or not sim.robot_model.strip():
         raise ConfigError(f"simulation.robot_model: must name an SDFormat file, got "
-                          f"{sim.robot_model!r}")
+                          f"{sim.robot_model!r}", "simulation.robot_model")
     sc = s.simulator
     _one_of("simulator.integration_scheme", sc.integration_scheme, GetIntegrationSchemes())
     _positive("simulator.max_step_size", sc.max_step_size)
@@ -932,7 +956,7 @@ def validate(s: Scenario) -> Scenario:
     _at_least("simulator.target_realtime_rate", sc.target_realtime_rate, 0.0)
     if sc.start_time != 0.0:
         raise ConfigError(f"simulator.start_time: runs start at 0 s (the scenario's times "
-                          f"count from there), got {sc.start_time}")
+                          f"count from there), got {sc.start_time}", "simulator.start_time")
     _positive("visualization.publish_period", s.visualization.publish_period)
     if uses_estimation(s):
         plant_rate = 1.0 / sim.plant.time_step
@@ -942,7 +966,8 @@ def validate(s: Scenario) -> Scenario:
             if rate > plant_rate * (1 + 1e-9):
                 raise ConfigError(f"sensors.{name}: {rate:g} Hz is above the plant rate "
                                   f"{plant_rate:g} Hz (1 / simulation.plant.time_step): the "
-                                  "sensors sample the plant, which changes once per step")
+                                  "sensors sample the plant, which changes once per step",
+                                  f"sensors.{name}")
     se_ = s.surface_estimator
     _length("surface_estimator.normal", se_.normal, 3)
     if float(np.linalg.norm(se_.normal)) < 0.5:
@@ -982,20 +1007,22 @@ def scenario_warnings(s: Scenario) -> list[str]:
 def _validate_mismatch(s: Scenario) -> None:
     mm = s.mismatch
     if not 0.2 <= mm.mass_scale <= 5.0:
-        raise ConfigError(f"mismatch.mass_scale: must be in [0.2, 5], got {mm.mass_scale}")
+        raise ConfigError(f"mismatch.mass_scale: must be in [0.2, 5], got {mm.mass_scale}",
+                          "mismatch.mass_scale")
     if not 0.2 <= mm.thrust_scale <= 5.0:
-        raise ConfigError(f"mismatch.thrust_scale: must be in [0.2, 5], got {mm.thrust_scale}")
+        raise ConfigError(f"mismatch.thrust_scale: must be in [0.2, 5], got {mm.thrust_scale}",
+                          "mismatch.thrust_scale")
     for name in ("com_offset", "tool_offset"):
         _length(f"mismatch.{name}", getattr(mm, name), 3)
     if not 0.2 <= mm.inertia_scale <= 5.0:
         raise ConfigError(f"mismatch.inertia_scale: must be in [0.2, 5], got "
-                          f"{mm.inertia_scale}")
+                          f"{mm.inertia_scale}", "mismatch.inertia_scale")
     if not float(np.linalg.norm(mm.com_offset)) <= 0.1:
         raise ConfigError(f"mismatch.com_offset: must be at most 0.1 m long, got "
-                          f"{mm.com_offset}")
+                          f"{mm.com_offset}", "mismatch.com_offset")
     if not float(np.linalg.norm(mm.tool_offset)) <= 0.2:
         raise ConfigError(f"mismatch.tool_offset: must be at most 0.2 m long, got "
-                          f"{mm.tool_offset}")
+                          f"{mm.tool_offset}", "mismatch.tool_offset")
     for i, p in enumerate(s.uncertainty.parameters):
         path = f"uncertainty.parameters[{i}]"
         if p.field not in UNCERTAIN_FIELDS:

@@ -83,7 +83,12 @@ def test_any_bad_field_is_a_named_error_or_a_run(case):
     except ConfigError as exc:
         message = str(exc)
         assert exc.path, message                        # a field is named ...
-        assert message.startswith(exc.path.split("[")[0].split(".")[0]), message
+        assert message.startswith(exc.path), message
+        # ... the mutated one (or its section or element), or a rule between fields
+        # that names it in its message
+        blamed = exc.path.split("[")[0]
+        assert (blamed == field or field.startswith(blamed + ".")
+                or blamed.startswith(field + ".") or field in message), (field, message)
         assert "--set #1" in message, message           # ... and the snippet blamed
         return
     # accepted: it must build and run (briefly: the run length is not under test here)

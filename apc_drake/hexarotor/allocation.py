@@ -108,7 +108,7 @@ class RobotModel:
             raise ConfigError(
                 f"robot: the thrust limits [{self.thrust_min:.4g}, {self.thrust_max:.4g}] N "
                 f"cannot hover the robot (hover needs {np.round(gamma, 4).tolist()} N); check "
-                "robot.mass, robot.rotor_speed_min/max and robot.thrust_coefficient")
+                "robot.mass, robot.rotor_speed_min/max and robot.thrust_coefficient", "robot")
 
 
 def allocation_condition_number(robot: RobotConfig) -> float:

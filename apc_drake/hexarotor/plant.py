@@ -102,7 +102,8 @@ def check_model_matches(robot: RobotConfig, props: dict, source: str) -> None:
     if problems:
         raise ConfigError(f"robot: does not match the plant model {source}: "
                           + "; ".join(problems) + ". The plant takes these from its SDFormat "
-                          "file; edit the file (or simulation.robot_model) or the robot section")
+                          "file; edit the file (or simulation.robot_model) or the robot section",
+                          "robot")
 
 
 def check_robot_model(robot: RobotConfig, robot_model_url: str) -> None:
