@@ -22,7 +22,7 @@ except ValueError:
 
 import numpy as np  # noqa: E402
 
-from apc_drake.config import ConfigError, load_scenario  # noqa: E402
+from apc_drake.config import FEEDBACK_CONTROLLERS, ConfigError, load_scenario  # noqa: E402
 
 
 def _load(args):
@@ -134,7 +134,7 @@ def cmd_grid(args) -> int:
 
 def _controllers(text: str) -> tuple:
     names = tuple(n.strip() for n in text.split(",") if n.strip())
-    bad = [n for n in names if n not in ("pac", "sota")]
+    bad = [n for n in names if n not in FEEDBACK_CONTROLLERS]
     if not names or bad:
         raise argparse.ArgumentTypeError(f"controllers are pac and/or sota, got {text!r}")
     return names
@@ -341,7 +341,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--axis", action="append", required=True, metavar="'FIELD: [V, ...]'",
                    help="a scenario field and its values, as YAML; repeat for more axes "
                         "(e.g. --axis 'simulation.rotor_time_constant: [0.0, 0.04]')")
-    p.add_argument("--controllers", type=_controllers, default=("pac", "sota"),
+    p.add_argument("--controllers", type=_controllers, default=FEEDBACK_CONTROLLERS,
                    metavar="pac,sota", help="controllers to run per cell (default both)")
     p.add_argument("--out", type=Path, help="results folder (default results/grid_NAME)")
     _add_dask_args(p)

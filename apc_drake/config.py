@@ -568,7 +568,11 @@ class Scenario:
     Meshcat is given (live view or recording)."""
 
 
-CONTROLLERS = ("none", "pac", "sota")
+FEEDBACK_CONTROLLERS = ("pac", "sota")
+"""The controller blocks (:data:`apc_drake.control.blocks.CONTROLLER_FACTORIES`): what a
+study compares, in this order."""
+CONTROLLERS = ("none",) + FEEDBACK_CONTROLLERS
+"""What ``controller`` may be: a controller block, or ``none`` (rotors held at hover)."""
 ESTIMATION = ("perfect", "true")
 
 

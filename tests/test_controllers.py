@@ -186,3 +186,15 @@ def test_pac_impedance_state_is_aligned_with_the_ideal_impedance():
     assert np.max(np.abs(lagged - ideal.col("delta_x"))) > 5 * gap   # the test can see a lag
     m = result.metrics
     assert abs(m["e_p_own_rms_window"] - m["e_p_rms_window"]) < 2e-5
+
+
+def test_one_controller_list():
+    """The controller blocks are the feedback controllers the config and the studies
+    name (one list, apc_drake.config.FEEDBACK_CONTROLLERS)."""
+    from apc_drake.config import CONTROLLERS, FEEDBACK_CONTROLLERS
+    from apc_drake.control.blocks import CONTROLLER_FACTORIES
+    from apc_drake.studies import grid, montecarlo, sweep
+
+    assert tuple(CONTROLLER_FACTORIES) == FEEDBACK_CONTROLLERS
+    assert CONTROLLERS == ("none",) + FEEDBACK_CONTROLLERS
+    assert grid.CONTROLLERS is montecarlo.CONTROLLERS is sweep.CONTROLLERS is FEEDBACK_CONTROLLERS

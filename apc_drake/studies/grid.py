@@ -33,13 +33,14 @@ import numpy as np
 import yaml
 
 from apc_drake import io as aio
-from apc_drake.config import ConfigError, Scenario, dump_scenario, load_scenario
+from apc_drake.config import (FEEDBACK_CONTROLLERS, ConfigError, Scenario, dump_scenario,
+                              load_scenario)
 from apc_drake.scenarios.run import run_record, stored_metrics, store_files
 from apc_drake.studies.runner import RECYCLE_AFTER, DaskRunner, RunsInterrupted
 
 __all__ = ["parse_axis", "cell_overrides", "run_grid", "CONTROLLERS"]
 
-CONTROLLERS = ("pac", "sota")
+CONTROLLERS = FEEDBACK_CONTROLLERS
 
 
 def parse_axis(text: str) -> tuple[str, list]:

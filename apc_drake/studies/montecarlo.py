@@ -33,11 +33,12 @@ from pydrake.common.schema import Gaussian, Uniform
 
 from apc_drake import io as aio
 from apc_drake.analysis.plots import save_figure, subplots
-from apc_drake.config import ConfigError, Scenario, dump_scenario, load_scenario, validate
+from apc_drake.config import (FEEDBACK_CONTROLLERS, ConfigError, Scenario, dump_scenario,
+                              load_scenario, validate)
 from apc_drake.scenarios.run import run_record, store_files, stored_metrics
 from apc_drake.studies.runner import RECYCLE_AFTER, DaskRunner, RunsInterrupted
 
-CONTROLLERS = ("pac", "sota")
+CONTROLLERS = FEEDBACK_CONTROLLERS
 SUMMARY_KEYS = ("e_p_rms_window", "e_v_rms_window", "e_p_max_window")
 TIMING_KEYS = ("wall_time", "realtime_factor", "solve_ms_median", "solve_ms_p99")
 """Metrics that measure the machine, not the run (left out of reproducibility checks)."""

@@ -20,14 +20,15 @@ from pathlib import Path
 
 from apc_drake import io as aio
 from apc_drake.analysis.plots import plot_sweep_figures
-from apc_drake.config import ImpedanceConfig, Scenario, dump_scenario, load_scenario, validate
+from apc_drake.config import (FEEDBACK_CONTROLLERS, ImpedanceConfig, Scenario, dump_scenario,
+                              load_scenario, validate)
 from apc_drake.scenarios.run import run_to_files, store_files, stored_metrics
 from apc_drake.studies.runner import RECYCLE_AFTER, DaskRunner, RunsInterrupted
 
 MASS_FACTORS = (0.1, 1.0, 10.0)
 DAMPING_RATIOS = (0.5, 1.0, 1.5)
 NATURAL_FREQUENCY = 2.0
-CONTROLLERS = ("pac", "sota")
+CONTROLLERS = FEEDBACK_CONTROLLERS
 METRIC_KEYS = ("e_p_rms_window", "e_p_max_window", "e_v_rms_window", "e_v_max_window",
                "e_p_own_rms_window", "e_v_own_rms_window")
 
