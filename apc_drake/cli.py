@@ -356,6 +356,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("capacity", help="allocation conditioning and push capacity of the robot")
     _add_scenario_args(p)
     p.set_defaults(func=cmd_capacity)
+
+    from apc_drake.robot.cli import add_commands   # station, controller, live
+
+    add_commands(sub, _add_scenario_args)
     return parser
 
 

@@ -16,7 +16,7 @@ LAYERS = {
     "apc_drake.yamlcheck": 0,
     "apc_drake.hexarotor": 1, "apc_drake.nmpc": 2, "apc_drake.control": 3,
     "apc_drake.sensing": 3, "apc_drake.analysis": 4, "apc_drake.scenarios": 5,
-    "apc_drake.studies": 6, "apc_drake.cli": 7,
+    "apc_drake.studies": 6, "apc_drake.robot": 6, "apc_drake.cli": 7,
 }
 """cli -> studies -> scenarios -> analysis -> control/sensing -> nmpc -> hexarotor -> config."""
 
