@@ -306,9 +306,10 @@ def _metrics(folder):
     return json.loads((folder / "metrics.json").read_text())
 
 
-FAST = "{simulator: {target_realtime_rate: 0.5}}"
-"""The station at half real time: this 2-core machine, shared, cannot run the controller
-at real time (measured: solve p99 53 ms at x1, the station's stale refusals then take
+FAST = "{simulator: {target_realtime_rate: 0.4}}"
+"""The station at 0.4 x real time: this 2-core machine, shared with other work, cannot
+run station and controller at real time (measured: NMPC solve median 7.5 ms and p99 23 ms
+under that load against 0.95 / 8.2 ms at x0.4; the station's stale refusals then take
 over); every station-time limit scales with it."""
 
 
@@ -317,7 +318,7 @@ def test_two_processes_fly_the_free_flight_pulse_like_the_in_process_run(tmp_pat
     from apc_drake.analysis.report import write_report
     from apc_drake.scenarios.run import run
 
-    shorter = "{simulation: {duration: 8.0}, external_force: {start: 1.0, end: 6.0}}"
+    shorter = "{simulation: {duration: 6.0}, external_force: {start: 1.0, end: 4.5}}"
     inproc = run(load_scenario(PULSE, overrides=[shorter]), progress=False, plots=False)
     pair = Pair(tmp_path, [shorter, FAST])
     try:

@@ -30,7 +30,8 @@ command.
   (station time) makes the controller send the *safe command* (zero thrust rates: every
   rotor holds its thrust) instead of the NMPC's; so does a bus silent for
   ``silence_timeout`` s (wall-clock), every control period, stamped with the station
-  time extrapolated from the last message;
+  time extrapolated from the last message (sequence numbers only increase, so after such
+  a silence NMPC commands resume once the station's stamps pass the last safe command's);
 * after ``exit_timeout`` s (wall-clock) without any message the controller stops (exit
   status 3); it stops normally when the station reports the end of its run.
 """

@@ -58,9 +58,11 @@ class InterfacePolicy:
     """Controller: at a control step, a channel whose last sample is older than this
     (station time) makes it send the safe command (zero thrust rates: hold the thrusts)
     instead of the NMPC's."""
-    silence_timeout: float = 0.05
+    silence_timeout: float = 0.5
     """Controller (wall-clock): with no message at all for this long it sends the safe
-    command every control period."""
+    command every control period, stamped with the station time extrapolated from the
+    last message (long enough not to mistake a station descheduled on a busy machine for
+    a dead one: the station's own timeout is the first line)."""
     exit_timeout: float = 2.0
     """Controller (wall-clock): with no message for this long after the run started it
     stops (exit status 3)."""
