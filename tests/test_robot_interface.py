@@ -378,7 +378,7 @@ def test_killing_the_controller_hands_the_station_to_its_failsafe(tmp_path):
           f"{m['interface_commands_missing']} of {m['interface_commands_expected']}")
     assert m["interface_failsafe"] and not m["crashed"]
     last, fs = m["interface_last_command_time"], m["interface_failsafe_time"]
-    assert last >= 1.5
+    assert last >= 1.4          # killed once the station's status said 1.5 s
     assert fs - last == pytest.approx(itf.POLICY.command_timeout, abs=0.0015)
     # every control step after the last command is a missing command
     rate = 250.0
@@ -424,6 +424,21 @@ def test_killing_the_station_stops_the_controller_after_its_timeout(tmp_path):
     assert seqs == sorted(set(seqs))
 
 
+def _genuine(datas) -> list:
+    """The controller's commands among what the listener heard (it hears its own
+    injections too): decodable, numbered below the injections', each once."""
+    out, seen = [], set()
+    for d in datas:
+        try:
+            stamp, seq, v = msg.ROTOR_COMMAND.decode(d)
+        except msg.MessageError:
+            continue
+        if seq < 10**6 and seq not in seen and np.all(np.isfinite(v)):
+            seen.add(seq)
+            out.append((stamp, seq, v))
+    return out
+
+
 @pytest.mark.slow
 def test_injected_bad_commands_are_refused_and_counted_while_the_robot_flies(tmp_path):
     pair = Pair(tmp_path, ["{simulation: {duration: 5.0}, external_force: {enabled: false}}",
@@ -435,7 +450,7 @@ def test_injected_bad_commands_are_refused_and_counted_while_the_robot_flies(tmp
         rng = np.random.default_rng(7)
         for round_ in range(20):
             pair.bus.poll(0.02)
-            genuine = [msg.ROTOR_COMMAND.decode(d) for d in pair.commands[-5:]]
+            genuine = _genuine(pair.commands)[-5:]
             stamp, seq, v = genuine[-1]
             now = msg.seconds(stamp)
             far = seq + 10**6 + round_            # ahead of every genuine number

@@ -42,6 +42,7 @@ from apc_drake.nmpc.ocp import OcpModel, hover_reference
 from apc_drake.nmpc.rti import NmpcController
 from apc_drake.scenarios.build import add_closed_loop
 from apc_drake.scenarios.station import apply_station_mismatch
+from apc_drake.scenarios.view import frame_camera
 from apc_drake.sensing import ukf_kernels
 from apc_drake.sensing.estimator import ESTIMATOR_STATUS_FIELDS, initial_nominal_state
 from apc_drake.sensing.ukf import Ukf
@@ -355,6 +356,8 @@ def _simulate(scenario: Scenario, progress: bool, meshcat, record) -> RunResult:
               file=sys.stderr, flush=True)
     if record is not None and meshcat is None:
         meshcat = Meshcat()
+    if meshcat is not None:
+        frame_camera(meshcat, scenario)         # framed on the robot and the wall
     builder = DiagramBuilder()
     loop = add_closed_loop(builder, scenario, meshcat=meshcat)
     duration = scenario.simulation.duration
