@@ -72,13 +72,29 @@ def cmd_live(args) -> int:
     scenario = _load(args, check_scenario)
     result = run_live(scenario, out_dir=args.out, record=args.record,
                       duration=args.duration, progress=not args.quiet,
-                      port=args.port)
+                      port=args.port, force=args.force)
     if args.out:
         print(f"results in {args.out}")
     if args.record:
         print(f"Meshcat recording in {args.record}")
     _print_metrics(result.metrics, ("sim_time", "realtime_factor", "crashed"))
     return 0
+
+
+def _force(text: str) -> tuple:
+    import argparse
+    import math
+
+    from apc_drake.robot.live import MAX_FORCE
+
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 3 or not all(math.isfinite(v) and abs(v) <= MAX_FORCE for v in values):
+        raise argparse.ArgumentTypeError(f"needs three numbers within +-{MAX_FORCE:g} N, "
+                                         f"got {text!r}")
+    return values
 
 
 def add_commands(sub, add_scenario_args) -> None:
@@ -113,5 +129,7 @@ def add_commands(sub, add_scenario_args) -> None:
     p.add_argument("--duration", type=float, default=None,
                    help="stop after this many simulated seconds (default: until Stop)")
     p.add_argument("--port", type=int, default=None, help="Meshcat port (default: any free)")
+    p.add_argument("--force", type=_force, default=(0.0, 0.0, 0.0), metavar="FX,FY,FZ",
+                   help="starting value of the force sliders (N, on the tool tip, in W)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=cmd_live)

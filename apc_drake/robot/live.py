@@ -178,11 +178,12 @@ class _Scene:
 
 def run_live(scenario: Scenario, meshcat: Meshcat | None = None, out_dir=None, record=None,
              duration: float | None = None, progress: bool = True, port: int | None = None,
-             realtime_rate: float = 1.0, on_step=None) -> RunResult:
+             realtime_rate: float = 1.0, on_step=None, force=(0.0, 0.0, 0.0)) -> RunResult:
     """Run ``scenario``'s closed loop live in ``meshcat`` (a new one on ``port`` when
     None) until Stop, ``duration`` simulated seconds or a crash.  ``on_step(t, meshcat)``
     is called between two chunks of :data:`CHUNK` s (a test drives the sliders from
-    there); ``realtime_rate`` 0 runs as fast as possible."""
+    there); ``realtime_rate`` 0 runs as fast as possible; ``force`` (N) is the force
+    sliders' starting value."""
     _check_live(scenario)
     if record is not None:
         aio.check_output_file(record)
@@ -194,6 +195,8 @@ def run_live(scenario: Scenario, meshcat: Meshcat | None = None, out_dir=None, r
     if progress:
         print(f"Meshcat: open {meshcat.web_url()} in a browser", file=sys.stderr, flush=True)
     _add_controls(meshcat, scenario)
+    for name, value in zip(FORCE_SLIDERS, force):
+        meshcat.SetSliderValue(name, float(value))
     builder = DiagramBuilder()
     station = builder.AddNamedSystem("station", make_hexarotor_station(scenario, meshcat))
     live = builder.AddNamedSystem("live_input", LiveInput(meshcat))
@@ -274,8 +277,8 @@ def run_live(scenario: Scenario, meshcat: Meshcat | None = None, out_dir=None, r
                 on_step(t, meshcat)
             if scenario.controller == "pac":
                 m, d, k = (meshcat.GetSliderValue(n) for n in IMPEDANCE_SLIDERS)
-                if (m, d, k) != (impedance.mass[0], impedance.damping[0],
-                                 impedance.stiffness[0]):
+                if not np.allclose((m, d, k), (impedance.mass[0], impedance.damping[0],
+                                               impedance.stiffness[0]), rtol=1e-9, atol=0):
                     impedance = ImpedanceConfig(mass=[m] * 3, damping=[d] * 3,
                                                 stiffness=[k] * 3)
                     set_impedance(controller, scenario, impedance)
