@@ -250,6 +250,26 @@ def _url() -> str:
     return f"udpm://239.241.129.92:{21000 + os.getpid() % 4000}?ttl=0"
 
 
+def _multicast_works() -> bool:
+    """LCM's udpm needs a multicast route (Linux: usually there; else ``ip route add
+    224.0.0.0/4 dev lo``): one message to ourselves."""
+    try:
+        bus = itf.Bus(_url())
+    except ValueError:
+        return False
+    got = []
+    bus.subscribe("APC_SELF_TEST", lambda ch, d, t: got.append(d))
+    bus.publish("APC_SELF_TEST", b"x")
+    bus.poll(1.0)
+    bus.close()
+    return got == [b"x"]
+
+
+needs_multicast = pytest.mark.skipif(not _multicast_works(), reason="no multicast route on "
+                                     "this machine for LCM's udpm (ip route add 224.0.0.0/4 "
+                                     "dev lo)")
+
+
 class Pair:
     """``apc station`` and ``apc controller`` as two processes on one bus, and a listener
     on that bus in the test process."""
@@ -314,6 +334,7 @@ over); every station-time limit scales with it."""
 
 
 @pytest.mark.slow
+@needs_multicast
 def test_two_processes_fly_the_free_flight_pulse_like_the_in_process_run(tmp_path):
     from apc_drake.analysis.report import write_report
     from apc_drake.scenarios.run import run
@@ -361,6 +382,7 @@ def test_two_processes_fly_the_free_flight_pulse_like_the_in_process_run(tmp_pat
 
 
 @pytest.mark.slow
+@needs_multicast
 def test_killing_the_controller_hands_the_station_to_its_failsafe(tmp_path):
     pair = Pair(tmp_path, ["{simulation: {duration: 4.0}, external_force: {enabled: false}}",
                            FAST])
@@ -393,6 +415,7 @@ def test_killing_the_controller_hands_the_station_to_its_failsafe(tmp_path):
 
 
 @pytest.mark.slow
+@needs_multicast
 def test_killing_the_station_stops_the_controller_after_its_timeout(tmp_path):
     pair = Pair(tmp_path, ["{simulation: {duration: 20.0}, external_force: {enabled: false}}",
                            FAST])
@@ -440,6 +463,7 @@ def _genuine(datas) -> list:
 
 
 @pytest.mark.slow
+@needs_multicast
 def test_injected_bad_commands_are_refused_and_counted_while_the_robot_flies(tmp_path):
     pair = Pair(tmp_path, ["{simulation: {duration: 5.0}, external_force: {enabled: false}}",
                            FAST])
@@ -486,3 +510,63 @@ def test_injected_bad_commands_are_refused_and_counted_while_the_robot_flies(tmp
     assert not m["crashed"] and not m["interface_failsafe"]
     assert m["tracking_error_max"] < 0.02
     assert m["interface_commands_accepted"] >= 0.95 * m["interface_commands_expected"]
+
+
+@pytest.mark.slow
+@needs_multicast
+def test_sigterm_stops_either_process_cleanly(tmp_path):
+    pair = Pair(tmp_path, ["{simulation: {duration: 30.0}, external_force: {enabled: false}}",
+                           FAST])
+    try:
+        pair.wait_for_station_time(1.0)
+        pair.controller.send_signal(signal.SIGTERM)
+        _, c_err = pair.controller.communicate(timeout=60)
+        pair.wait_for_station_time(1.5)       # the station flies on, on its failsafe
+        pair.station.send_signal(signal.SIGTERM)
+        _, s_err = pair.station.communicate(timeout=60)
+    finally:
+        pair.kill()
+        pair.bus.close()
+    for rc, err in ((pair.controller.returncode, c_err), (pair.station.returncode, s_err)):
+        assert rc == 143, err
+        assert "Traceback" not in err
+        assert err.strip().splitlines()[-1].startswith("apc: interrupted")
+    # interrupted runs leave no results folder (as apc run)
+    assert not pair.station_out.exists() and not pair.controller_out.exists()
+
+
+@pytest.mark.slow
+@needs_multicast
+def test_a_wall_push_station_folder_compares_with_an_in_process_run(tmp_path):
+    """The station's folder is an ``apc run`` folder for ``apc compare`` too (a short wall
+    push: into the wall between 1 s and 2 s, held to 4 s)."""
+    from apc_drake.analysis.report import compare_report
+    from apc_drake.scenarios.run import run
+
+    wall = ROOT / "diagrams" / "wall_push.yaml"
+    short = "{simulation: {duration: 4.0}}"
+    inproc = tmp_path / "inproc"
+    a = run(load_scenario(wall, overrides=[short]), out_dir=inproc, progress=False,
+            plots=False).metrics
+    url = _url()
+    cmd = [sys.executable, "-m", "apc_drake.cli"]
+    # x0.2 real time: in contact the QPs are constrained and slower (measured at x0.4 on
+    # this shared machine: solve median 14 ms, p99 105 ms; the station's failsafe took over)
+    slow = "{simulator: {target_realtime_rate: 0.2}}"
+    common = [str(wall), "--lcm", url, "--quiet", "--set", short, "--set", slow]
+    station = subprocess.Popen(cmd + ["station", *common, "--out", str(tmp_path / "station")],
+                               cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               text=True)
+    controller = subprocess.run(cmd + ["controller", *common, "--out",
+                                       str(tmp_path / "controller")], cwd=ROOT,
+                                capture_output=True, text=True, timeout=180)
+    _, s_err = station.communicate(timeout=60)
+    assert station.returncode == 0 and controller.returncode == 0, (s_err, controller.stderr)
+    b = _metrics(tmp_path / "station")
+    print(f"\nwall push 4 s: first contact in-process {a['first_contact_time']:.3f} s, two "
+          f"processes {b['first_contact_time']:.3f} s; contact losses {a['contact_losses']} / "
+          f"{b['contact_losses']}; peak force {a['peak_force']:.2f} / {b['peak_force']:.2f} N")
+    assert not b["crashed"] and not b["interface_failsafe"]
+    assert b["first_contact_time"] == pytest.approx(a["first_contact_time"], abs=0.1)
+    page = compare_report([inproc, tmp_path / "station"], tmp_path / "compare")
+    assert page.is_file() and "station" in page.read_text()
