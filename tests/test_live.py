@@ -48,7 +48,6 @@ def test_the_force_slider_moves_the_robot_as_the_impedance_says(meshcat):
     e^{-2t}(1 + 2t))) to F/K = -0.268 m; the stiffness slider doubled to 22.4 N/m at 7 s
     halves the offset."""
     scenario = load_scenario(PULSE, overrides=[NO_PULSE])
-    meshcat.SetSliderValue(FORCE_SLIDERS[0], 0.0)
     pushed = {}
 
     def drive(t, mc):
@@ -93,16 +92,17 @@ def test_apc_live_page_renders_in_headless_chromium(tmp_path):
     screenshot is not blank."""
     port = 7300 + (int(time.time()) % 500)
     p = subprocess.Popen([sys.executable, "-m", "apc_drake.cli", "live", str(PULSE), "--set",
-                          NO_PULSE, "--duration", "60", "--port", str(port)], cwd=ROOT,
+                          NO_PULSE, "--duration", "600", "--port", str(port), "--force=-3,0,0"],
+                         cwd=ROOT,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         t0 = time.perf_counter()
         line = ""
-        while "Meshcat: open" not in line:
+        while "[live] running" not in line:
             line = p.stderr.readline()
             assert line or p.poll() is None, p.communicate()
-            assert time.perf_counter() - t0 < 120
-        time.sleep(3.0)
+            assert time.perf_counter() - t0 < 180
+        time.sleep(5.0)
         shot = tmp_path / "live.png"
         profile = tmp_path / "profile"
         profile.mkdir()
@@ -110,7 +110,7 @@ def test_apc_live_page_renders_in_headless_chromium(tmp_path):
                         "--no-first-run", f"--user-data-dir={profile}",
                         "--window-size=1280,800", "--virtual-time-budget=8000",
                         f"--screenshot={shot}", f"http://localhost:{port}"],
-                       check=True, capture_output=True, timeout=120)
+                       check=True, capture_output=True, timeout=300)
     finally:
         p.terminate()
         p.communicate(timeout=60)

@@ -260,6 +260,8 @@ def run_live(scenario: Scenario, meshcat: Meshcat | None = None, out_dir=None, r
     stop_reason = "duration"
     with threads.limited():
         simulator.Initialize()
+        if progress:
+            print("[live] running", file=sys.stderr, flush=True)
         while True:
             t = context.get_time()
             if t >= end - 1e-9:
