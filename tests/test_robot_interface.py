@@ -570,3 +570,40 @@ def test_a_wall_push_station_folder_compares_with_an_in_process_run(tmp_path):
     assert b["first_contact_time"] == pytest.approx(a["first_contact_time"], abs=0.1)
     page = compare_report([inproc, tmp_path / "station"], tmp_path / "compare")
     assert page.is_file() and "station" in page.read_text()
+
+
+def test_controller_behind_jumps_to_the_newest_control_instant():
+    """A backlog of 40 ms (beyond catch_up_after = 12 ms): the older messages only set
+    their inputs, and one command goes out, for the newest instant."""
+    from apc_drake.robot.controller import ControllerProcess
+    from apc_drake.robot.station import check_station_scenario
+
+    scenario = check_station_scenario(load_scenario(PULSE))
+    bus = itf.Bus("memq://")
+    process = ControllerProcess(scenario, bus, progress=False)
+    process.simulator.Initialize()
+    sent = []
+    bus.subscribe(itf.COMMAND_CHANNEL, lambda ch, data, t: sent.append(data))
+    model = RobotModel.from_config(scenario.robot)
+    t0 = time.perf_counter()
+    queue = []
+    for k in range(0, 21):                      # 0 .. 40 ms
+        t = 0.002 * k
+        queue.append((itf.IMU_CHANNEL, msg.IMU.encode(msg.utime(t), k, [0, 0, 0, 0, 0, 9.81]),
+                      t0))
+        if k % 2 == 0:
+            queue.append((itf.FT_CHANNEL, msg.encode_ft(msg.utime(t), np.zeros(6)), t0))
+            queue.append((itf.ROTOR_STATE_CHANNEL, msg.ROTOR_STATE.encode(
+                msg.utime(t), k // 2, model.hover_thrust), t0))
+    jump_before = process._catch_up(queue)
+    assert jump_before == pytest.approx(0.040)
+    for channel, data, t_wall in queue:
+        process._handle(channel, data, t_wall, jump_before)
+    bus.poll(0.0)
+    assert [msg.ROTOR_COMMAND.decode(d)[:2] for d in sent] == [(40000, 10)]
+    assert process.jumps == 1
+    assert process.counts[itf.IMU_CHANNEL]["skipped"] == 20
+    assert process.counts[itf.ROTOR_STATE_CHANNEL]["skipped"] == 10
+    assert process.context.get_time() == pytest.approx(0.040 + 1e-6)
+    # one NMPC update only, at 40 ms
+    assert process.nmpc.timing_log()[:, 0].tolist() == pytest.approx([0.040])

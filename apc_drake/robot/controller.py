@@ -25,7 +25,11 @@ command.
 * a gap in a channel's sequence (or, for FT, in its stamps) counts the samples missing;
   the input holds its last value (*hold*);
 * a message arriving ``late_after`` s (wall-clock) later than the fastest of its channel
-  counts as late, and is used;
+  in the last second counts as late, and is used;
+* when it has fallen behind (the newest waiting control instant more than
+  ``catch_up_after`` ahead of its clock) it catches up: the older messages only set their
+  inputs (counted as skipped), the clock jumps to the newest instant without the updates
+  in between, and the command for that instant is computed from the newest data;
 * at a control step, a channel silent for longer than its ``sensor_timeouts`` entry
   (station time) makes the controller send the *safe command* (zero thrust rates: every
   rotor holds its thrust) instead of the NMPC's; so does a bus silent for
@@ -38,6 +42,7 @@ command.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import math
 import sys
@@ -68,9 +73,11 @@ from apc_drake.sensing.ft import ForcePath
 EPS = 1e-6
 """Time (s) by which the diagram is advanced short of, or past, a stamp (the stamps are
 whole microseconds, the event times multiples of the plant step)."""
+LATE_WINDOW = 1.0
+"""Wall-clock seconds over which the fastest arrival of a channel is taken (lateness)."""
 EXIT_SILENT = 3
 """Exit status when the station went silent (or never came)."""
-COUNTS = ("received", "malformed", "out_of_order", "missing", "late")
+COUNTS = ("received", "malformed", "out_of_order", "missing", "late", "skipped")
 
 
 def make_controller_diagram(scenario: Scenario):
@@ -162,8 +169,10 @@ class ControllerProcess:
         self.last_stamp = dict.fromkeys(itf.SENSOR_CHANNELS, -1)
         self.last_seq = dict.fromkeys(itf.SENSOR_CHANNELS, None)
         self.lags = {ch: [] for ch in itf.SENSOR_CHANNELS}
-        self._min_lag = dict.fromkeys(itf.SENSOR_CHANNELS, math.inf)
+        self._window = {ch: collections.deque() for ch in itf.SENSOR_CHANNELS}
         self.station_malformed = 0
+        self.jumps = 0
+        self._jump_pending = False
         self.commands = []            # (t, seq, safe)
         self.safe_reasons = {}
         self.last_command_seq = -1
@@ -185,7 +194,9 @@ class ControllerProcess:
                 itf.ROTOR_STATE_CHANNEL: msg.ROTOR_STATE}[channel]
         return kind.decode(data)
 
-    def _handle(self, channel, data, t_wall) -> None:
+    def _handle(self, channel, data, t_wall, jump_before: float = -math.inf) -> None:
+        """One message; with its stamp before ``jump_before`` (s) it only sets its input
+        (the catch-up of the module docstring)."""
         if channel == itf.STATION_STATUS_CHANNEL:
             try:
                 _, _, v = msg.STATION_STATUS.decode(data)
@@ -213,18 +224,52 @@ class ControllerProcess:
                 gap = (t - msg.seconds(self.last_stamp[channel])) / self.periods[channel]
                 c["missing"] += max(int(round(gap)) - 1, 0)
         self.last_stamp[channel], self.last_seq[channel] = stamp, seq
-        lag = t_wall - t / self.pace        # wall-clock arrival minus the stamp's wall time
-        self.lags[channel].append(lag)
-        self._min_lag[channel] = min(self._min_lag[channel], lag)
-        if lag - self._min_lag[channel] > self.policy.late_after:
+        # delay: wall-clock arrival minus the stamp's wall time, over the fastest arrival of
+        # the channel in the last LATE_WINDOW s (a sliding minimum: a station that runs
+        # slower than its pace delays every message alike, which is not lateness)
+        lag = t_wall - t / self.pace
+        window = self._window[channel]
+        while window and window[-1][1] >= lag:
+            window.pop()
+        window.append((t_wall, lag))
+        while window[0][0] < t_wall - LATE_WINDOW:
+            window.popleft()
+        delay = lag - window[0][1]
+        self.lags[channel].append(delay)
+        if delay > self.policy.late_after:
             c["late"] += 1
+        if t < jump_before - EPS:
+            c["skipped"] += 1
+            self.inputs[channel].FixValue(self.context, values)
+            return
         if t - EPS > self.context.get_time():
-            self.simulator.AdvanceTo(t - EPS)
+            if self._jump_pending:
+                # catch up: the clock jumps, the updates in between are not made (the
+                # estimator then predicts over the gap, the NMPC starts from its memory)
+                self.context.SetTime(t - EPS)
+                self.simulator.Initialize()
+                self._jump_pending = False
+                self.jumps += 1
+            else:
+                self.simulator.AdvanceTo(t - EPS)
         self.inputs[channel].FixValue(self.context, values)
         if channel == itf.ROTOR_STATE_CHANNEL:
             k = round(t * self.rate)
             if abs(t * self.rate - k) < 1e-6:
                 self._control_step(t, k)
+
+    def _catch_up(self, queue) -> float:
+        """The stamp (s) before which the waiting messages are only set, not stepped
+        through: the newest waiting control instant when it is more than
+        ``policy.catch_up_after`` ahead of the clock, else -inf."""
+        newest = -math.inf
+        for channel, data, _ in queue:
+            if channel == itf.ROTOR_STATE_CHANNEL and len(data) == msg.ROTOR_STATE.nbytes:
+                newest = max(newest, msg.seconds(msg.HEADER.unpack_from(data)[1]))
+        if newest - self.context.get_time() > self.policy.catch_up_after:
+            self._jump_pending = True
+            return newest
+        return -math.inf
 
     def _control_step(self, t: float, k: int) -> None:
         self.simulator.AdvanceTo(t + EPS)        # the estimator and the NMPC update at t
@@ -277,11 +322,12 @@ class ControllerProcess:
                 self.bus.poll(0.002)
                 now = time.perf_counter()
                 queue, self._queue = self._queue, []
+                jump_before = self._catch_up(queue)
                 for channel, data, t_wall in queue:
                     if channel != itf.STATION_STATUS_CHANNEL:
                         last_message = t_wall
                         state = "running"
-                    self._handle(channel, data, t_wall)
+                    self._handle(channel, data, t_wall, jump_before)
                 if self.station_state in ("ended", "interrupted"):
                     self.exit_reason = f"the station's run {self.station_state}"
                     return self.exit_reason
@@ -334,24 +380,24 @@ class ControllerProcess:
         return out
 
     def metrics(self) -> dict:
-        """Message counts per channel, sensor message delays (ms, wall-clock, relative to
-        the fastest message of the channel), commands sent, safe commands and why."""
+        """Message counts per channel, sensor message delays (ms, wall-clock, over the
+        fastest message of the channel in the last :data:`LATE_WINDOW` s), commands sent,
+        safe commands and why, catch-up jumps."""
         m = {"exit_reason": self.exit_reason, "controller_time": self.context.get_time(),
+             "catch_up_jumps": self.jumps,
              "commands_sent": len(self.commands),
              "safe_commands": int(sum(1 for c in self.commands if c[2])),
              "safe_command_reasons": dict(self.safe_reasons),
              "station_status_malformed": self.station_malformed, "channels": {}}
         for ch in itf.SENSOR_CHANNELS:
-            lags = np.array(self.lags[ch])
+            delay = 1e3 * np.array(self.lags[ch])
             entry = dict(self.counts[ch])
-            if lags.size:
-                delay = 1e3 * (lags - lags.min())
+            if delay.size:
                 entry.update(delay_ms_median=float(np.median(delay)),
                              delay_ms_p99=float(np.percentile(delay, 99)),
-                             delay_ms_max=float(delay.max()),
-                             late=int(np.sum(delay > 1e3 * self.policy.late_after)))
+                             delay_ms_max=float(delay.max()))
             m["channels"][ch] = entry
-        for k in ("malformed", "out_of_order", "missing", "late"):
+        for k in ("malformed", "out_of_order", "missing", "late", "skipped"):
             m[f"messages_{k}"] = int(sum(e[k] for e in m["channels"].values()))
         total = self.nmpc.timing_log()[:, 4]
         m["solve_ms_median"] = float(np.median(total)) if total.size else float("nan")

@@ -53,6 +53,12 @@ class InterfacePolicy:
     late_after: float = 0.010
     """Controller: a sensor message arriving this much (wall-clock) later than the
     fastest message of its channel counts as late."""
+    catch_up_after: float = 0.012
+    """Controller: when the newest rotor-state stamp waiting is more than this (station
+    time; 3 control periods) ahead of its clock, it jumps: the older messages only set
+    their inputs (counted as ``skipped``), the clock moves to the newest control instant
+    without the updates in between, and it computes the command for that instant from
+    the newest data."""
     sensor_timeouts: tuple = ((IMU_CHANNEL, 0.05), (MOCAP_CHANNEL, 0.5), (FT_CHANNEL, 0.1),
                               (ROTOR_STATE_CHANNEL, 0.05))
     """Controller: at a control step, a channel whose last sample is older than this
