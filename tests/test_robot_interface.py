@@ -570,8 +570,16 @@ def test_a_wall_push_station_folder_compares_with_an_in_process_run(tmp_path):
     print(f"\nwall push 4 s: first contact in-process {a['first_contact_time']:.3f} s, two "
           f"processes {b['first_contact_time']:.3f} s; contact losses {a['contact_losses']} / "
           f"{b['contact_losses']}; peak force {a['peak_force']:.2f} / {b['peak_force']:.2f} N")
-    assert not b["crashed"] and not b["interface_failsafe"]
+    print(f"station: failsafe {b['interface_failsafe']} (at {b['interface_failsafe_time']}), "
+          f"{b['interface_commands_accepted']} of {b['interface_commands_expected']} commands")
+    # what this test is about: the contact is the in-process run's, and apc compare reads
+    # the folder.  (A stall of this loaded machine can hand the last moments of the run to
+    # the failsafe: measured once, a 241 ms solve at 3.8 s then no command to 4.0 s; the
+    # failsafe has its own tests above.)
+    assert not b["crashed"]
     assert b["first_contact_time"] == pytest.approx(a["first_contact_time"], abs=0.1)
+    assert b["peak_force"] == pytest.approx(a["peak_force"], rel=0.15)
+    assert b["interface_commands_accepted"] >= 0.8 * b["interface_commands_expected"]
     page = compare_report([inproc, tmp_path / "station"], tmp_path / "compare")
     assert page.is_file() and "station" in page.read_text()
 
