@@ -451,3 +451,24 @@ def test_a_killed_dask_worker_loses_no_run(tmp_path):
                    progress=False)
     assert disturbed == _deterministic_runs(tmp_path / "calm")
     assert summary["samples"] == 2
+
+
+@pytest.mark.parametrize("argv", [
+    ["station", PULSE, "--quiet", "--out"],
+    ["controller", PULSE, "--quiet", "--out"],
+    ["live", PULSE, "--quiet", "--duration", "0.1", "--out"],
+    ["live", PULSE, "--quiet", "--duration", "0.1", "--record"],
+], ids=["station", "controller", "live_out", "live_record"])
+def test_the_robot_interface_commands_refuse_user_folders_too(tmp_path, argv):
+    """apc station, apc controller and apc live write results folders like apc run:
+    a folder (or file) of the user's is refused with exit 2 before anything starts."""
+    data = tmp_path / "data"
+    data.mkdir()
+    (data / "flight.csv").write_text("t,x\n")
+    target = data if argv[-1] == "--out" else tmp_path / "mine.html"
+    if argv[-1] == "--record":
+        target.write_text("<html>the user's page</html>")
+    before = _snapshot(tmp_path)
+    code, err = _apc(argv + [target])
+    _assert_refused(code, err, str(target))
+    assert _snapshot(tmp_path) == before

@@ -47,7 +47,6 @@ import contextlib
 import math
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 from pydrake.systems.analysis import Simulator

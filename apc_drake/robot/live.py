@@ -22,7 +22,6 @@ with the sliders moved e_p measures the change too) and as a Meshcat recording
 
 from __future__ import annotations
 
-import contextlib
 import sys
 import time
 from pathlib import Path
@@ -39,7 +38,7 @@ from apc_drake import io as aio
 from apc_drake import threads
 from apc_drake.analysis.metrics import compute_metrics, contact_metrics, run_warnings
 from apc_drake.analysis.signals import Signal
-from apc_drake.config import ConfigError, ImpedanceConfig, Scenario
+from apc_drake.config import ConfigError, ImpedanceConfig, Scenario, scenario_warnings
 from apc_drake.control.blocks import (TIMING_FIELDS, make_admittance_filter, make_controller,
                                       nmpc_systems)
 from apc_drake.nmpc.ocp import REF, OcpModel
@@ -188,7 +187,7 @@ def run_live(scenario: Scenario, meshcat: Meshcat | None = None, out_dir=None, r
     if record is not None:
         aio.check_output_file(record)
     if out_dir is not None:
-        aio.check_output_folder(out_dir)
+        aio.check_folder_target(out_dir, aio.ResultsFolder.kind)
     warm_up()
     if meshcat is None:
         meshcat = Meshcat(port) if port is not None else Meshcat()
@@ -304,7 +303,7 @@ def run_live(scenario: Scenario, meshcat: Meshcat | None = None, out_dir=None, r
     if record is not None:
         meshcat.StopRecording()
         meshcat.PublishRecording()
-        aio.write_text(record, meshcat.StaticHtml())
+        aio.write_owned_file(record, meshcat.StaticHtml())
     sim_time = context.get_time()
     signals = {}
     N = scenario.nmpc.num_intervals
@@ -322,7 +321,7 @@ def run_live(scenario: Scenario, meshcat: Meshcat | None = None, out_dir=None, r
                    live_final_impedance={"mass": impedance.mass[0],
                                          "damping": impedance.damping[0],
                                          "stiffness": impedance.stiffness[0]})
-    metrics["warnings"] = run_warnings(metrics)
+    metrics["warnings"] = scenario_warnings(scenario) + run_warnings(metrics)
     result = RunResult(scenario, signals, metrics, None, monitor.crash_reason)
     if out_dir is not None:
         folder = aio.ResultsFolder(out_dir)

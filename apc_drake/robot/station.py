@@ -39,7 +39,7 @@ from apc_drake import io as aio
 from apc_drake import threads
 from apc_drake.analysis.metrics import compute_metrics, contact_metrics, run_warnings
 from apc_drake.analysis.signals import Signal
-from apc_drake.config import ConfigError, Scenario, uses_estimation
+from apc_drake.config import ConfigError, Scenario, scenario_warnings, uses_estimation
 from apc_drake.control.blocks import SOLVER_STATUS_FIELDS, TIMING_FIELDS, make_admittance_filter
 from apc_drake.hexarotor.allocation import RobotModel
 from apc_drake.hexarotor.plant import add_hexarotor_plant, apply_mismatch
@@ -532,7 +532,7 @@ def _simulate_station(scenario: Scenario, bus: itf.Bus, progress: bool, policy) 
     metrics.update(interface_metrics(scenario, signals, g, sim_time, publisher.published))
     if "status" in controller_status:
         metrics["controller_status_at_start"] = controller_status["status"].tolist()
-    metrics["warnings"] = run_warnings(metrics)
+    metrics["warnings"] = scenario_warnings(scenario) + run_warnings(metrics)
     if progress:
         m = metrics
         print(f"[station] done: {sim_time:.2f} s in {wall:.1f} s; commands accepted "
