@@ -56,7 +56,8 @@ def cmd_run(args) -> int:
     m = result.metrics
     print(f"results in {out}")
     keys = ("e_p_rms_window", "e_p_own_rms_window", "e_v_rms_window", "e_p_rms", "e_v_rms",
-            "solve_ms_median", "solve_ms_p99", "qp_failures", "qp_inaccurate",
+            "solve_ms_median", "solve_ms_p99", "solve_ms_max", "steps_over_period",
+            "deadline_fallbacks", "qp_cond_max", "qp_failures", "qp_inaccurate",
             "thrust_saturated_fraction", "first_contact_time", "contact_losses", "peak_force",
             "max_pitch_deg", "realtime_factor", "crashed")
     for k in keys:

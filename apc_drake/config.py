@@ -153,6 +153,21 @@ class NmpcConfig:
     """OSQP relative tolerance on constrained steps."""
     max_consecutive_failures: int = 5
     """After this many failed QPs in a row the warm start is reset."""
+    step_budget: typing.Optional[float] = None
+    """Deadline of every control step (s, > 0): a step whose measured wall-clock time
+    (shift, RTI step, bookkeeping) exceeds it is over its deadline and counted in the
+    run metric ``steps_over_period``.  Unset: the control period ``1 / rate``."""
+    deadline_fallback: bool = False
+    """``true``: a step over its deadline discards its late result and applies the
+    fallback of :mod:`apc_drake.nmpc.rti` (the shifted previous solution made feasible),
+    as a real-time controller must; the step's status is ``deadline_fallback``.
+    ``false`` (default): over-deadline steps are counted only and their result applied,
+    so runs stay deterministic (the decision depends on the machine)."""
+    solve_time_as_delay: bool = False
+    """``true``: each step's measured wall-clock time (at most the control period) is
+    fed back as its control delay: the plant keeps the previous command until then.
+    ``false`` (default): the command acts from the instant of the update (runs stay
+    deterministic)."""
 
     @property
     def interval(self) -> float:
@@ -652,6 +667,8 @@ def validate(s: Scenario) -> Scenario:
     if not 1 <= n.qp_max_iter <= 100000:
         raise ConfigError(f"nmpc.qp_max_iter: must be in [1, 100000], got {n.qp_max_iter}")
     _at_least("nmpc.max_consecutive_failures", n.max_consecutive_failures, 1)
+    if n.step_budget is not None:
+        _positive("nmpc.step_budget", n.step_budget)
 
     if s.controller not in CONTROLLERS:
         raise ConfigError(f"controller: must be one of {CONTROLLERS}, got {s.controller!r}")

@@ -10,7 +10,8 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import LogVectorOutput
 
 from apc_drake.config import ImpedanceConfig, NmpcConfig, RobotConfig, load_scenario
-from apc_drake.control.blocks import (make_controller, make_pac_controller, nmpc_systems)
+from apc_drake.control.blocks import (TIMING_FIELDS, make_controller, make_pac_controller,
+                                      nmpc_systems)
 from apc_drake.hexarotor.allocation import RobotModel
 from apc_drake.hexarotor.tool import initial_tool_position
 from apc_drake.nmpc.ocp import hover_reference
@@ -101,7 +102,7 @@ def test_controller_block_without_a_scenario():
     assert np.linalg.norm(u) > 0.1          # 5 cm off the reference: it acts
     memory = pac.memory(ctx)
     assert memory.steps == 3 and memory.failures == 0
-    assert pac.timing_log().shape == (3, 5)
+    assert pac.timing_log().shape == (3, len(TIMING_FIELDS))
 
 
 def _signals(result, names):

@@ -64,7 +64,7 @@ def solve_time_table(signals: dict) -> dict:
         return {}
     s = signals["solve_times"]
     table = {}
-    for name in ("linearize_ms", "condense_ms", "qp_ms", "total_ms"):
+    for name in ("linearize_ms", "condense_ms", "qp_ms", "total_ms", "step_ms"):
         v = s.col(name)
         if v.size == 0:
             continue
@@ -72,6 +72,34 @@ def solve_time_table(signals: dict) -> dict:
                        "p90": float(np.percentile(v, 90)), "p99": float(np.percentile(v, 99)),
                        "max": float(np.max(v))}
     return table
+
+
+def step_budget(scenario: Scenario) -> float:
+    """The deadline of each control step (s): ``nmpc.step_budget``, or the control period."""
+    n = scenario.nmpc
+    return 1.0 / n.rate if n.step_budget is None else float(n.step_budget)
+
+
+def deadline_metrics(scenario: Scenario, signals: dict) -> dict:
+    """The solve-time and deadline metrics of a run with a controller.
+
+    ``solve_ms_median``, ``solve_ms_p99``, ``solve_ms_max``: of the whole control step
+    (``step_ms`` of ``solve_times``: shift, RTI step, bookkeeping; wall-clock);
+    ``steps_over_period``: the steps whose ``step_ms`` exceeded the deadline
+    (:func:`step_budget`); ``deadline_fallbacks``: those of them whose late result was
+    replaced by the deadline fallback (``nmpc.deadline_fallback``; 0 without it);
+    ``qp_cond_max``: the largest condition number of a step's QP (``qp_cond`` of
+    ``solver_status``; a property of the data, not of the machine)."""
+    step = signals["solve_times"].col("step_ms")
+    s = signals["solver_status"]
+    cond = s.col("qp_cond")
+    cond = cond[~np.isnan(cond)]
+    return {"solve_ms_median": float(np.median(step)) if step.size else float("nan"),
+            "solve_ms_p99": float(np.percentile(step, 99)) if step.size else float("nan"),
+            "solve_ms_max": float(np.max(step)) if step.size else float("nan"),
+            "steps_over_period": int(np.count_nonzero(step > 1e3 * step_budget(scenario))),
+            "deadline_fallbacks": int(s.col("deadline_fallbacks")[-1]) if len(s.t) else 0,
+            "qp_cond_max": float(np.max(cond)) if cond.size else float("nan")}
 
 
 def compute_metrics(scenario: Scenario, signals: dict, wall_time: float,
@@ -99,9 +127,8 @@ def compute_metrics(scenario: Scenario, signals: dict, wall_time: float,
     m["thrust_saturated_fraction"] = float(np.mean(at_limit))
     if "solver_status" in signals:
         s = signals["solver_status"]
+        m.update(deadline_metrics(scenario, signals))
         total = signals["solve_times"].col("total_ms")
-        m["solve_ms_median"] = float(np.median(total)) if total.size else float("nan")
-        m["solve_ms_p99"] = float(np.percentile(total, 99)) if total.size else float("nan")
         m["qp_failures"] = int(s.col("failures")[-1])
         m["qp_inaccurate"] = int(s.col("inaccurate")[-1])
         m["controller_steps"] = int(total.size)
@@ -119,7 +146,9 @@ def compute_metrics(scenario: Scenario, signals: dict, wall_time: float,
                            | (thrust_at >= r.thrust_max - 1e-3), axis=1)
         m["any_limit_fraction"] = float(np.mean(at_rate | at_thrust))
     else:
-        m.update(solve_ms_median=float("nan"), solve_ms_p99=float("nan"), qp_failures=0,
+        m.update(solve_ms_median=float("nan"), solve_ms_p99=float("nan"),
+                 solve_ms_max=float("nan"), steps_over_period=0, deadline_fallbacks=0,
+                 qp_cond_max=float("nan"), qp_failures=0,
                  qp_inaccurate=0, qp_failed_or_inaccurate_fraction=0.0,
                  rate_saturated_fraction=0.0, any_limit_fraction=float(np.mean(at_limit)))
     st = signals["state"]

@@ -21,7 +21,9 @@ Both present, from the outside:
 * ``contact_force`` (3, N): f_c, the force on the end effector, in W.
 * ``reference`` ((N+1) x 19, row-major): the motion reference at the shooting nodes,
   rows [p_r, v_r, a_r, q_r, w_r, w_dot_r] (see :class:`apc_drake.nmpc.ocp.REF`).
-* ``thrust_rate_command`` (6, N/s), held between the 250 Hz updates.
+* ``thrust_rate_command`` (6, N/s), held between the 250 Hz updates (with
+  ``nmpc.solve_time_as_delay``, the previous command until the step's measured solve
+  time has passed).
 * ``prediction`` ((N+1) x nx): the NMPC's predicted state trajectory (PAC: nx = 28 with
   chi; SoTA: nx = 22 plus the held filter offset appended so both are 28 wide).
 * ``solver_status`` (see :data:`SOLVER_STATUS_FIELDS`); solve times are kept outside the
@@ -51,15 +53,23 @@ from apc_drake.hexarotor.tool import ESTIMATED_STATE_SIZE
 from apc_drake.nmpc.ocp import REF, OcpModel
 from apc_drake.nmpc.rti import NmpcController, NmpcMemory
 
-SOLVER_STATUS_FIELDS = ("status", "qp_status", "qp_iterations", "failures", "inaccurate")
+SOLVER_STATUS_FIELDS = ("status", "qp_status", "qp_iterations", "failures", "inaccurate",
+                        "qp_cond", "deadline_fallbacks")
 """Entries of the ``solver_status`` port.  ``status``: 0 ok, 1 QP failed (fallback to the
-shifted previous solution), 2 invalid input, 3 inaccurate QP (applied, counted);
+shifted previous solution), 2 invalid input, 3 inaccurate QP (applied, counted),
+4 over the step's deadline with ``nmpc.deadline_fallback`` (the deadline fallback of
+:meth:`apc_drake.nmpc.rti.NmpcController.control` applied); ``qp_cond``: the condition
+number of the step's QP (:class:`apc_drake.nmpc.qp.QpSolution`; nan without a QP);
+``deadline_fallbacks``: running count of status 4;
 ``qp_status``: the :class:`apc_drake.nmpc.qp.QpStatus` of the step's QP (0 exact
 unconstrained, 1 constrained and KKT-verified, 2 inaccurate, 3 iteration limit,
 4 infeasible, 5 not convex, 6 non-finite; -1 no QP); ``failures`` and ``inaccurate`` are
 running counts.  Solve times are not part of the Context: see
 :meth:`NmpcSystem.timing_log`."""
-TIMING_FIELDS = ("t", "linearize_ms", "condense_ms", "qp_ms", "total_ms")
+TIMING_FIELDS = ("t", "linearize_ms", "condense_ms", "qp_ms", "total_ms", "step_ms")
+"""Columns of :meth:`NmpcSystem.timing_log`: the update time (s), the RTI step's parts and
+total (ms), and ``step_ms``, the whole control step, which the deadline
+(``nmpc.step_budget``, default the control period) applies to."""
 PREDICTION_WIDTH = X.size + CHI.size
 
 
@@ -93,8 +103,10 @@ class NmpcSystem(LeafSystem):
             self.controller.initial_memory()))
         self.DeclarePeriodicUnrestrictedUpdateEvent(self.period, self.offset, self._update)
         deps = {self.abstract_state_ticket(self._mem)}
+        # with the solve time fed back as delay the command depends on the time
         self.DeclareVectorOutputPort("thrust_rate_command", 6, self._calc_command,
-                                     prerequisites_of_calc=deps)
+                                     prerequisites_of_calc=deps | {self.time_ticket()}
+                                     if nmpc.solve_time_as_delay else deps)
         self.DeclareVectorOutputPort("prediction", (N + 1) * PREDICTION_WIDTH,
                                      self._calc_prediction, prerequisites_of_calc=deps)
         self.DeclareVectorOutputPort("solver_status", len(SOLVER_STATUS_FIELDS),
@@ -124,14 +136,17 @@ class NmpcSystem(LeafSystem):
         _, new, info = self.controller.control(m, x, refs)
         state.get_mutable_abstract_state(self._mem).set_value(new)
         self._timings.append((context.get_time(), 1e3 * info.t_linearize,
-                              1e3 * info.t_condense, 1e3 * info.t_solve, 1e3 * info.t_total))
+                              1e3 * info.t_condense, 1e3 * info.t_solve, 1e3 * info.t_total,
+                              1e3 * info.t_step))
 
     def _calc_command(self, context, output):
-        output.SetFromVector(self.memory(context).command)
+        output.SetFromVector(self.controller.command_at(self.memory(context),
+                                                        context.get_time(), self.offset))
 
     def _calc_status(self, context, output):
         m = self.memory(context)
-        output.SetFromVector([m.status, m.qp_status, m.qp_iterations, m.failures, m.inaccurate])
+        output.SetFromVector([m.status, m.qp_status, m.qp_iterations, m.failures, m.inaccurate,
+                              m.qp_cond, m.deadline_fallbacks])
 
     def _calc_prediction(self, context, output):
         X_pred = self.memory(context).X

@@ -534,6 +534,17 @@ def rk4_steps(Xs, Us, h, m, J, J_inv, G_f, G_tau, o, jac, Xn, Ax, Bu):
 
 
 @njit(cache=True, error_model="numpy")
+def rollout_into(x0, Us, h, m, J, J_inv, G_f, G_tau, o, Xs):
+    """The robot state rolled out from ``x0`` (22) under the inputs ``Us`` (N,6), one
+    :func:`rk4_steps` step per row: fills ``Xs`` (N+1, 22)."""
+    unused = np.empty((1, 1, 1))
+    Xs[0] = x0
+    for k in range(Us.shape[0]):
+        rk4_steps(Xs[k:k + 1], Us[k:k + 1], h, m, J, J_inv, G_f, G_tau, o, False,
+                  Xs[k + 1:k + 2], unused, unused)
+
+
+@njit(cache=True, error_model="numpy")
 def accelerations_batch(Xs, m, J, J_inv, G_f, G_tau, o, jac, a_out, wd_out, da_out, dwd_out):
     """eq. 2a/2b for every row; fills a_out, wd_out (n,3) and, with ``jac``, (n,3,22)."""
     da = np.empty((3, 22))

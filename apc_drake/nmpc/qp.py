@@ -118,6 +118,11 @@ class QpSolution:
     """Iterations of the active-set refinement after OSQP (0: OSQP's active set was right)."""
     working: tuple = ()
     """The verified working set, pairs ``(row, side)``: the next step's hot start."""
+    cond: float = float("nan")
+    """The condition number of the least-squares matrix ``M`` (the square root of that
+    of the Hessian): LAPACK's estimate (``dtrcon``) of the 1-norm condition number of
+    its triangular factor ``R``, within a factor of ``n`` of the 2-norm one; inf when
+    ``H`` is numerically singular, nan when the QP was not factorized."""
 
 
 BACKENDS = {"osqp": OsqpSolver, "clarabel": ClarabelSolver}
@@ -215,7 +220,15 @@ class CondensedQpSolver:
                 self.stats["failed"] += 1
                 return QpSolution(None, QpStatus.NON_FINITE)
             self.stats["failed"] += 1
-            return QpSolution(None, QpStatus.NOT_CONVEX)
+            return QpSolution(None, QpStatus.NOT_CONVEX, cond=float("inf"))
+        sol = self._solve_factored(R, gt, du, fast, M, c, lo, hi, lo_t, hi_t, lo_u, hi_u,
+                                   working)
+        sol.cond = condition_number(R)
+        return sol
+
+    def _solve_factored(self, R, gt, du, fast, M, c, lo, hi, lo_t, hi_t, lo_u, hi_u,
+                        working) -> QpSolution:
+        """:meth:`solve` from the factorization on: paths 1-3 of the module docstring."""
         # 1. the exact unconstrained minimizer
         self._unconstrained = du
         Adu = self.A @ du
@@ -637,6 +650,17 @@ def _refine_extended(M, c, Aa, b, Q1, Q2, R1, B, Qz, Rz, du0):
     lam = -scipy.linalg.solve_triangular(R1, (Q1.T.astype(ld) @ grad).astype(float),
                                          check_finite=False)
     return du.astype(float), lam, grad
+
+
+def condition_number(R) -> float:
+    """LAPACK's estimate of the 1-norm condition number of the upper-triangular ``R``
+    (``dtrcon``, O(n^2); about 20 us at n = 90): the ``cond`` of :class:`QpSolution`.
+    ``R'`` is passed as the lower-triangular Fortran-ordered view of the C-ordered ``R``
+    (no copy), so the infinity norm of ``R'`` is the 1-norm of ``R``."""
+    rcond, info = scipy.linalg.lapack.dtrcon(R.T, norm="I", uplo="L")
+    if info != 0 or not np.isfinite(rcond):
+        return float("nan")
+    return float("inf") if rcond <= 0.0 else float(1.0 / rcond)
 
 
 def _pairs(working: dict) -> tuple:

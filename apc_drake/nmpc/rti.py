@@ -50,8 +50,10 @@ STATUS_OK = 0
 STATUS_QP_FAILED = 1
 STATUS_INVALID_INPUT = 2
 STATUS_QP_INACCURATE = 3
+STATUS_DEADLINE_FALLBACK = 4
 STATUS_NAMES = {STATUS_OK: "ok", STATUS_QP_FAILED: "qp_failed",
-                STATUS_INVALID_INPUT: "invalid_input", STATUS_QP_INACCURATE: "qp_inaccurate"}
+                STATUS_INVALID_INPUT: "invalid_input", STATUS_QP_INACCURATE: "qp_inaccurate",
+                STATUS_DEADLINE_FALLBACK: "deadline_fallback"}
 
 
 @dc.dataclass
@@ -67,6 +69,7 @@ class QpResult:
     t_solve: float
     t_total: float
     working: tuple = ()        # the QP's verified working set (hot start of the next step)
+    qp_cond: float = float("nan")  # condition number of the QP's least-squares matrix M
 
     @property
     def ok(self) -> bool:
@@ -165,7 +168,7 @@ class RtiSolver:
             Xn, Un = Xg, Ug
         t4 = time.perf_counter()
         return QpResult(Xn, Un, sol.status, sol.iterations, t1 - t0, t2 - t1, t3 - t2, t4 - t0,
-                        sol.working)
+                        sol.working, sol.cond)
 
 
 def shift(ocp: OcpModel, Xs: np.ndarray, Us: np.ndarray, dt: float):
@@ -177,6 +180,41 @@ def shift(ocp: OcpModel, Xs: np.ndarray, Us: np.ndarray, dt: float):
     kernels.shift_into(Xs, Us, dt / ocp.h, ocp.h, P.mass, P.J, P.J_inv, P.G_f, P.G_tau,
                        P.o_BE, ocp.use_impedance, ocp.Phi, ocp.Gamma, Xsh, Ush)
     return Xsh, Ush
+
+
+def feasible_shift(ocp: OcpModel, Xs: np.ndarray, Us: np.ndarray, dt: float,
+                   x0: np.ndarray):
+    """The deadline fallback: the previous solution shifted by ``dt`` (:func:`shift`),
+    made feasible from the current state ``x0``.  Its inputs are clipped, node by node,
+    to the thrust-rate bounds (eq. 6g) and to the rates that keep the thrusts within
+    their bounds (eq. 6f; the thrust is linear in the input, ``gamma+ = gamma + h u``),
+    and the trajectory is rolled out from ``x0`` through the prediction model, so it
+    satisfies the dynamics, x_0 = x0 and every bound.  Returns (X (N+1, nx), U (N, 6))."""
+    Xsh, Ush = shift(ocp, Xs, Us, dt)
+    h = ocp.h
+    tmin, tmax = ocp.thrust_bounds()
+    # the thrusts first: they follow the inputs alone (eq. 3, exact in RK4)
+    U_ = np.empty_like(Ush)
+    gamma = np.array(x0[X.gamma], float)
+    for k in range(ocp.N):
+        lo, hi = ocp.rate_bounds(gamma[None, :])
+        lo = np.maximum(lo[0], (tmin - gamma) / h)
+        hi = np.minimum(hi[0], (tmax - gamma) / h)
+        U_[k] = np.clip(Ush[k], lo, np.maximum(lo, hi))
+        gamma = np.clip(gamma + h * U_[k], tmin, tmax)
+    X_ = np.empty_like(Xsh)
+    Xr = np.empty((ocp.N + 1, X.size))
+    P = ocp.P
+    kernels.rollout_into(np.ascontiguousarray(x0[:X.size], dtype=float), U_, h, P.mass, P.J,
+                         P.J_inv, P.G_f, P.G_tau, P.o_BE, Xr)
+    # the RK4 thrust update is exact; clip its rounding so the bounds hold exactly
+    Xr[:, X.gamma] = np.clip(Xr[:, X.gamma], tmin, tmax)
+    X_[:, :X.size] = Xr
+    if ocp.use_impedance:       # eq. 5 with the force held (eq. 4): independent of u
+        X_[0, ocp.chi] = x0[ocp.chi]
+        for k in range(ocp.N):
+            X_[k + 1, ocp.chi] = ocp.Phi @ X_[k, ocp.chi] + ocp.Gamma @ Xr[k, X.f]
+    return X_, U_
 
 
 def initial_guess(ocp: OcpModel, x0: np.ndarray):
@@ -196,7 +234,14 @@ class NmpcMemory:
     eq. 6e; ``working``: the last QP's verified working set (hot start); ``command``:
     the last thrust-rate command; the last step's ``status``, ``qp_status``,
     ``qp_iterations``; running counts of ``failures`` (failed steps: QP failures and
-    invalid inputs) and ``inaccurate`` QP solutions; ``consecutive_failures``; ``steps``.
+    invalid inputs) and ``inaccurate`` QP solutions; ``consecutive_failures``; ``steps``;
+    ``qp_cond``: the condition number of the last QP's least-squares matrix (a property
+    of the data, see :class:`apc_drake.nmpc.qp.QpSolution`); ``deadline_fallbacks``: the
+    running count of steps whose late result was replaced by the deadline fallback
+    (``nmpc.deadline_fallback``); ``previous_command`` and ``delay``: with
+    ``nmpc.solve_time_as_delay``, the command that stays applied for ``delay`` s after
+    the update (the measured step time; wall-clock, so only with that option does the
+    Context hold a machine-dependent value).
     """
 
     X: np.ndarray | None
@@ -212,9 +257,13 @@ class NmpcMemory:
     inaccurate: int
     consecutive_failures: int
     steps: int
+    qp_cond: float = float("nan")
+    deadline_fallbacks: int = 0
+    previous_command: np.ndarray | None = None
+    delay: float = 0.0
 
     def __post_init__(self):
-        for name in ("X", "U", "chi", "command"):
+        for name in ("X", "U", "chi", "command", "previous_command"):
             value = getattr(self, name)
             if value is not None:
                 value.setflags(write=False)      # immutable, so it can be shared
@@ -228,12 +277,17 @@ class NmpcMemory:
 @dc.dataclass(frozen=True)
 class ControlInfo:
     """What one control step reports besides the new memory: wall-clock timings (s),
-    which are kept out of the Context so that it stays deterministic."""
+    which are kept out of the Context so that it stays deterministic.  ``t_step`` is the
+    whole step (shift, RTI step, bookkeeping, fallback), the time the deadline
+    (``nmpc.step_budget``, default the control period) applies to; ``over_budget`` says
+    whether it was exceeded."""
 
     t_linearize: float
     t_condense: float
     t_solve: float
     t_total: float
+    t_step: float = 0.0
+    over_budget: bool = False
 
 
 class NmpcController:
@@ -250,6 +304,13 @@ class NmpcController:
         self.period = float(period)
         self.solver = RtiSolver(ocp)
         self.Phi_Ts, self.Gamma_Ts = ocp.impedance_transition(self.period)
+        cfg = ocp.nmpc
+        self.budget = self.period if cfg.step_budget is None else float(cfg.step_budget)
+        """The deadline of every step (s): ``nmpc.step_budget``, or the control period."""
+        self.deadline_fallback = bool(cfg.deadline_fallback)
+        self.solve_time_as_delay = bool(cfg.solve_time_as_delay)
+        self.clock = time.perf_counter
+        """The wall clock the deadline is measured with (tests may replace it)."""
 
     def initial_memory(self) -> NmpcMemory:
         """The memory before the first step: no warm start, chi = 0, zero counts."""
@@ -277,7 +338,63 @@ class NmpcController:
 
     def control(self, m: NmpcMemory, x_robot: np.ndarray, refs: np.ndarray):
         """One control step.  ``x_robot`` (22) holds the measured contact force in its f
-        entries; ``refs`` is (N+1, 19).  Returns (u (6), new memory, ControlInfo)."""
+        entries; ``refs`` is (N+1, 19).  Returns (u (6), new memory, ControlInfo).
+
+        Deadline: the step's wall-clock time is measured against :attr:`budget`.  Over
+        it, with ``nmpc.deadline_fallback``, the late result is discarded and the
+        *deadline fallback* applied: the previous solution shifted by one period and
+        made feasible from the current state (:func:`feasible_shift`; zero thrust
+        rates, which hold the thrusts, before the first solution), status
+        ``deadline_fallback``, counted in ``deadline_fallbacks``; the impedance state
+        (eq. 6e) advances as in any step.  With ``nmpc.solve_time_as_delay`` the new
+        command acts ``min(step time, period)`` after the update (the budget, for a
+        fallback: the instant the deadline passes), the previous one until then."""
+        t_start = self.clock()
+        u, new, info = self._control(m, x_robot, refs)
+        t_step = self.clock() - t_start
+        over = t_step > self.budget
+        if over and self.deadline_fallback and new.status in (STATUS_OK, STATUS_QP_INACCURATE):
+            # (a failed step has applied the shifted previous solution already)
+            u, new = self._deadline_fallback(m, new, x_robot)
+            delay = min(self.budget, self.period)
+        else:
+            delay = min(t_step, self.period)
+        if self.solve_time_as_delay:
+            new = dc.replace(new, previous_command=m.command, delay=delay)
+        return u, new, dc.replace(info, t_step=t_step, over_budget=over)
+
+    def _deadline_fallback(self, m: NmpcMemory, late: NmpcMemory, x_robot):
+        """The fallback of a step over its deadline (see :meth:`control`): ``late`` is
+        the step's own (discarded) result, of which only the impedance state and the
+        step count are kept."""
+        ocp = self.ocp
+        if m.X is None or not np.all(np.isfinite(x_robot)):
+            X_ = U_ = None
+            u = np.zeros(ocp.nu)
+        else:
+            x0 = np.array(x_robot, float)
+            x0[X.q] /= np.sqrt(x0[X.q] @ x0[X.q])
+            if ocp.use_impedance:
+                x0 = np.concatenate((x0, late.chi))
+            X_, U_ = feasible_shift(ocp, m.X, m.U, self.period, x0)
+            u = self._command(X_, U_)
+        new = dc.replace(late, X=X_, U=U_, working=m.working, command=u,
+                         status=STATUS_DEADLINE_FALLBACK, qp_status=-1, qp_iterations=0,
+                         failures=m.failures, inaccurate=m.inaccurate,
+                         consecutive_failures=m.consecutive_failures,
+                         deadline_fallbacks=m.deadline_fallbacks + 1)
+        return u, new
+
+    def command_at(self, m: NmpcMemory, t: float, offset: float) -> np.ndarray:
+        """The command acting at time ``t``: with ``nmpc.solve_time_as_delay`` the
+        previous command until ``delay`` s after the last update (made at ``offset +
+        (steps - 1) * period``), the new one from then on; otherwise the last command."""
+        if m.previous_command is None or m.steps == 0:
+            return m.command
+        t_update = offset + (m.steps - 1) * self.period
+        return m.previous_command if t < t_update + m.delay - 1e-12 else m.command
+
+    def _control(self, m: NmpcMemory, x_robot: np.ndarray, refs: np.ndarray):
         ocp = self.ocp
         steps = m.steps + 1
         chi = m.chi
@@ -322,7 +439,9 @@ class NmpcController:
         new = NmpcMemory(X=res.X, U=res.U, chi=chi, chi_force=chi_force, working=res.working,
                          command=u, status=status, qp_status=int(res.qp_status),
                          qp_iterations=res.qp_iterations, failures=m.failures,
-                         inaccurate=inaccurate, consecutive_failures=0, steps=steps)
+                         inaccurate=inaccurate, consecutive_failures=0, steps=steps,
+                         qp_cond=float(res.qp_cond),
+                         deadline_fallbacks=m.deadline_fallbacks)
         return u, new, ControlInfo(res.t_linearize, res.t_condense, res.t_solve, res.t_total)
 
     def _command(self, Xs, Us):
@@ -345,7 +464,9 @@ class NmpcController:
                          status=status, qp_status=int(res.qp_status) if res else -1,
                          qp_iterations=res.qp_iterations if res else 0,
                          failures=m.failures + 1, inaccurate=m.inaccurate,
-                         consecutive_failures=consecutive, steps=steps)
+                         consecutive_failures=consecutive, steps=steps,
+                         qp_cond=float(res.qp_cond) if res else float("nan"),
+                         deadline_fallbacks=m.deadline_fallbacks)
         timing = ((res.t_linearize, res.t_condense, res.t_solve, res.t_total) if res
                   else (0.0, 0.0, 0.0, 0.0))
         return u, new, ControlInfo(*timing)

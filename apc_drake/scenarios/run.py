@@ -39,7 +39,7 @@ from apc_drake.hexarotor.allocation import RobotModel
 from apc_drake.hexarotor.plant import check_robot_model
 from apc_drake.nmpc import active_set
 from apc_drake.nmpc.ocp import OcpModel, hover_reference
-from apc_drake.nmpc.rti import NmpcController
+from apc_drake.nmpc.rti import NmpcController, feasible_shift
 from apc_drake.scenarios.build import add_closed_loop
 from apc_drake.scenarios.station import apply_station_mismatch
 from apc_drake.sensing import ukf_kernels
@@ -173,6 +173,8 @@ def warm_up() -> None:
         for offset in (0.0, 0.0, 0.5, 0.5):      # unconstrained, then rate bounds active
             x[0] = 0.4 + offset
             _, memory, _ = controller.control(memory, x, refs)
+        x0 = np.concatenate((x, np.zeros(ocp.nx - 22)))
+        feasible_shift(ocp, memory.X, memory.U, controller.period, x0)  # deadline fallback
     ukf = Ukf(UkfConfig(), ImuConfig(), MocapConfig(), initial_nominal_state([0, 0, 1], 0.0))
     ukf.predict([(0.002, np.zeros(3), np.array([0.0, 0.0, 9.81]))])
     ukf.update_mocap(np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0, 0.0]))
