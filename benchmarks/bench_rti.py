@@ -25,7 +25,7 @@ import numpy as np  # noqa: E402
 
 from apc_drake.config import NmpcConfig, Scenario  # noqa: E402
 from apc_drake.hexarotor.allocation import RobotModel, hover_thrusts  # noqa: E402
-from apc_drake.hexarotor.model import ModelParams, X, rk4_step  # noqa: E402
+from apc_drake.hexarotor.model import X  # noqa: E402
 from apc_drake.nmpc.ocp import OcpModel, hover_reference  # noqa: E402
 from apc_drake.nmpc.rti import NmpcController  # noqa: E402
 from apc_drake.scenarios.run import warm_up  # noqa: E402
@@ -44,7 +44,7 @@ class ClosedLoop:
         self.period = 1.0 / scenario.nmpc.rate
         self.ctl = NmpcController(self.ocp, self.period)
         self.memory = self.ctl.initial_memory()
-        self.P = ModelParams.from_config(self.robot)
+        self.plant = OcpModel(scenario.robot, scenario.nmpc)     # the robot model, 1 ms RK4
         self.x = np.zeros(X.size)
         self.x[X.p] = [0.4, 0.0, 1.0]
         self.x[X.q] = [1.0, 0.0, 0.0, 0.0]
@@ -64,7 +64,7 @@ class ClosedLoop:
         self.rows.append([1e3 * getattr(info, f) for f in FIELDS])
         self.iters.append(self.memory.qp_iterations)
         for _ in range(self.substeps):
-            x = rk4_step(x[None], u[None], 1e-3, self.P)[0]
+            x = self.plant.step(x[None], u[None], 1e-3)[0]
             x[X.gamma] = np.clip(x[X.gamma], self.robot.thrust_min, self.robot.thrust_max)
         self.x = x
 

@@ -5,8 +5,7 @@ active bounds."""
 import numba
 
 from apc_drake.config import load_scenario
-from apc_drake.hexarotor import kernels
-from apc_drake.nmpc import active_set
+from apc_drake.nmpc import active_set, codegen, condensing
 from apc_drake.scenarios.run import run, warm_up
 from apc_drake.sensing import ukf_kernels
 from conftest import ROOT
@@ -14,7 +13,7 @@ from conftest import ROOT
 
 def _signatures() -> dict:
     out = {}
-    for module in (kernels, active_set, ukf_kernels):
+    for module in (condensing, active_set, ukf_kernels, *codegen.loaded_modules()):
         for name, obj in vars(module).items():
             if isinstance(obj, numba.core.registry.CPUDispatcher):
                 out[f"{module.__name__}.{name}"] = set(map(str, obj.signatures))

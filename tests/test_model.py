@@ -1,91 +1,180 @@
-"""The prediction model: compiled Jacobians against Drake AutoDiffXd and finite differences."""
+"""The prediction models (PAC and tracking): generated derivatives against Drake
+AutoDiffXd (1e-10) and finite differences; RK4 accuracy."""
 
 import numpy as np
 import pytest
 import scipy.linalg
+import sympy as sp
 from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
 
 from apc_drake.config import ImpedanceConfig, NmpcConfig, RobotConfig
-from apc_drake.hexarotor import kernels
-from apc_drake.hexarotor.model import (ModelParams, X, impedance_matrices, rk4_step,
-                                       rk4_step_generic, robot_dynamics_and_jacobian,
-                                       robot_dynamics_generic)
-from apc_drake.hexarotor.rotation import (attitude_error, attitude_error_jacobian, quat_exp,
-                                          quat_log, quat_multiply, quat_to_rotation)
+from apc_drake.hexarotor.model import X, impedance_matrices
+from apc_drake.hexarotor.rotation import (attitude_error, quat_exp, quat_log, quat_multiply,
+                                          quat_to_rotation)
+from apc_drake.nmpc import codegen
+from apc_drake.nmpc.models import hexarotor, pac, tracking
 from apc_drake.nmpc.ocp import OcpModel, hover_reference
 
+ROBOT = RobotConfig(tool_offset=[0.4, 0.05, -0.1])
+IMPEDANCE = ImpedanceConfig(apparent_mass=1.3, damping_ratio=0.7)
+KINDS = {"pac": (True, pac), "tracking": (False, tracking)}
 
-def _random_states(rng, n):
-    Xs = rng.normal(size=(n, X.size))
+
+def _ocp(kind, **nmpc):
+    return OcpModel(ROBOT, NmpcConfig(**nmpc), IMPEDANCE, use_impedance=KINDS[kind][0])
+
+
+def _random_states(rng, n, nx=X.size):
+    Xs = rng.normal(size=(n, nx))
     Xs[:, X.q] /= np.linalg.norm(Xs[:, X.q], axis=1, keepdims=True)
     Xs[:, X.gamma] = rng.uniform(0.5, 12.0, (n, 6))
     Xs[:, X.f] *= 5.0
     return Xs, rng.normal(size=(n, 6)) * 10.0
 
 
+def _random_refs(rng, n):
+    refs = hover_reference([0.4, 0.0, 1.0], n)
+    refs[:, 0:9] += rng.normal(size=(n, 9))
+    q_ref = rng.normal(size=(n, 4))
+    refs[:, 9:13] = q_ref / np.linalg.norm(q_ref, axis=1, keepdims=True)
+    refs[:, 13:19] = rng.normal(size=(n, 6))
+    return refs
+
+
 def _rel_err(a, b):
     return np.max(np.abs(a - b)) / max(np.max(np.abs(b)), 1e-12)
 
 
-@pytest.fixture
-def params():
-    return ModelParams.from_config(RobotConfig(tool_offset=[0.4, 0.05, -0.1]))
+def _generic(kind):
+    return codegen.generic_functions(KINDS[kind][1].definition())
 
 
-def test_continuous_jacobian_matches_autodiff(rng, params):
-    Xs, Us = _random_states(rng, 8)
-    f, A = robot_dynamics_and_jacobian(Xs, Us, params)
+@pytest.mark.parametrize("kind", KINDS)
+def test_generated_continuous_jacobians_match_autodiff(rng, kind):
+    ocp = _ocp(kind)
+    f, _ = _generic(kind)
+    Xs, Us = _random_states(rng, 8, ocp.nx)
     for i in range(len(Xs)):
+        xdot, A, B = np.empty(ocp.nx), np.zeros((ocp.nx, ocp.nx)), np.zeros((ocp.nx, 6))
+        ocp.model.dynamics_jacobian(Xs[i], Us[i], ocp.params, xdot, A, B)
         ad = InitializeAutoDiff(np.r_[Xs[i], Us[i]])[:, 0]
-        fa = robot_dynamics_generic(ad[:X.size], ad[X.size:], params)
-        np.testing.assert_allclose(ExtractValue(fa)[:, 0], f[i], rtol=1e-12, atol=1e-12)
+        fa = np.array(f(ad[:ocp.nx], ad[ocp.nx:], ocp.params))
+        np.testing.assert_allclose(ExtractValue(fa)[:, 0], xdot, rtol=1e-12, atol=1e-12)
         G = ExtractGradient(fa)
-        assert _rel_err(A[i], G[:, :X.size]) < 1e-10
-        np.testing.assert_array_equal(G[:, X.size:][X.gamma], np.eye(6))
+        assert _rel_err(A, G[:, :ocp.nx]) < 1e-10
+        assert _rel_err(B, G[:, ocp.nx:]) < 1e-10
+        np.testing.assert_array_equal(B[X.gamma], np.eye(6))      # eq. 3
 
 
-def test_rk4_jacobians_match_autodiff(rng, params):
-    Xs, Us = _random_states(rng, 6)
-    h = 0.1
-    Xn, Ax, Bu = rk4_step(Xs, Us, h, params, jacobian=True)
+@pytest.mark.parametrize("kind", KINDS)
+def test_generated_rk4_sensitivities_match_autodiff(rng, kind):
+    ocp = _ocp(kind)
+    f, _ = _generic(kind)
+    Xs, Us = _random_states(rng, ocp.N, ocp.nx)
+    Xn, Ax, Bu = ocp.step_and_jacobians(Xs, Us)
     for i in range(len(Xs)):
         ad = InitializeAutoDiff(np.r_[Xs[i], Us[i]])[:, 0]
-        xn = rk4_step_generic(ad[:X.size], ad[X.size:], h, params)
+        xn = codegen.rk4_generic(f, ad[:ocp.nx], ad[ocp.nx:], ocp.params, ocp.h, X.q.start)
         np.testing.assert_allclose(ExtractValue(xn)[:, 0], Xn[i], rtol=1e-12, atol=1e-12)
         G = ExtractGradient(xn)
-        assert _rel_err(Ax[i], G[:, :X.size]) < 1e-9
-        assert _rel_err(Bu[i], G[:, X.size:]) < 1e-9
+        assert _rel_err(Ax[i], G[:, :ocp.nx]) < 1e-10
+        assert _rel_err(Bu[i], G[:, ocp.nx:]) < 1e-10
 
 
-def test_rk4_jacobian_matches_central_differences(rng, params):
-    Xs, Us = _random_states(rng, 1)
-    h, eps = 0.1, 1e-6
-    _, Ax, Bu = rk4_step(Xs, Us, h, params, jacobian=True)
-    J = np.zeros((X.size, X.size + 6))
+@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("acc_weights", [0.0, 1.0])
+def test_generated_residual_jacobians_match_autodiff(rng, kind, acc_weights):
+    ocp = _ocp(kind, weight_acceleration=acc_weights, weight_angular_acceleration=acc_weights)
+    _, res = _generic(kind)
+    Xs, _ = _random_states(rng, 6, ocp.nx)
+    refs = _random_refs(rng, 6)
+    r, C = ocp.residuals(Xs, refs, jacobian=True)
+    rows = ocp.active_rows
+    assert rows.size == (18 if acc_weights else 12)
+    off = np.setdiff1d(np.arange(18), rows)
+    assert np.all(r[:, off] == 0.0) and np.all(C[:, off] == 0.0)   # not generated
+    for i in range(len(Xs)):
+        ad = InitializeAutoDiff(Xs[i])[:, 0]
+        ra = np.array(res(ad, refs[i], ocp.params))
+        np.testing.assert_allclose(r[i, rows], ExtractValue(ra)[rows, 0], rtol=1e-12,
+                                   atol=1e-12)
+        assert _rel_err(C[i, rows], ExtractGradient(ra)[rows]) < 1e-10
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_rk4_jacobian_matches_central_differences(rng, kind):
+    ocp = _ocp(kind)
+    Xs, Us = _random_states(rng, 1, ocp.nx)
+    eps = 1e-6
+    _, Ax, Bu = ocp.step_and_jacobians(np.repeat(Xs, ocp.N, 0), np.repeat(Us, ocp.N, 0))
+    J = np.zeros((ocp.nx, ocp.nx + 6))
     z = np.r_[Xs[0], Us[0]]
     for j in range(z.size):
         zp, zm = z.copy(), z.copy()
         zp[j] += eps
         zm[j] -= eps
-        fp = rk4_step(zp[None, :X.size], zp[None, X.size:], h, params)[0]
-        fm = rk4_step(zm[None, :X.size], zm[None, X.size:], h, params)[0]
+        fp = ocp.step(zp[None, :ocp.nx], zp[None, ocp.nx:])[0]
+        fm = ocp.step(zm[None, :ocp.nx], zm[None, ocp.nx:])[0]
         J[:, j] = (fp - fm) / (2 * eps)
-    assert _rel_err(Ax[0], J[:, :X.size]) < 1e-6
-    assert _rel_err(Bu[0], J[:, X.size:]) < 1e-6
+    assert _rel_err(Ax[0], J[:, :ocp.nx]) < 1e-6
+    assert _rel_err(Bu[0], J[:, ocp.nx:]) < 1e-6
 
 
-def test_rk4_keeps_unit_quaternion_and_matches_fine_integration(rng, params):
+def test_rk4_keeps_unit_quaternion_and_matches_fine_integration(rng):
+    ocp = _ocp("tracking")
     Xs, Us = _random_states(rng, 4)
-    Xn = rk4_step(Xs, Us, 0.1, params)
+    Xn = ocp.step(Xs, Us)
     np.testing.assert_allclose(np.linalg.norm(Xn[:, X.q], axis=1), 1.0, atol=1e-14)
     # 100 steps of 1 ms reach nearly the same state (RK4 is 4th order)
     Xf = Xs.copy()
     for _ in range(100):
-        Xf = rk4_step(Xf, Us, 0.001, params)
+        Xf = ocp.step(Xf, Us, 0.001)
     assert np.max(np.abs(Xf - Xn)) < 1e-3 * max(1.0, np.max(np.abs(Xn)))
 
 
-def test_attitude_error_and_its_jacobian(rng):
+def test_pac_impedance_block_is_the_rk4_transition_of_eq5(rng):
+    """PAC's chi rows: RK4 of the linear eq. 5 is exactly (Phi, Gamma)."""
+    ocp = _ocp("pac")
+    Xs, Us = _random_states(rng, ocp.N, ocp.nx)
+    Xn, Ax, _ = ocp.step_and_jacobians(Xs, Us)
+    np.testing.assert_allclose(Xn[:, ocp.chi], Xs[:, ocp.chi] @ ocp.Phi.T
+                               + Xs[:, X.f] @ ocp.Gamma.T, atol=1e-13)
+    np.testing.assert_allclose(Ax[:, ocp.chi, ocp.chi], np.broadcast_to(ocp.Phi, (ocp.N, 6, 6)),
+                               atol=1e-14)
+    np.testing.assert_allclose(Ax[:, ocp.chi, X.f], np.broadcast_to(ocp.Gamma, (ocp.N, 6, 3)),
+                               atol=1e-14)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_generated_residual_is_eq8(rng, kind):
+    """The generated residual against eq. 8 written with the NumPy helpers (the attitude
+    error of apc_drake.hexarotor.rotation, the impedance matrices of eq. 5), both
+    attitude signs."""
+    ocp = _ocp(kind)
+    Xs, _ = _random_states(rng, 8, ocp.nx)
+    refs = _random_refs(rng, 8)
+    refs[::2, 9:13] = Xs[::2, X.q] * [1, 1, 1, 1] + 0.1       # near q: positive scalar part
+    refs[1::2, 9:13] = -Xs[1::2, X.q] + 0.1                   # near -q: negative
+    refs[:, 9:13] /= np.linalg.norm(refs[:, 9:13], axis=1, keepdims=True)
+    r = ocp.residuals(Xs, refs)
+    delta = np.zeros((8, 6)) if kind == "tracking" else Xs[:, ocp.chi]
+    np.testing.assert_allclose(r[:, 0:3], Xs[:, X.p] - refs[:, 0:3] - delta[:, 0:3], atol=1e-14)
+    np.testing.assert_allclose(r[:, 3:6], Xs[:, X.v] - refs[:, 3:6] - delta[:, 3:6], atol=1e-14)
+    np.testing.assert_allclose(r[:, 9:12], attitude_error(Xs[:, X.q], refs[:, 9:13]),
+                               atol=1e-14)
+    np.testing.assert_allclose(r[:, 12:15], Xs[:, X.w] - refs[:, 13:16], atol=1e-14)
+    if kind == "pac":
+        ocp_a = _ocp(kind, weight_acceleration=1.0)
+        A_chi, B_chi = impedance_matrices(IMPEDANCE)
+        dd = Xs[:, ocp.chi] @ A_chi[3:6].T + Xs[:, X.f] @ B_chi[3:6].T
+        ra = ocp_a.residuals(Xs, refs)
+        f, _ = _generic("tracking")
+        p = ocp_a.params[:58]
+        a = np.array([f(x[:X.size], np.zeros(6), p)[3:6] for x in Xs])
+        np.testing.assert_allclose(ra[:, 6:9], a - refs[:, 6:9] - dd, atol=1e-12)
+
+
+def test_attitude_error(rng):
     q_ref = rng.normal(size=(5, 4))
     q_ref /= np.linalg.norm(q_ref, axis=1, keepdims=True)
     # a small known rotation about a known axis: the error is close to the rotation vector
@@ -97,13 +186,6 @@ def test_attitude_error_and_its_jacobian(rng):
     np.testing.assert_allclose(e, np.tile(axis * 2 * np.sin(angle / 2), (5, 1)), atol=1e-12)
     # sign invariance: -q is the same attitude
     np.testing.assert_allclose(attitude_error(-q, q_ref), e, atol=1e-12)
-    J = attitude_error_jacobian(q, q_ref)
-    eps = 1e-7
-    for j in range(4):
-        d = np.zeros(4)
-        d[j] = eps
-        fd = (attitude_error(q + d, q_ref) - attitude_error(q - d, q_ref)) / (2 * eps)
-        np.testing.assert_allclose(J[:, :, j], fd, atol=1e-7)
 
 
 def test_impedance_rk4_and_exact_transition():
@@ -120,51 +202,15 @@ def test_impedance_rk4_and_exact_transition():
     assert np.max(np.abs(ocp.Gamma - Gamma)) < 1e-5
 
 
-def test_residual_jacobian_matches_finite_differences(rng):
-    nmpc = NmpcConfig(weight_acceleration=1.0, weight_angular_acceleration=1.0)
-    ocp = OcpModel(RobotConfig(), nmpc, ImpedanceConfig(), use_impedance=True)
-    Xs = rng.normal(size=(3, ocp.nx))
-    Xs[:, X.q] /= np.linalg.norm(Xs[:, X.q], axis=1, keepdims=True)
-    refs = hover_reference([0.4, 0.0, 1.0], 3)
-    r, C = ocp.residuals(Xs, refs, jacobian=True)
-    eps = 1e-6
-    for j in range(ocp.nx):
-        Xp, Xm = Xs.copy(), Xs.copy()
-        Xp[:, j] += eps
-        Xm[:, j] -= eps
-        fd = (ocp.residuals(Xp, refs) - ocp.residuals(Xm, refs)) / (2 * eps)
-        np.testing.assert_allclose(C[:, :, j], fd, atol=1e-6 * max(1.0, np.abs(fd).max()))
-
-
-@pytest.mark.parametrize("use_impedance", [False, True])
-@pytest.mark.parametrize("acc_weights", [0.0, 1.0])
-def test_compiled_residuals_match_numpy_reference(rng, use_impedance, acc_weights):
-    nmpc = NmpcConfig(weight_acceleration=acc_weights, weight_angular_acceleration=acc_weights)
-    ocp = OcpModel(RobotConfig(), nmpc, ImpedanceConfig(), use_impedance=use_impedance)
-    Xs = rng.normal(size=(6, ocp.nx))
-    Xs[:, X.q] /= np.linalg.norm(Xs[:, X.q], axis=1, keepdims=True)
-    refs = hover_reference([0.4, 0.0, 1.0], 6)
-    refs[:, 0:9] += rng.normal(size=(6, 9))
-    q_ref = rng.normal(size=(6, 4))
-    refs[:, 9:13] = q_ref / np.linalg.norm(q_ref, axis=1, keepdims=True)
-    refs[:, 13:19] = rng.normal(size=(6, 6))
-    r, C = ocp.residuals(Xs, refs, jacobian=True)
-    r_ref, C_ref = ocp.residuals_reference(Xs, refs, jacobian=True)
-    active = ocp.active_rows
-    np.testing.assert_allclose(r[:, active], r_ref[:, active], atol=1e-12)
-    np.testing.assert_allclose(C[:, active], C_ref[:, active], atol=1e-12)
-    if acc_weights:
-        np.testing.assert_allclose(r, r_ref, atol=1e-12)
-        np.testing.assert_allclose(C, C_ref, atol=1e-12)
-
-
 def test_one_rotation_convention_everywhere(rng):
-    """The compiled kernels' R(q) and the NumPy helpers agree, and R(q) matches the
+    """The prediction model's R(q) and the NumPy helpers agree, and R(q) matches the
     exponential map: exp(angle * axis) rotates by angle about axis."""
+    qs = sp.symbols("q0:4", real=True)
+    rot = sp.lambdify([qs], hexarotor.rotation(qs).tolist(), modules="math")
     for _ in range(5):
         q = rng.normal(size=4)
         q /= np.linalg.norm(q)
-        np.testing.assert_allclose(kernels._rot(q), quat_to_rotation(q), atol=1e-15)
+        np.testing.assert_allclose(np.array(rot(q), float), quat_to_rotation(q), atol=1e-15)
     axis = np.array([0.0, 0.0, 1.0])
     R = quat_to_rotation(quat_exp(0.5 * np.pi * axis))
     np.testing.assert_allclose(R @ [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], atol=1e-15)

@@ -12,9 +12,10 @@ from pydrake.solvers import IpoptSolver, MathematicalProgram, SnoptSolver, Solve
 
 from apc_drake.config import ImpedanceConfig, NmpcConfig, RobotConfig
 from apc_drake.hexarotor.allocation import RobotModel, hover_thrusts
-from apc_drake.hexarotor.model import (CHI, X, impedance_diagonals, impedance_matrices,
-                                       rk4_step_generic)
-from apc_drake.nmpc.ocp import REF, OcpModel, hover_reference
+from apc_drake.hexarotor.model import CHI, X, impedance_diagonals, impedance_matrices
+from apc_drake.nmpc import codegen
+from apc_drake.nmpc.models import tracking
+from apc_drake.nmpc.ocp import REF, OcpModel, hover_reference, model_parameters
 from apc_drake.nmpc.qp import QpStatus
 from apc_drake.nmpc.rti import (STATUS_INVALID_INPUT, STATUS_OK, STATUS_QP_FAILED,
                                 NmpcController, RtiSolver, initial_guess)
@@ -67,9 +68,13 @@ def solve_full_nlp(ocp: OcpModel, x0, refs, Xguess, Uguess, solver="snopt"):
         k4 = g(chi + h * k3)
         return chi + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
 
+    f_robot, _ = codegen.generic_functions(tracking.definition())    # eq. 2-4
+    p_robot = model_parameters(P, use_impedance=False)
+
     def defect(z):
         xk, uk, xn = z[:nx], z[nx:nx + 6], z[nx + 6:]
-        out = [rk4_step_generic(xk[:X.size], uk, h, P) - xn[:X.size]]
+        out = [codegen.rk4_generic(f_robot, xk[:X.size], uk, p_robot, h, X.q.start)
+               - xn[:X.size]]
         if ocp.use_impedance:
             out.append(chi_step(xk[X.size:], xk[X.f]) - xn[X.size:])
         return np.concatenate(out)
@@ -321,7 +326,7 @@ def test_condensing_kernels_match_the_dense_recursion(use_impedance):
     """condense_into and forward_update (which never form S) against the textbook dense
     condensing: S_{k+1} = A_k S_k + [0 .. B_k .. 0], c_{k+1} = A_k c_k + g_k, the
     residual rows sw * (r_k + C_k (c_k + S_k du)), the states Xg + c + S du."""
-    from apc_drake.hexarotor import kernels
+    from apc_drake.nmpc import condensing as kernels
     rng = np.random.default_rng(3)
     ocp = OcpModel(ROBOT, NmpcConfig(), ImpedanceConfig(), use_impedance)
     N, nx, nu = ocp.N, ocp.nx, ocp.nu

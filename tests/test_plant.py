@@ -7,10 +7,11 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 
 from apc_drake.config import GRAVITY, ConfigError, RobotConfig, Scenario, load_scenario
-from apc_drake.hexarotor import kernels
 from apc_drake.hexarotor.allocation import (RobotModel, allocation_condition_number,
                                             allocation_matrices, hover_thrusts, push_capacity)
-from apc_drake.hexarotor.model import ModelParams, X, robot_accelerations
+from apc_drake.config import NmpcConfig
+from apc_drake.hexarotor.model import X
+from apc_drake.nmpc.ocp import OcpModel
 from apc_drake.hexarotor.rotation import quat_to_rotation
 from apc_drake.hexarotor.plant import (HEXAROTOR_URL, RotorActuators, add_hexarotor_plant,
                                        make_parser, models_dir)
@@ -82,11 +83,13 @@ def test_propeller_wrenches_equal_allocation(rng):
 
 
 def test_multibody_plant_matches_prediction_model(rng):
-    """Cross-model test: MultibodyPlant + Propeller + tool force against eq. 2a / 2b."""
+    """Cross-model test: MultibodyPlant + Propeller + tool force against eq. 2a / 2b, as
+    the NMPC evaluates them (the generated code of the prediction model)."""
     scenario = Scenario()
     diagram, hx = _continuous_plant(scenario)
     plant = hx.plant
-    P = ModelParams.from_config(scenario.robot)
+    ocp = OcpModel(scenario.robot, NmpcConfig())
+    P = ocp.P
     for _ in range(10):
         context = diagram.CreateDefaultContext()
         pc = plant.GetMyContextFromRoot(context)
@@ -109,7 +112,10 @@ def test_multibody_plant_matches_prediction_model(rng):
         a_WE = a_WB + np.cross(alpha_W, o_W) + np.cross(w_W, np.cross(w_W, o_W))
         x = np.zeros(X.size)
         x[X.q], x[X.w], x[X.gamma], x[X.f] = q, w_B, gamma, f
-        a, w_dot = robot_accelerations(x[None], P)
+        xdot = np.empty(X.size)
+        ocp.model.dynamics_jacobian(x, np.zeros(6), ocp.params, xdot, np.zeros((22, 22)),
+                                    np.zeros((22, 6)))
+        a, w_dot = xdot[None, X.v], xdot[None, X.w]
         np.testing.assert_allclose(a[0], a_WE, atol=1e-9)
         np.testing.assert_allclose(w_dot[0], R.T @ alpha_W, atol=1e-9)
 
@@ -120,7 +126,6 @@ def test_plant_gravity_matches_model_constant():
     plant.Finalize()
     g = plant.gravity_field().gravity_vector()
     assert -g[2] == pytest.approx(GRAVITY)
-    assert kernels.GRAVITY == GRAVITY
 
 
 def test_shipped_sdf_loads_by_package_url_and_matches_config():

@@ -5,8 +5,9 @@ Every function works on a single value or on a batch (leading dimensions), in Nu
 except the ``*_one`` helpers: the same formulas for one value in scalar arithmetic, for
 the blocks that run every few milliseconds (a batched NumPy call costs ten times more on
 one quaternion).
-The compiled kernels (:mod:`apc_drake.hexarotor.kernels`) carry their own copies of the
-few formulas they need, and the tests check that both agree.
+The prediction models (:mod:`apc_drake.nmpc.models`) write R(q) and the attitude error
+once more as equations (their derivatives are generated from them), and the tests check
+that both agree.
 
 Conventions: ``q_WB`` rotates vectors from B to W (``v_W = R(q_WB) v_B``); rotation vectors
 ``phi`` act on the right, ``q = q_hat ⊗ exp(phi)`` (body-side errors).
@@ -94,20 +95,6 @@ def attitude_error(q, q_ref):
     e = quat_multiply(quat_conjugate(q_ref), q)
     sign = np.where(np.asarray(e[..., 0], dtype=float) < 0.0, -1.0, 1.0)
     return 2.0 * sign[..., None] * e[..., 1:]
-
-
-def attitude_error_jacobian(q, q_ref):
-    """``d(q ⊖ q_ref)/dq``, (...,3,4): the error is linear in ``q`` for a fixed sign."""
-    e = quat_multiply(quat_conjugate(q_ref), q)
-    sign = np.where(e[..., 0] < 0.0, -1.0, 1.0)
-    c = quat_conjugate(q_ref)           # q_ref* ⊗ q = L(q_ref*) q
-    s, r = c[..., 0], c[..., 1:]
-    L = np.empty(c.shape[:-1] + (4, 4))
-    L[..., 0, 0] = s
-    L[..., 0, 1:] = -r
-    L[..., 1:, 0] = r
-    L[..., 1:, 1:] = s[..., None, None] * np.eye(3) + skew(r)
-    return 2.0 * sign[..., None, None] * L[..., 1:, :]
 
 
 def rotation_matrix_one(q) -> np.ndarray:

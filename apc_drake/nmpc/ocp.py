@@ -12,7 +12,10 @@ Two variants share this code:
 Shooting: ``N`` intervals of ``h = horizon / N``, one fixed-step RK4 step each, input
 held over the interval.  The quaternion is renormalized after every RK4 step (its
 Jacobian includes the normalization), so node quaternions have unit norm.
-Everything is vectorized over the nodes.
+Everything is vectorized over the nodes.  The two variants are two prediction models,
+each written once as equations (:mod:`apc_drake.nmpc.models.pac`,
+:mod:`apc_drake.nmpc.models.tracking`), whose RK4 sensitivities and residual Jacobians
+are generated (:mod:`apc_drake.nmpc.codegen`).
 """
 
 from __future__ import annotations
@@ -21,11 +24,11 @@ import numpy as np
 import scipy.linalg
 
 from apc_drake.config import ImpedanceConfig, NmpcConfig, RobotConfig
-from apc_drake.hexarotor import kernels
 from apc_drake.hexarotor.allocation import RobotModel
-from apc_drake.hexarotor.model import (CHI, NU, X, ModelParams, impedance_matrices,
-                                       robot_accelerations, rk4_step)
-from apc_drake.hexarotor.rotation import attitude_error, attitude_error_jacobian
+from apc_drake.hexarotor.model import CHI, NU, X, ModelParams, impedance_matrices
+from apc_drake.nmpc.models import hexarotor as hexarotor_model
+from apc_drake.nmpc.models import pac as pac_model
+from apc_drake.nmpc.models import tracking as tracking_model
 
 
 class REF:
@@ -53,6 +56,15 @@ def hover_reference(p_WE, num_nodes: int, q_WB=(1.0, 0.0, 0.0, 0.0)) -> np.ndarr
     return ref
 
 
+def model_parameters(P: ModelParams, use_impedance: bool) -> np.ndarray:
+    """The parameter vector of the PAC (``use_impedance``) or tracking prediction model
+    (:mod:`apc_drake.nmpc.models`) from the model's parameters."""
+    p = hexarotor_model.parameter_vector(P)
+    if use_impedance:
+        p = np.concatenate((p, P.K / P.M, P.D / P.M, 1.0 / P.M))
+    return np.ascontiguousarray(p)
+
+
 class OcpModel:
     """Discrete dynamics, residuals and bounds of the NMPC of eq. 6-8.
 
@@ -75,29 +87,29 @@ class OcpModel:
                                   w.weight_attitude, w.weight_angular_velocity,
                                   w.weight_angular_acceleration], 3).astype(float)
         self.active_rows = np.flatnonzero(self.weights > 0.0)
-        self._need_acc = w.weight_acceleration > 0.0
-        self._need_wdot = w.weight_angular_acceleration > 0.0
         # Impedance ODE (eq. 5) chi_dot = A chi + B f: one RK4 step of the linear ODE is
         # exactly chi+ = Phi chi + Gamma f.
         A, B = impedance_matrices(self.P)
         self.A_chi, self.B_chi = A, B
-        self._A_dd = np.ascontiguousarray(A[3:6])   # delta_ddot = A_dd chi + B_dd f
-        self._B_dd = np.ascontiguousarray(B[3:6])
         hA = self.h * A
         I6 = np.eye(6)
         self.Phi = I6 + hA + hA @ hA / 2 + hA @ hA @ hA / 6 + hA @ hA @ hA @ hA / 24
         self.Gamma = self.h * (I6 + hA / 2 + hA @ hA / 6 + hA @ hA @ hA / 24) @ B
+        # the prediction model, its derivatives generated (apc_drake.nmpc.models)
+        self.model = (pac_model if self.use_impedance else tracking_model).compiled(
+            tuple(self.active_rows))
+        self.params = model_parameters(self.P, self.use_impedance)
 
     # ------------------------------------------------------------------ dynamics
-    def _rk4_robot(self, Xs, Us, jacobian: bool):
-        return rk4_step(Xs, Us, self.h, self.P, jacobian=jacobian)
-
-    def step(self, Xs: np.ndarray, Us: np.ndarray) -> np.ndarray:
-        """One shooting interval for each row: (n,nx),(n,6) -> (n,nx)."""
+    def step(self, Xs: np.ndarray, Us: np.ndarray, h: float | None = None) -> np.ndarray:
+        """One RK4 step of the prediction model for each row, input held, of length
+        ``h`` (default: one shooting interval): (n,nx),(n,6) -> (n,nx)."""
+        Xs = np.ascontiguousarray(Xs, dtype=float)
         Xn = np.empty_like(Xs)
-        Xn[:, :X.size] = self._rk4_robot(Xs[:, :X.size], Us, jacobian=False)
-        if self.use_impedance:
-            Xn[:, self.chi] = Xs[:, self.chi] @ self.Phi.T + Xs[:, X.f] @ self.Gamma.T
+        unused = np.empty((1, 1, 1))
+        self.model.rk4_steps(Xs, np.ascontiguousarray(Us, dtype=float),
+                             self.h if h is None else float(h), self.params, False, Xn,
+                             unused, unused)
         return Xn
 
     def jacobian_buffers(self):
@@ -119,74 +131,31 @@ class OcpModel:
         Xn, A, B = out if out is not None else self.jacobian_buffers()
         if n != A.shape[0]:
             raise ValueError(f"step_and_jacobians: {n} nodes but buffers for {A.shape[0]}")
-        P = self.P
-        Xr = np.empty((n, X.size)) if self.use_impedance else Xn
-        kernels.rk4_steps(np.ascontiguousarray(Xs[:, :X.size]), np.ascontiguousarray(Us),
-                          self.h, P.mass, P.J, P.J_inv, P.G_f, P.G_tau, P.o_BE, True, Xr, A, B)
-        if self.use_impedance:
-            Xn[:, :X.size] = Xr
-            Xn[:, self.chi] = Xs[:, self.chi] @ self.Phi.T + Xs[:, X.f] @ self.Gamma.T
+        self.model.rk4_steps(np.ascontiguousarray(Xs, dtype=float),
+                             np.ascontiguousarray(Us, dtype=float), self.h, self.params, True,
+                             Xn, A, B)
         return Xn, A, B
 
     # ------------------------------------------------------------------ residuals
-    def residuals(self, Xs: np.ndarray, refs: np.ndarray, jacobian: bool = False):
+    def residual_buffer(self, n: int) -> np.ndarray:
+        """A zeroed (n, 18, nx) array for :meth:`residuals` ``C_out=``."""
+        return np.zeros((n, RESIDUAL_SIZE, self.nx))
+
+    def residuals(self, Xs: np.ndarray, refs: np.ndarray, jacobian: bool = False,
+                  C_out: np.ndarray | None = None):
         """Eq. 8 residual at each node: (n,nx),(n,19) -> (n,18) [and (n,18,nx)].
 
-        Computed by the compiled :func:`apc_drake.hexarotor.kernels.residuals`;
-        :meth:`residuals_reference` is the NumPy version the tests compare it with.
+        Generated from the model's equations (:mod:`apc_drake.nmpc.models`); only the
+        rows the cost weights (``active_rows``) are computed, the others read 0.
         """
         Xs = np.ascontiguousarray(Xs, dtype=float)
         refs = np.ascontiguousarray(refs, dtype=float)
         n = Xs.shape[0]
-        r = np.empty((n, RESIDUAL_SIZE))
-        C = np.empty((n, RESIDUAL_SIZE, self.nx) if jacobian else (1, 1, 1))
-        P = self.P
-        kernels.residuals(Xs, refs, P.mass, P.J, P.J_inv, P.G_f, P.G_tau, P.o_BE,
-                          self._need_acc or self._need_wdot, self.use_impedance,
-                          self._A_dd, self._B_dd, jacobian, r, C)
-        return (r, C) if jacobian else r
-
-    def residuals_reference(self, Xs: np.ndarray, refs: np.ndarray, jacobian: bool = False):
-        """NumPy implementation of :meth:`residuals` (same result, slower)."""
-        n = Xs.shape[0]
         r = np.zeros((n, RESIDUAL_SIZE))
-        need_acc = self._need_acc or self._need_wdot
-        if need_acc:
-            acc = robot_accelerations(Xs[:, :X.size], self.P, jacobian=jacobian)
-            a, w_dot = acc[0], acc[1]
-        else:
-            a = w_dot = np.zeros((n, 3))
-        r[:, 0:3] = Xs[:, X.p] - refs[:, REF.p]
-        r[:, 3:6] = Xs[:, X.v] - refs[:, REF.v]
-        r[:, 6:9] = a - refs[:, REF.a]
-        r[:, 9:12] = attitude_error(Xs[:, X.q], refs[:, REF.q])
-        r[:, 12:15] = Xs[:, X.w] - refs[:, REF.w]
-        r[:, 15:18] = w_dot - refs[:, REF.w_dot]
-        if self.use_impedance:
-            chi = Xs[:, self.chi]
-            delta, delta_dot = chi[:, CHI.delta], chi[:, CHI.delta_dot]
-            delta_ddot = chi @ self.A_chi[3:6].T + Xs[:, X.f] @ self.B_chi[3:6].T  # eq. 5
-            r[:, 0:3] -= delta
-            r[:, 3:6] -= delta_dot
-            r[:, 6:9] -= delta_ddot
-        if not jacobian:
-            return r
-        C = np.zeros((n, RESIDUAL_SIZE, self.nx))
-        I3 = np.eye(3)
-        C[:, 0:3, X.p] = I3
-        C[:, 3:6, X.v] = I3
-        if need_acc:
-            C[:, 6:9, :X.size] = acc[2]
-            C[:, 15:18, :X.size] = acc[3]
-        C[:, 9:12, X.q] = attitude_error_jacobian(Xs[:, X.q], refs[:, REF.q])
-        C[:, 12:15, X.w] = I3
-        if self.use_impedance:
-            chi0 = self.chi.start
-            C[:, 0:3, chi0:chi0 + 3] = -I3
-            C[:, 3:6, chi0 + 3:chi0 + 6] = -I3
-            C[:, 6:9, self.chi] -= self.A_chi[3:6]
-            C[:, 6:9, X.f] -= self.B_chi[3:6]
-        return r, C
+        # C's entries off the generated nonzeros stay zero (see codegen.residuals)
+        C = C_out if C_out is not None else np.zeros((n, RESIDUAL_SIZE, self.nx))
+        self.model.residuals(Xs, refs, self.params, r, C)
+        return (r, C) if jacobian else r
 
     def cost(self, Xs: np.ndarray, refs: np.ndarray, Us: np.ndarray | None = None) -> float:
         """Eq. 7, sum over all nodes of ||residual||^2_Q, plus the input cost

@@ -38,7 +38,7 @@ import time
 
 import numpy as np
 
-from apc_drake.hexarotor import kernels
+from apc_drake.nmpc import condensing
 from apc_drake.hexarotor.model import X
 from apc_drake.nmpc.ocp import OcpModel
 from apc_drake.nmpc.qp import CondensedQpSolver, QpStatus
@@ -93,6 +93,7 @@ class RtiSolver:
         self.input_weight = float(cfg.input_weight)
         self._sqrt_input_weight = np.sqrt(self.input_weight)
         self._buffers = ocp.jacobian_buffers()
+        self._C = ocp.residual_buffer(N + 1)
         rows = ocp.active_rows
         self._rows = np.ascontiguousarray(rows, dtype=np.int64)
         self._sw = np.ascontiguousarray(np.sqrt(ocp.weights[rows]))
@@ -122,7 +123,7 @@ class RtiSolver:
         hi_u).  ``M`` and ``c`` are this solver's buffers, valid until the next step."""
         ocp = self.ocp
         M, c_ls, cfree = self._M, self._c, self._cfree
-        kernels.condense_into(A, B, Fx, Xg, x0 - Xg[0], C, r, self._rows, self._sw, ocp.nu,
+        condensing.condense_into(A, B, Fx, Xg, x0 - Xg[0], C, r, self._rows, self._sw, ocp.nu,
                               self._S2, cfree, M, c_ls)
         # objective || M du + c ||^2: the weighted residuals and the input cost
         c_ls[self._n_res:] = Ug.reshape(-1)
@@ -145,7 +146,7 @@ class RtiSolver:
         t0 = time.perf_counter()
         # --- linearization: all shooting nodes at once
         Fx, A, B = ocp.step_and_jacobians(Xg[:-1], Ug, out=self._buffers)
-        r, C = ocp.residuals(Xg, refs, jacobian=True)
+        r, C = ocp.residuals(Xg, refs, jacobian=True, C_out=self._C)
         t1 = time.perf_counter()
         # --- condensing (compiled kernel): the weighted residuals as l + L du
         M, c_ls, lo_t, hi_t, lo_u, hi_u = self._condense(x0, Xg, Ug, Fx, A, B, C, r)
@@ -163,7 +164,7 @@ class RtiSolver:
                 and np.isfinite(du).all():
             Xn = np.empty_like(Xg)
             Un = np.empty_like(Ug)
-            kernels.forward_update(A, B, Fx, Xg, Ug, x0 - Xg[0], du, X.q.start, Xn, Un)
+            condensing.forward_update(A, B, Fx, Xg, Ug, x0 - Xg[0], du, X.q.start, Xn, Un)
         else:
             Xn, Un = Xg, Ug
         t4 = time.perf_counter()
@@ -173,12 +174,11 @@ class RtiSolver:
 
 def shift(ocp: OcpModel, Xs: np.ndarray, Us: np.ndarray, dt: float):
     """The trajectory advanced by ``dt`` (< h): interpolate nodes, extend the last one
-    by one shooting interval (compiled: :func:`apc_drake.hexarotor.kernels.shift_into`)."""
-    P = ocp.P
+    by one shooting interval (compiled: :func:`apc_drake.nmpc.condensing.shift_into`)."""
     Xsh = np.empty(Xs.shape)
     Ush = np.empty(Us.shape)
-    kernels.shift_into(Xs, Us, dt / ocp.h, ocp.h, P.mass, P.J, P.J_inv, P.G_f, P.G_tau,
-                       P.o_BE, ocp.use_impedance, ocp.Phi, ocp.Gamma, Xsh, Ush)
+    stepped = ocp.step(Xs[-1:], Us[-1:])[0]
+    condensing.shift_into(Xs, Us, dt / ocp.h, stepped, X.q.start, Xsh, Ush)
     return Xsh, Ush
 
 
@@ -203,17 +203,9 @@ def feasible_shift(ocp: OcpModel, Xs: np.ndarray, Us: np.ndarray, dt: float,
         U_[k] = np.clip(Ush[k], lo, np.maximum(lo, hi))
         gamma = np.clip(gamma + h * U_[k], tmin, tmax)
     X_ = np.empty_like(Xsh)
-    Xr = np.empty((ocp.N + 1, X.size))
-    P = ocp.P
-    kernels.rollout_into(np.ascontiguousarray(x0[:X.size], dtype=float), U_, h, P.mass, P.J,
-                         P.J_inv, P.G_f, P.G_tau, P.o_BE, Xr)
+    ocp.model.rollout(np.ascontiguousarray(x0, dtype=float), U_, h, ocp.params, X_)
     # the RK4 thrust update is exact; clip its rounding so the bounds hold exactly
-    Xr[:, X.gamma] = np.clip(Xr[:, X.gamma], tmin, tmax)
-    X_[:, :X.size] = Xr
-    if ocp.use_impedance:       # eq. 5 with the force held (eq. 4): independent of u
-        X_[0, ocp.chi] = x0[ocp.chi]
-        for k in range(ocp.N):
-            X_[k + 1, ocp.chi] = ocp.Phi @ X_[k, ocp.chi] + ocp.Gamma @ Xr[k, X.f]
+    X_[:, X.gamma] = np.clip(X_[:, X.gamma], tmin, tmax)
     return X_, U_
 
 

@@ -34,10 +34,9 @@ from apc_drake.analysis.signals import (Signal, load_signals, save_signals,  # n
 from apc_drake.config import (ConfigError, ImpedanceConfig, ImuConfig, MocapConfig, NmpcConfig,
                               RobotConfig, Scenario, UkfConfig, dump_scenario, validate)
 from apc_drake.control.blocks import SOLVER_STATUS_FIELDS, TIMING_FIELDS, nmpc_systems
-from apc_drake.hexarotor import kernels
 from apc_drake.hexarotor.allocation import RobotModel
 from apc_drake.hexarotor.plant import check_robot_model
-from apc_drake.nmpc import active_set
+from apc_drake.nmpc import active_set, condensing
 from apc_drake.nmpc.ocp import OcpModel, hover_reference
 from apc_drake.nmpc.rti import NmpcController, feasible_shift
 from apc_drake.scenarios.build import add_closed_loop
@@ -150,19 +149,22 @@ AIRFRAME_RADIUS = 0.22
 hub box of ``models/hexarotor.sdf`` (0.3 x 0.3 m, half-diagonal 0.212 m) with a margin."""
 
 
-def warm_up() -> None:
+def warm_up(nmpc: NmpcConfig | None = None) -> None:
     """Compile (or load from numba's cache) every compiled kernel before a run, for every
     signature the loop uses: the kernels' own warm-ups, then a few steps of both NMPCs
     (unconstrained and constrained QPs) and of the UKF through the same code paths as a
     run (``tests/test_compile.py`` checks that a run compiles nothing after this)."""
-    kernels.warm_up()
+    condensing.warm_up()
     active_set.warm_up()
     ukf_kernels.warm_up()
     robot = RobotConfig()
     model = RobotModel.from_config(robot)
-    nmpc = NmpcConfig()
+    # the generated prediction models of these weights (their residual rows)
+    nmpc = dc.replace(nmpc or NmpcConfig(), deadline_fallback=False, solve_time_as_delay=False,
+                      step_budget=None)
     for use_impedance in (True, False):
         ocp = OcpModel(robot, nmpc, ImpedanceConfig(), use_impedance)
+        ocp.model.warm_up()
         controller = NmpcController(ocp, 1.0 / nmpc.rate)
         memory = controller.initial_memory()
         x = np.zeros(22)
@@ -350,7 +352,7 @@ def store_files(target, files: dict, manifest: dict | None = None, lock: bool = 
 def _simulate(scenario: Scenario, progress: bool, meshcat, record) -> RunResult:
     """Build, simulate and measure ``scenario`` (no results folder)."""
     t_compile = time.perf_counter()
-    warm_up()
+    warm_up(scenario.nmpc)
     if progress and time.perf_counter() - t_compile > 1.0:
         print(f"[{scenario.name}] compiled the model kernels in "
               f"{time.perf_counter() - t_compile:.0f} s (cached for later runs)",
