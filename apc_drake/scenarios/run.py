@@ -149,10 +149,11 @@ AIRFRAME_RADIUS = 0.22
 hub box of ``models/hexarotor.sdf`` (0.3 x 0.3 m, half-diagonal 0.212 m) with a margin."""
 
 
-def warm_up(nmpc: NmpcConfig | None = None) -> None:
+def warm_up(nmpc: NmpcConfig | None = None, controllers=("pac", "sota")) -> None:
     """Compile (or load from numba's cache) every compiled kernel before a run, for every
-    signature the loop uses: the kernels' own warm-ups, then a few steps of both NMPCs
-    (unconstrained and constrained QPs) and of the UKF through the same code paths as a
+    signature the loop uses: the kernels' own warm-ups, then a few steps of the NMPCs of
+    ``controllers`` (their prediction models generated for the weights of ``nmpc``;
+    unconstrained and constrained QPs) and of the UKF through the same code paths as a
     run (``tests/test_compile.py`` checks that a run compiles nothing after this)."""
     condensing.warm_up()
     active_set.warm_up()
@@ -162,7 +163,7 @@ def warm_up(nmpc: NmpcConfig | None = None) -> None:
     # the generated prediction models of these weights (their residual rows)
     nmpc = dc.replace(nmpc or NmpcConfig(), deadline_fallback=False, solve_time_as_delay=False,
                       step_budget=None)
-    for use_impedance in (True, False):
+    for use_impedance in sorted({kind == "pac" for kind in controllers}, reverse=True):
         ocp = OcpModel(robot, nmpc, ImpedanceConfig(), use_impedance)
         ocp.model.warm_up()
         controller = NmpcController(ocp, 1.0 / nmpc.rate)
@@ -352,7 +353,7 @@ def store_files(target, files: dict, manifest: dict | None = None, lock: bool = 
 def _simulate(scenario: Scenario, progress: bool, meshcat, record) -> RunResult:
     """Build, simulate and measure ``scenario`` (no results folder)."""
     t_compile = time.perf_counter()
-    warm_up(scenario.nmpc)
+    warm_up(scenario.nmpc, () if scenario.controller == "none" else (scenario.controller,))
     if progress and time.perf_counter() - t_compile > 1.0:
         print(f"[{scenario.name}] compiled the model kernels in "
               f"{time.perf_counter() - t_compile:.0f} s (cached for later runs)",
