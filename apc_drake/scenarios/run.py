@@ -35,12 +35,11 @@ from apc_drake.config import (ConfigError, ImpedanceConfig, ImuConfig, MocapConf
                               RobotConfig, Scenario, UkfConfig, dump_scenario, scenario_warnings,
                               validate, wall_face_x)
 from apc_drake.control.blocks import SOLVER_STATUS_FIELDS, TIMING_FIELDS, nmpc_systems
-from apc_drake.hexarotor import kernels
 from apc_drake.hexarotor.allocation import RobotModel
 from apc_drake.hexarotor.plant import check_robot_model
-from apc_drake.nmpc import active_set
+from apc_drake.nmpc import active_set, condensing
 from apc_drake.nmpc.ocp import OcpModel, hover_reference
-from apc_drake.nmpc.rti import NmpcController
+from apc_drake.nmpc.rti import NmpcController, feasible_shift
 from apc_drake.scenarios.build import add_closed_loop
 from apc_drake.scenarios.station import apply_station_mismatch
 from apc_drake.scenarios.view import frame_camera
@@ -156,19 +155,23 @@ AIRFRAME_RADIUS = 0.22
 hub box of ``models/hexarotor.sdf`` (0.3 x 0.3 m, half-diagonal 0.212 m) with a margin."""
 
 
-def warm_up() -> None:
+def warm_up(nmpc: NmpcConfig | None = None, controllers=("pac", "sota")) -> None:
     """Compile (or load from numba's cache) every compiled kernel before a run, for every
-    signature the loop uses: the kernels' own warm-ups, then a few steps of both NMPCs
-    (unconstrained and constrained QPs) and of the UKF through the same code paths as a
+    signature the loop uses: the kernels' own warm-ups, then a few steps of the NMPCs of
+    ``controllers`` (their prediction models generated for the weights of ``nmpc``;
+    unconstrained and constrained QPs) and of the UKF through the same code paths as a
     run (``tests/test_compile.py`` checks that a run compiles nothing after this)."""
-    kernels.warm_up()
+    condensing.warm_up()
     active_set.warm_up()
     ukf_kernels.warm_up()
     robot = RobotConfig()
     model = RobotModel.from_config(robot)
-    nmpc = NmpcConfig()
-    for use_impedance in (True, False):
+    # the generated prediction models of these weights (their residual rows)
+    nmpc = dc.replace(nmpc or NmpcConfig(), deadline_fallback=False, solve_time_as_delay=False,
+                      step_budget=None)
+    for use_impedance in sorted({kind == "pac" for kind in controllers}, reverse=True):
         ocp = OcpModel(robot, nmpc, ImpedanceConfig(), use_impedance)
+        ocp.model.warm_up()
         controller = NmpcController(ocp, 1.0 / nmpc.rate)
         memory = controller.initial_memory()
         x = np.zeros(22)
@@ -179,6 +182,8 @@ def warm_up() -> None:
         for offset in (0.0, 0.0, 0.5, 0.5):      # unconstrained, then rate bounds active
             x[0] = 0.4 + offset
             _, memory, _ = controller.control(memory, x, refs)
+        x0 = np.concatenate((x, np.zeros(ocp.nx - 22)))
+        feasible_shift(ocp, memory.X, memory.U, controller.period, x0)  # deadline fallback
     ukf = Ukf(UkfConfig(), ImuConfig(), MocapConfig(), initial_nominal_state([0, 0, 1], 0.0))
     ukf.predict([(0.002, np.zeros(3), np.array([0.0, 0.0, 9.81]))])
     ukf.update_mocap(np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0, 0.0]))
@@ -354,7 +359,7 @@ def store_files(target, files: dict, manifest: dict | None = None, lock: bool = 
 def _simulate(scenario: Scenario, progress: bool, meshcat, record) -> RunResult:
     """Build, simulate and measure ``scenario`` (no results folder)."""
     t_compile = time.perf_counter()
-    warm_up()
+    warm_up(scenario.nmpc, () if scenario.controller == "none" else (scenario.controller,))
     if progress and time.perf_counter() - t_compile > 1.0:
         print(f"[{scenario.name}] compiled the model kernels in "
               f"{time.perf_counter() - t_compile:.0f} s (cached for later runs)",

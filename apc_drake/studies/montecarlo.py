@@ -40,7 +40,8 @@ from apc_drake.studies.runner import RECYCLE_AFTER, DaskRunner, RunsInterrupted
 
 CONTROLLERS = FEEDBACK_CONTROLLERS
 SUMMARY_KEYS = ("e_p_rms_window", "e_v_rms_window", "e_p_max_window")
-TIMING_KEYS = ("wall_time", "realtime_factor", "solve_ms_median", "solve_ms_p99")
+TIMING_KEYS = ("wall_time", "realtime_factor", "solve_ms_median", "solve_ms_p99",
+               "solve_ms_max", "steps_over_period")
 """Metrics that measure the machine, not the run (left out of reproducibility checks)."""
 
 
