@@ -36,16 +36,16 @@ PULSE = ROOT / "diagrams" / "free_flight_pulse.yaml"
 def test_message_layout_is_the_documented_one():
     """Header = fingerprint (first 8 bytes of SHA-256 of the layout text), utime, seq,
     big-endian; then the float64 values.  Decoded by hand with struct."""
-    values = np.arange(21, dtype=float) + 0.5
+    values = np.arange(24, dtype=float) + 0.5
     data = msg.ROTOR_COMMAND.encode(1234567, 42, values)
     layout = ("apc_rotor_command:utime:int64,seq:int64,thrust_rate:float64[6],"
-              "impedance_state:float64[6],solver_status:float64[5],timing_ms:float64[4]")
+              "impedance_state:float64[6],solver_status:float64[7],timing_ms:float64[5]")
     assert msg.ROTOR_COMMAND.layout == layout
     fp = int.from_bytes(hashlib.sha256(layout.encode()).digest()[:8], "big", signed=True)
     head = struct.unpack(">qqq", data[:24])
     assert head == (fp, 1234567, 42)
-    assert struct.unpack(">21d", data[24:]) == tuple(values)
-    assert len(data) == 24 + 8 * 21
+    assert struct.unpack(">24d", data[24:]) == tuple(values)
+    assert len(data) == 24 + 8 * 24
     stamp, seq, back = msg.ROTOR_COMMAND.decode(data)
     assert (stamp, seq) == (1234567, 42) and np.array_equal(back, values)
 
@@ -91,7 +91,7 @@ def _guard_loop(policy=itf.POLICY):
 
 def _command(stamp_s, seq, rates):
     return msg.ROTOR_COMMAND.encode(msg.utime(stamp_s), seq,
-                                    np.r_[rates, np.zeros(15)])
+                                    np.r_[rates, np.zeros(msg.ROTOR_COMMAND.size - 6)])
 
 
 def _guard_state(simulator, guard):

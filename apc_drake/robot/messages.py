@@ -28,6 +28,8 @@ import struct
 import numpy as np
 from drake import lcmt_force_torque
 
+from apc_drake.control.blocks import SOLVER_STATUS_FIELDS, TIMING_FIELDS
+
 HEADER = struct.Struct(">qqq")
 
 
@@ -96,11 +98,13 @@ station time the pose was taken), ``p_WB`` (m, W), ``q_WB`` (w first)."""
 ROTOR_STATE = MessageType("apc_rotor_state", (("thrust", 6),))
 """The six rotor thrusts (N), rotor order of RobotConfig."""
 ROTOR_COMMAND = MessageType("apc_rotor_command", (
-    ("thrust_rate", 6), ("impedance_state", 6), ("solver_status", 5), ("timing_ms", 4)))
+    ("thrust_rate", 6), ("impedance_state", 6), ("solver_status", len(SOLVER_STATUS_FIELDS)),
+    ("timing_ms", len(TIMING_FIELDS) - 1)))
 """The command: thrust rates (N/s) per rotor.  Telemetry riding along (a controller may
 send zeros): the impedance state [delta (m), delta_dot (m/s)] it uses, its solver status
 (:data:`apc_drake.control.blocks.SOLVER_STATUS_FIELDS`) and its solve times (ms:
-linearize, condense, qp, total)."""
+:data:`apc_drake.control.blocks.TIMING_FIELDS` after ``t``).  The layout follows those
+two tuples, and its hash (in every message) changes with them."""
 STATION_STATUS = MessageType("apc_station_status", (
     ("state", 1), ("time", 1), ("duration", 1), ("accepted", 1), ("refused", 1),
     ("failsafe", 1)))
