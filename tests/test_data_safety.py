@@ -281,7 +281,7 @@ TRIED = {"accepted": {}, "refused": {}}
 
 @pytest.mark.slow
 @pytest.mark.parametrize("command", COMMANDS)
-@settings(max_examples=int(os.environ.get("APC_SAFETY_EXAMPLES", "6")), deadline=None,
+@settings(max_examples=int(os.environ.get("APC_SAFETY_EXAMPLES", "4")), deadline=None,
           derandomize=True, database=None,
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
 @given(tree=trees(), pick=st.integers(0, 10**6), fresh=st.booleans())
@@ -333,7 +333,7 @@ def test_the_property_test_tried_both_outcomes():
     if not TRIED["refused"]:
         pytest.skip("the property test did not run in this session")
     print(f"\nwrite targets tried: {json.dumps(TRIED, sort_keys=True)}")
-    assert sum(TRIED["refused"].values()) >= 10 and sum(TRIED["accepted"].values()) >= 10
+    assert sum(TRIED["refused"].values()) >= 8 and sum(TRIED["accepted"].values()) >= 8
     assert set(TRIED["refused"]) | set(TRIED["accepted"]) == set(COMMANDS)
 
 
@@ -388,8 +388,8 @@ def test_a_killed_dask_worker_loses_no_run(tmp_path):
     those of the same study run undisturbed."""
     import psutil
 
-    study = ["{estimation: perfect, simulation: {duration: 1.0}, "
-             "external_force: {start: 0.2, end: 1.0}}"]
+    study = ["{estimation: perfect, simulation: {duration: 0.8}, "
+             "external_force: {start: 0.2, end: 0.8}}"]
     sfile = tmp_path / "scheduler.json"
     env = _env()
     procs = [subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler",

@@ -275,7 +275,7 @@ class CommandGuard(LeafSystem):
         self._bus = bus
         bus.subscribe(itf.COMMAND_CHANNEL, self._on_message)
         self.latencies = []        # (t_applied, latency s, seq)
-        self.telemetry = []        # (t_applied, impedance_state (6), solver_status (5), timing)
+        self.telemetry = []        # (t_applied, impedance_state, solver_status, timing)
 
     def start(self) -> None:
         self._queue.clear()
@@ -566,7 +566,8 @@ def _command_signals(guard: CommandGuard) -> dict:
     ``solve_times``)."""
     xyz = ("x", "y", "z")
     lat = np.array(guard.latencies, float).reshape(-1, 3)
-    tel = np.array(guard.telemetry, float).reshape(-1, 1 + 6 + 5 + 4)
+    ns, nt = len(SOLVER_STATUS_FIELDS), len(TIMING_FIELDS) - 1
+    tel = np.array(guard.telemetry, float).reshape(-1, 1 + 6 + ns + nt)
     t = tel[:, 0]
     out = {"command_latency": Signal(lat[:, 0], np.column_stack([1e3 * lat[:, 1], lat[:, 2]]),
                                      ["latency_ms", "seq"])}
@@ -575,8 +576,8 @@ def _command_signals(guard: CommandGuard) -> dict:
     return out | {
         "impedance_state": Signal(t, tel[:, 1:7], [f"delta_{a}" for a in xyz]
                                   + [f"delta_dot_{a}" for a in xyz]),
-        "solver_status": Signal(t, tel[:, 7:12], list(SOLVER_STATUS_FIELDS)),
-        "solve_times": Signal(t, tel[:, 12:16], list(TIMING_FIELDS[1:])),
+        "solver_status": Signal(t, tel[:, 7:7 + ns], list(SOLVER_STATUS_FIELDS)),
+        "solve_times": Signal(t, tel[:, 7 + ns:], list(TIMING_FIELDS[1:])),
     }
 
 
