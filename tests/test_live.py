@@ -1,15 +1,16 @@
 """``apc live``: the closed loop in Meshcat, driven headless through its sliders."""
 
 import json
-import shutil
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
 import pytest
 from pydrake.geometry import Meshcat
 
+import browser
 from conftest import ROOT
 from apc_drake.config import load_scenario
 from apc_drake.robot.live import FORCE_SLIDERS, IMPEDANCE_SLIDERS, run_live
@@ -82,14 +83,11 @@ def test_the_force_slider_moves_the_robot_as_the_impedance_says(meshcat):
     assert result.metrics["live_final_impedance"]["stiffness"] == pytest.approx(22.4)
 
 
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-
-
 @pytest.mark.slow
-@pytest.mark.skipif(CHROMIUM is None, reason="Chromium is not installed (.ci/run installs it)")
+@pytest.mark.skipif(browser.CHROMIUM is None, reason="Chromium is not installed (.ci/run installs it)")
 def test_apc_live_page_renders_in_headless_chromium(tmp_path):
-    """``apc live`` as a user starts it; headless Chromium loads its page and the
-    screenshot is not blank."""
+    """``apc live`` as a user starts it; headless Chromium loads its page, the robot
+    arrives over Meshcat's websocket and is in the screenshot."""
     port = 7300 + (int(time.time()) % 500)
     p = subprocess.Popen([sys.executable, "-m", "apc_drake.cli", "live", str(PULSE), "--set",
                           NO_PULSE, "--duration", "600", "--port", str(port), "--force=-3,0,0"],
@@ -102,22 +100,16 @@ def test_apc_live_page_renders_in_headless_chromium(tmp_path):
             line = p.stderr.readline()
             assert line or p.poll() is None, p.communicate()
             assert time.perf_counter() - t0 < 180
-        time.sleep(5.0)
+        # keep reading its output, so a full pipe never blocks the run
+        threading.Thread(target=p.stderr.read, daemon=True).start()
         shot = tmp_path / "live.png"
-        profile = tmp_path / "profile"
-        profile.mkdir()
-        subprocess.run([CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu",
-                        "--no-first-run", f"--user-data-dir={profile}",
-                        "--window-size=1280,800", "--virtual-time-budget=8000",
-                        f"--screenshot={shot}", f"http://localhost:{port}"],
-                       check=True, capture_output=True, timeout=300)
+        meshes = browser.screenshot(f"http://localhost:{port}", shot, timeout=120)
     finally:
         p.terminate()
-        p.communicate(timeout=60)
-    import matplotlib.image
-
-    img = matplotlib.image.imread(shot)
-    flat = img[..., :3].reshape(-1, 3)
-    assert np.std(flat) > 0.02
-    assert len(np.unique((flat * 255).astype(int), axis=0)) > 20
+        p.wait(timeout=60)
+    # the robot is drawn: its meshes are in the scene and its red and blue rotors in the
+    # picture (Meshcat's empty scene has about 300 such pixels, from its axes; the robot
+    # at the default camera about 3000)
+    assert meshes >= 10
+    assert browser.saturated_pixels(shot) > 1500
     assert p.returncode in (0, 143), p.returncode    # SIGTERM stops it cleanly

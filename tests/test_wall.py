@@ -2,8 +2,6 @@
 crash detection, reports and the Meshcat recording."""
 
 import json
-import shutil
-import subprocess
 
 import numpy as np
 import pytest
@@ -16,6 +14,7 @@ from apc_drake.hexarotor.allocation import allocation_matrices, hover_thrusts
 from apc_drake.hexarotor.plant import add_hexarotor_plant
 from apc_drake.scenarios.contact import ToolContactForce
 from apc_drake.scenarios.run import run
+import browser
 from conftest import ROOT
 
 WALL = ROOT / "diagrams" / "wall_push.yaml"
@@ -167,10 +166,7 @@ def test_a_robot_that_starts_in_the_wall_is_refused():
         check_scenario(scenario)
 
 
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-
-
-@pytest.mark.skipif(CHROMIUM is None, reason="Chromium is not installed (Debian package "
+@pytest.mark.skipif(browser.CHROMIUM is None, reason="Chromium is not installed (Debian package "
                                              "'chromium'; .ci/run installs it)")
 def test_meshcat_recording_renders_in_headless_chromium(tmp_path):
     html = tmp_path / "wall.html"
@@ -179,22 +175,18 @@ def test_meshcat_recording_renders_in_headless_chromium(tmp_path):
     text = html.read_text()
     assert "<html" in text.lower() and len(text) > 10_000
     shot = tmp_path / "shot.png"
-    profile = tmp_path / "profile"
-    profile.mkdir()
-    subprocess.run([CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu",
-                    "--disable-background-networking", "--disable-component-update",
-                    "--disable-sync", "--no-first-run", f"--user-data-dir={profile}",
-                    "--window-size=800,600", "--virtual-time-budget=5000",
-                    f"--screenshot={shot}", html.as_uri()],
-                   check=True, capture_output=True, timeout=120)
-    import matplotlib.image
+    meshes = browser.screenshot(html.as_uri(), shot, size=(800, 600), timeout=90)
+    # the robot and the wall are drawn: the picture differs from Meshcat's empty scene
+    # (rendered the same way) over much of its area; the wall alone covers about a fifth
+    from pydrake.geometry import Meshcat
 
-    img = matplotlib.image.imread(shot)
-    assert img.shape[0] > 100 and img.shape[1] > 100
-    # not blank: many distinct colours, not one flat fill
-    flat = img[..., :3].reshape(-1, 3)
-    assert np.std(flat) > 0.02
-    assert len(np.unique((flat * 255).astype(int), axis=0)) > 20
+    empty_html = tmp_path / "empty.html"
+    empty_html.write_text(Meshcat().StaticHtml())
+    empty = tmp_path / "empty.png"
+    browser.screenshot(empty_html.as_uri(), empty, ready_js=browser.VIEWER_READY,
+                       size=(800, 600), timeout=90)
+    assert meshes >= 10
+    assert browser.changed_fraction(shot, empty) > 0.05
 
 
 def _pair_properties(hx):
