@@ -301,6 +301,21 @@ def cmd_capacity(args) -> int:
     return 0
 
 
+def cmd_fields(args) -> int:
+    """Print (or write with ``-o``) the scenario field reference generated from the
+    configuration schema (:func:`apc_drake.fields.field_reference`)."""
+    from apc_drake import io as aio
+    from apc_drake.fields import field_reference
+
+    text = field_reference()
+    if args.output is None:
+        sys.stdout.write(text)
+        return 0
+    aio.write_owned_file(args.output, text)
+    print(f"wrote {args.output}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="apc", description="Predictive Admittance Control for aerial robots, on Drake.")
@@ -371,6 +386,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("capacity", help="allocation conditioning and push capacity of the robot")
     _add_scenario_args(p)
     p.set_defaults(func=cmd_capacity)
+
+    p = sub.add_parser("fields", help="the scenario field reference (every field, its type, "
+                                      "default, range and meaning), as Markdown")
+    p.add_argument("-o", "--output", type=Path, metavar="FILE.md",
+                   help="write it here (default: print it)")
+    p.set_defaults(func=cmd_fields)
 
     from apc_drake.robot.cli import add_commands   # station, controller, live
 

@@ -178,11 +178,17 @@ class NmpcConfig:
     rate: float = 250.0
     """Controller rate (Hz)."""
     weight_position: float = 50.0
+    """Q diagonal of the position error rows of eq. 8 (the same for x, y, z)."""
     weight_velocity: float = 50.0
+    """Q diagonal of the velocity error rows."""
     weight_acceleration: float = 0.0
+    """Q diagonal of the acceleration error rows (0: eq. 8 as the paper runs it)."""
     weight_attitude: float = 5.0e5
+    """Q diagonal of the attitude error rows (q ⊖ q_r, rad)."""
     weight_angular_velocity: float = 1.0
+    """Q diagonal of the angular velocity error rows."""
     weight_angular_acceleration: float = 0.0
+    """Q diagonal of the angular acceleration error rows."""
     input_weight: float = 1.0e-6
     """R_u: an input cost R_u ||u_k||^2 on the thrust rates at every shooting node
     ((N/s)^-2).  A small, explicit deviation from eq. 7 (which has no input cost): it
@@ -236,7 +242,9 @@ class ReferenceConfig:
     """
 
     waypoints: list[list[float]] = dc.field(default_factory=list)
+    """``[t, x, y, z]`` rows (s, m), t increasing from 0; empty: hold the start."""
     yaw_deg: float = 0.0
+    """Yaw of the reference attitude (deg, about z_W); roll and pitch are 0."""
 
 
 @dc.dataclass
@@ -244,10 +252,13 @@ class ExternalForceConfig:
     """A force on the tool tip E, in W, applied between ``start`` and ``end`` (s)."""
 
     enabled: bool = False
+    """Apply the force (otherwise none)."""
     force: list[float] = dc.field(default_factory=lambda: [-4.0, 0.0, 0.0])
     """N, in W."""
     start: float = 5.0
+    """When the force starts (s from the start of the run)."""
     end: float = 20.0
+    """When it ends (s, >= start)."""
 
 
 @dc.dataclass
@@ -255,6 +266,7 @@ class WallConfig:
     """A rigid wall with its face normal along -x_W (the robot pushes towards +x)."""
 
     enabled: bool = False
+    """Add the wall to the world (otherwise free flight)."""
     face_x: float = 1.0
     """World x of the wall face (m)."""
     tip_stiffness: float = ranged(0.0, 1.0, 1e9, "N/m", zero_unused=True)
@@ -288,6 +300,7 @@ class SurfaceEstimatorConfig:
     ``surface_estimate`` whatever the controller does."""
 
     enabled: bool = False
+    """Run the estimator and log its estimate."""
     rate: float = ranged(250.0, 1.0, 1e4, "Hz")
     """Update rate (the controller's by default)."""
     normal: list[float] = ranged([1.0, 0.0, 0.0], 0.0, 1.0, "-", magnitude=True)
@@ -303,7 +316,9 @@ class SurfaceEstimatorConfig:
     position_std: float = ranged(0.05, 1e-5, 10.0, "m")
     """Prior standard deviation of the surface offset."""
     stiffness_std: float = ranged(2.0e4, 1e-3, 1e9, "N/m")
+    """Prior standard deviation of the stiffness."""
     damping_std: float = ranged(100.0, 1e-3, 1e6, "N s/m")
+    """Prior standard deviation of the damping."""
     force_noise: float = ranged(0.3, 1e-4, 100.0, "N")
     """Standard deviation of the normal-force residual (sensor noise after the filter plus
     what the plane model misses)."""
@@ -316,6 +331,7 @@ class SurfaceEstimatorConfig:
     """Excitation check: an update needs the penetration to have moved this much since
     the last accepted update, or a normal speed above ``min_speed``."""
     min_speed: float = ranged(5.0e-3, 0.0, 10.0, "m/s")
+    """Excitation check: the normal speed that counts as motion (see ``min_displacement``)."""
     normal_time_constant: float = ranged(0.2, 1e-4, 100.0, "s")
     """Low-pass time constant of the normal estimate (from the force direction)."""
     state_noise: list[float] = ranged([2.0e-4, 2.0e-3], 0.0, 10.0, "m, m/s")
@@ -417,9 +433,13 @@ class UkfConfig:
     alpha: float = 1.0
     """Sigma-point spread (scaled unscented transform)."""
     beta: float = 2.0
+    """Prior-distribution parameter of the unscented transform (2 is optimal for Gaussians)."""
     kappa: float = 0.0
+    """Secondary sigma-point scaling (15 + kappa must be positive)."""
     initial_position_std: float = ranged(0.01, 1e-6, 10.0, "m")
+    """Initial standard deviation of the position estimate."""
     initial_velocity_std: float = ranged(0.05, 1e-6, 10.0, "m/s")
+    """Initial standard deviation of the velocity estimate."""
     initial_attitude_std: float = ranged(2.0, 1e-4, 180.0, "deg")
     """deg."""
     process_noise_scale: float = 1.0
@@ -466,6 +486,7 @@ class SimulationConfig:
     initial_position: list[float] = dc.field(default_factory=lambda: [0.0, 0.0, 1.0])
     """Initial body-origin position in W (m)."""
     initial_yaw_deg: float = 0.0
+    """Initial yaw of the body (deg, about z_W)."""
     publish_period: float = 0.01
     """Logging period (s)."""
     control_delay: float = 0.0
@@ -532,8 +553,11 @@ class UncertainParameter:
     """``uniform`` on [low, high] or ``normal`` with standard deviation ``std`` (mean 0),
     drawn with Drake's ``schema.Uniform`` / ``schema.Gaussian``."""
     low: float = 0.0
+    """Lower end of a uniform draw."""
     high: float = 0.0
+    """Upper end of a uniform draw."""
     std: float = 0.0
+    """Standard deviation of a normal draw."""
     relative: bool = False
     """``true``: the nominal value times (1 + draw); ``false``: nominal + draw."""
 
@@ -543,6 +567,7 @@ class UncertaintyConfig:
     """The distributions of a Monte Carlo study; empty: every sample is nominal."""
 
     parameters: list[UncertainParameter] = dc.field(default_factory=list)
+    """The randomized fields, each drawn independently per sample."""
 
 
 @dc.dataclass
@@ -550,6 +575,7 @@ class Scenario:
     """One experiment: which controller, robot, impedance, NMPC, world and run length."""
 
     name: str = "hover"
+    """The scenario's name: a plain file name, used for results folders and titles."""
     controller: str = "none"
     """"pac", "sota" or "none" (rotors held at the hover thrusts)."""
     robot: RobotConfig = dc.field(default_factory=RobotConfig)
