@@ -260,18 +260,22 @@ def cmd_report(args) -> int:
         if problem is not None:
             raise aio.OutputError(f"{folder}: {problem}; apc report writes only into "
                                   "results folders apc wrote")
+    if args.page is not None:
+        if len(args.folders) != 1:
+            raise aio.OutputError("--page publishes one folder's report; give one folder")
+        from apc_drake.analysis.report import write_page
+
+        print(f"wrote {write_page(args.folders[0], args.page)}")
+        return 0
     for folder in args.folders:
-        if (Path(folder) / "grid.json").is_file() and (Path(folder) / "grid.md").is_file():
-            # an `apc grid` study: its table is the page
-            page = Path(folder) / "report.md"
-            aio.write_text(page, (Path(folder) / "grid.md").read_text())
-            print(f"wrote {page}")
-            continue
         if (Path(folder) / "montecarlo.json").is_file():
-            # a Monte Carlo study: its summary rebuilt from the stored runs is the page
-            rewrite_summary(folder)
+            rewrite_summary(folder)     # rebuilt from the stored runs
+        if ((Path(folder) / "grid.json").is_file() and (Path(folder) / "grid.md").is_file()
+                or (Path(folder) / "montecarlo.json").is_file()):
+            from apc_drake.analysis.report import report_text
+
             page = Path(folder) / "report.md"
-            aio.write_text(page, (Path(folder) / "summary.md").read_text())
+            aio.write_text(page, report_text(folder))
             print(f"wrote {page}")
             continue
         print(f"wrote {write_report(folder)}")
@@ -374,6 +378,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("report", help="write report.md for run, sweep, Monte Carlo or grid folders")
     p.add_argument("folders", nargs="+", type=Path, help="results folders")
+    p.add_argument("--page", type=Path, metavar="FILE.md",
+                   help="publish the (one) folder's report as this page, its figures copied "
+                        "beside it (e.g. docs/results/wall_push.md)")
     p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("compare", help="wall runs side by side: Fig. 8 and 9 and a metrics "

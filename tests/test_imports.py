@@ -13,7 +13,7 @@ from conftest import ROOT
 PACKAGE = ROOT / "apc_drake"
 LAYERS = {
     "apc_drake.config": 0, "apc_drake.io": 0, "apc_drake.threads": 0, "apc_drake": 0,
-    "apc_drake.yamlcheck": 0,
+    "apc_drake.yamlcheck": 0, "apc_drake.fields": 0, "apc_drake.provenance": 0,
     "apc_drake.hexarotor": 1, "apc_drake.nmpc": 2, "apc_drake.control": 3,
     "apc_drake.sensing": 3, "apc_drake.analysis": 4, "apc_drake.scenarios": 5,
     "apc_drake.studies": 6, "apc_drake.robot": 6, "apc_drake.cli": 7,

@@ -6,6 +6,44 @@ import json
 from pathlib import Path
 
 from apc_drake import io as aio
+from apc_drake.provenance import stamp
+
+
+def folder_provenance(folder) -> dict | None:
+    """The provenance of a results folder: its own ``provenance.json`` or, for a study,
+    its runs' (one level or two below); None when none was recorded.  A study whose runs
+    came from different code or machines says so (``mixed``: the distinct records)."""
+    folder = Path(folder)
+    own = folder / "provenance.json"
+    paths = [own] if own.is_file() else (sorted(folder.glob("*/provenance.json"))
+                                         or sorted(folder.glob("*/*/provenance.json")))
+    records = []
+    for path in paths:
+        try:
+            record = json.loads(path.read_text())
+        except (OSError, ValueError):
+            continue
+        if record not in records:
+            records.append(record)
+    if not records:
+        return None
+    if len(records) == 1:
+        return records[0]
+    return {"mixed": records}
+
+
+def stamped(text: str, folder) -> str:
+    """``text`` (a Markdown page) with the provenance stamp of ``folder`` under its title."""
+    p = folder_provenance(folder)
+    if p and "mixed" in p:
+        line = ("Produced by several code versions or machines: "
+                + " / ".join(stamp(r) for r in p["mixed"]))
+    else:
+        line = stamp(p)
+    head, _, rest = text.partition("\n")
+    if not head.startswith("#"):
+        return line + "\n\n" + text
+    return head + "\n\n" + line + "\n" + rest
 
 
 def _fmt(v):
@@ -74,8 +112,47 @@ def write_report(folder) -> Path:
         raise FileNotFoundError(f"{folder}: neither a run folder (metrics.json) nor a sweep "
                                 "folder (summary.md)")
     path = folder / "report.md"
-    aio.write_text(path, text)
+    aio.write_text(path, stamped(text, folder))
     return path
+
+
+def report_text(folder) -> str:
+    """The stamped page of any results folder, as ``apc report`` writes it: a run, a
+    sweep, a grid or a Monte Carlo study (for those two, their table)."""
+    folder = Path(folder)
+    if (folder / "grid.json").is_file() and (folder / "grid.md").is_file():
+        return stamped((folder / "grid.md").read_text(), folder)
+    if (folder / "montecarlo.json").is_file():
+        return stamped((folder / "summary.md").read_text(), folder)
+    return write_report(folder).read_text()
+
+
+def write_page(folder, page) -> Path:
+    """Publish the report of ``folder`` as the page ``page`` (a ``.md`` file outside the
+    folder, e.g. in ``docs/results/``): the figures it shows are copied beside it into
+    ``<page stem>/`` and its links follow them.  Every file is written as apc's own
+    (:func:`apc_drake.io.write_owned_file`), so a page or figure someone edited is never
+    overwritten."""
+    import re
+
+    folder, page = Path(folder), Path(page)
+    text = report_text(folder)
+    figures = page.parent / page.stem
+    copies = {}
+    for name in re.findall(r"!\[[^\]]*\]\(([^)]+\.png)\)", text):
+        source = folder / name
+        if source.is_file():
+            copies[name] = (source, figures / Path(name).name)
+    for _, target in copies.values():
+        aio.check_output_file(target)
+    aio.check_output_file(page)
+    for name, (source, target) in copies.items():
+        target.parent.mkdir(parents=True, exist_ok=True)
+        aio.write_owned_file(target, source.read_bytes())
+        text = text.replace(f"]({name})", f"]({page.stem}/{target.name})")
+    text = re.sub(r"\]\(([^)/]+)/report\.md\)", r"](\1)", text)   # run pages stay in the folder
+    aio.write_owned_file(page, text)
+    return page
 
 
 WALL_ROWS = (("first contact (s)", "first_contact_time"),
@@ -143,5 +220,5 @@ def compare_report(run_dirs, out_dir) -> Path:
             f"{w['normal_force_std'] / base:.2f}" if (w and base) else "-" for w in ws) + " |")
     lines += ["", "## Figures", ""] + [f"![{p.stem}]({p.name})" for p in pngs]
     page = out_dir / "compare.md"
-    aio.write_text(page, "\n".join(lines) + "\n")
+    aio.write_text(page, stamped("\n".join(lines) + "\n", run_dirs[0]))
     return page

@@ -26,6 +26,7 @@ from pydrake.systems.framework import DiagramBuilder, EventStatus, LeafSystem
 
 from apc_drake import io as aio
 from apc_drake import threads
+from apc_drake.provenance import provenance
 from apc_drake.analysis.metrics import (compute_metrics, contact_metrics, estimation_metrics,
                                         run_warnings, solve_time_table, surface_metrics)
 from apc_drake.analysis.plots import plot_run
@@ -327,7 +328,8 @@ def run_record(scenario: Scenario, keep_signals: bool = False) -> tuple[dict, di
     check_scenario(scenario)
     result = _simulate(scenario, False, None, None)
     files = {"scenario.yaml": dump_scenario(scenario).encode(),
-             "metrics.json": aio.json_text(result.metrics).encode()}
+             "metrics.json": aio.json_text(result.metrics).encode(),
+             "provenance.json": aio.json_text(provenance()).encode()}
     if keep_signals:
         files["signals.npz"] = signals_bytes(result.signals)
     return json.loads(files["metrics.json"]), files
@@ -452,6 +454,7 @@ def write_results(result: RunResult, out: Path, plots: bool = True) -> None:
     aio.write_text(out / "scenario.yaml", dump_scenario(result.scenario))
     save_signals(out / "signals.npz", result.signals)
     aio.write_json(out / "metrics.json", result.metrics)
+    aio.write_json(out / "provenance.json", provenance())
     aio.write_text(out / "solve_times.md", format_solve_times(solve_time_table(result.signals)))
     if plots:
         plot_run(result.scenario, result.signals, out)
