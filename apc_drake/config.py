@@ -133,6 +133,40 @@ class RobotConfig:
     tool_offset: list[float] = ranged([0.4, 0.0, 0.0], 0.0, 5.0, "m", magnitude=True)
     """o_BE: end-effector (tool tip, FT sensor frame E) position in body frame B (m)."""
 
+    def check(self) -> None:
+        """The rules of this section that its ranges do not state."""
+        for name in ("mass", "arm_length", "thrust_coefficient", "drag_coefficient",
+                     "rotor_speed_min", "rotor_speed_max"):
+            _positive(f"robot.{name}", getattr(self, name))
+        _length("robot.inertia", self.inertia, 3)
+        _positive("robot.inertia", self.inertia)
+        _length("robot.tool_offset", self.tool_offset, 3)
+        if not np.all(np.isfinite(self.tool_offset)):
+            raise ConfigError(f"robot.tool_offset: must be finite, got {self.tool_offset!r}",
+                              "robot.tool_offset")
+        if not 0.0 <= self.tilt_deg < 60.0:
+            raise ConfigError(f"robot.tilt_deg: must be in [0, 60) deg, got {self.tilt_deg}",
+                              "robot.tilt_deg")
+        if self.rotor_speed_max <= self.rotor_speed_min:
+            raise ConfigError("robot.rotor_speed_max: must exceed robot.rotor_speed_min "
+                              f"({self.rotor_speed_max} <= {self.rotor_speed_min})", "robot.rotor_speed_max")
+        Ix, Iy, Iz = self.inertia
+        if Ix + Iy < Iz or Iy + Iz < Ix or Ix + Iz < Iy:
+            raise ConfigError(f"robot.inertia: violates the triangle inequality: {self.inertia}",
+                              "robot.inertia")
+        _length("robot.thrust_rate_limits", self.thrust_rate_limits, 2)
+        lo, hi = self.thrust_rate_limits
+        if not (lo < 0.0 < hi):
+            raise ConfigError(f"robot.thrust_rate_limits: need min < 0 < max, got {self.thrust_rate_limits}",
+                              "robot.thrust_rate_limits")
+        if self.rotor_acceleration_limits:
+            _length("robot.rotor_acceleration_limits", self.rotor_acceleration_limits, 2)
+            lo, hi = self.rotor_acceleration_limits
+            if not (lo < 0.0 < hi):
+                raise ConfigError("robot.rotor_acceleration_limits: need min < 0 < max, "
+                                  f"got {self.rotor_acceleration_limits}",
+                                  "robot.rotor_acceleration_limits")
+
 
 @dc.dataclass
 class ImpedanceConfig:
@@ -165,6 +199,16 @@ class ImpedanceConfig:
                                apparent_mass=apparent_mass,
                                natural_frequency=natural_frequency,
                                damping_ratio=damping_ratio)
+
+    def check(self) -> None:
+        """Either the diagonals or the eq. 11 design parameters, all positive."""
+        if self.mass or self.damping or self.stiffness:
+            for name in ("mass", "damping", "stiffness"):
+                _length(f"impedance.{name}", getattr(self, name), 3)
+                _positive(f"impedance.{name}", getattr(self, name))
+        else:
+            for name in ("apparent_mass", "natural_frequency", "damping_ratio"):
+                _positive(f"impedance.{name}", getattr(self, name))
 
 
 @dc.dataclass
@@ -230,6 +274,41 @@ class NmpcConfig:
         """Shooting interval length (s)."""
         return self.horizon / self.num_intervals
 
+    def check(self) -> None:
+        """The rules of this section that its ranges do not state."""
+        _positive("nmpc.horizon", self.horizon)
+        if self.num_intervals < 1:
+            raise ConfigError(f"nmpc.num_intervals: must be >= 1, got {self.num_intervals}",
+                              "nmpc.num_intervals")
+        _positive("nmpc.rate", self.rate)
+        steps = self.interval * self.rate
+        if abs(steps - round(steps)) > 1e-9:
+            raise ConfigError(
+                f"nmpc.horizon: the shooting interval nmpc.horizon / nmpc.num_intervals = "
+                f"{self.interval:g} s is not a whole number of control periods (1 / nmpc.rate = "
+                f"{1.0 / self.rate:g} s)", "nmpc.horizon")
+        for name in ("weight_position", "weight_velocity", "weight_acceleration", "weight_attitude",
+                     "weight_angular_velocity", "weight_angular_acceleration"):
+            w = getattr(self, name)
+            if not (np.isfinite(w) and w >= 0):
+                raise ConfigError(f"nmpc.{name}: must be finite and >= 0, got {w}", f"nmpc.{name}")
+        if not (np.isfinite(self.input_weight) and self.input_weight >= 0):
+            raise ConfigError(f"nmpc.input_weight: must be finite and >= 0, got {self.input_weight}",
+                              "nmpc.input_weight")
+        for name in ("qp_eps_abs", "qp_eps_rel"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ConfigError(f"nmpc.{name}: must be finite and > 0, got {v}", f"nmpc.{name}")
+        if self.qp_solver not in ("osqp", "clarabel"):
+            raise ConfigError(f"nmpc.qp_solver: must be osqp or clarabel, got {self.qp_solver!r}",
+                              "nmpc.qp_solver")
+        if not 1 <= self.qp_max_iter <= 100000:
+            raise ConfigError(f"nmpc.qp_max_iter: must be in [1, 100000], got {self.qp_max_iter}",
+                              "nmpc.qp_max_iter")
+        _at_least("nmpc.max_consecutive_failures", self.max_consecutive_failures, 1)
+        if self.step_budget is not None:
+            _positive("nmpc.step_budget", self.step_budget)
+
 
 @dc.dataclass
 class ReferenceConfig:
@@ -246,6 +325,21 @@ class ReferenceConfig:
     yaw_deg: float = 0.0
     """Yaw of the reference attitude (deg, about z_W); roll and pitch are 0."""
 
+    def check(self) -> None:
+        """Waypoints: four finite numbers each, times from 0, increasing."""
+        last_t = -np.inf
+        for i, wp in enumerate(self.waypoints):
+            if len(wp) != 4 or not np.all(np.isfinite(wp)):
+                raise ConfigError(f"reference.waypoints[{i}]: needs 4 finite numbers [t, x, y, z], "
+                                  f"got {wp!r}", f"reference.waypoints[{i}]")
+            if wp[0] < 0.0:
+                raise ConfigError(f"reference.waypoints[{i}]: times count from the start of the "
+                                  f"run and must be >= 0, got t = {wp[0]}", "reference.waypoints")
+            if wp[0] <= last_t:
+                raise ConfigError(f"reference.waypoints[{i}]: times must increase, got t = {wp[0]}",
+                                  f"reference.waypoints[{i}]")
+            last_t = wp[0]
+
 
 @dc.dataclass
 class ExternalForceConfig:
@@ -259,6 +353,26 @@ class ExternalForceConfig:
     """When the force starts (s from the start of the run)."""
     end: float = 20.0
     """When it ends (s, >= start)."""
+
+    def check(self) -> None:
+        """A force of three finite numbers over a window from 0 on."""
+        _length("external_force.force", self.force, 3)
+        if not np.all(np.isfinite(self.force)):
+            raise ConfigError(f"external_force.force: must be finite, got {self.force!r}",
+                              "external_force.force")
+        if self.enabled and self.start < 0.0:
+            raise ConfigError(f"external_force.start: times count from the start of the run "
+                              f"and must be >= 0, got {self.start}", "external_force.start")
+        if self.enabled and self.end < self.start:
+            raise ConfigError(f"external_force.end: must be >= external_force.start "
+                              f"({self.end} < {self.start})", "external_force.end")
+        if self.enabled and 0.0 < self.end - self.start < PULSE_RESOLUTION:
+            raise ConfigError(f"external_force.end: the pulse must last at least "
+                              f"{PULSE_RESOLUTION:g} s or not at all (end = external_force.start), "
+                              f"got {self.end - self.start:g} s", "external_force.end")
+        if self.enabled and 0.0 < self.start < PULSE_RESOLUTION:
+            raise ConfigError(f"external_force.start: must be 0 or at least {PULSE_RESOLUTION:g} "
+                              f"s, got {self.start:g}", "external_force.start")
 
 
 @dc.dataclass
@@ -286,6 +400,15 @@ class WallConfig:
     the sum of both, the wall's is 2 ms); 0 keeps the model's 2 ms.  Larger is more
     dissipative: see ``tests/test_wall.py`` for the restitution each gives."""
 
+
+    def check(self) -> None:
+        """The tip's contact overrides (0: the model's value)."""
+        if not (np.isfinite(self.tip_stiffness) and 0.0 <= self.tip_stiffness <= 1e9):
+            raise ConfigError(f"wall.tip_stiffness: must be in [0, 1e9] N/m (0: the model's "
+                              f"value), got {self.tip_stiffness}", "wall.tip_stiffness")
+        if not (np.isfinite(self.tip_relaxation_time) and 0.0 <= self.tip_relaxation_time <= 1.0):
+            raise ConfigError(f"wall.tip_relaxation_time: must be in [0, 1] s (0: the model's "
+                              f"value), got {self.tip_relaxation_time}", "wall.tip_relaxation_time")
 
 
 @dc.dataclass
@@ -347,6 +470,16 @@ class SurfaceEstimatorConfig:
     sides keeps it exact), and use a sample only once contact has lasted four force-path
     delays (:func:`apc_drake.sensing.ft.force_path_delay`: 4 x 23.5 ms with the defaults
     and 1 ms latency): the filtered force of an impact outlasts the contact."""
+
+    def check(self) -> None:
+        """A prior normal with a direction, a prior point of three numbers."""
+        _length("surface_estimator.normal", self.normal, 3)
+        if float(np.linalg.norm(self.normal)) < 0.5:
+            raise ConfigError(f"surface_estimator.normal: needs a direction (length near 1), got "
+                              f"{self.normal}", "surface_estimator.normal")
+        if self.point:
+            _length("surface_estimator.point", self.point, 3)
+
 
 @dc.dataclass
 class ImuConfig:
@@ -463,6 +596,33 @@ class UkfConfig:
     """``estimator_status.degraded`` is 1 while the IMU sample is stale or the last fused
     motion-capture sample is older than this (s)."""
 
+    def check(self) -> None:
+        """Sigma-point parameters and the estimator's tuning."""
+        if not 1e-4 <= self.alpha <= 10.0:
+            raise ConfigError(f"sensors.ukf.alpha: must be in [1e-4, 10] (sigma-point spread; "
+                              f"1e-3 to 1 is usual), got {self.alpha}", "sensors.ukf.alpha")
+        if not 0.0 <= self.beta <= 100.0:
+            raise ConfigError(f"sensors.ukf.beta: must be in [0, 100] (2 is optimal for "
+                              f"Gaussians), got {self.beta}", "sensors.ukf.beta")
+        if not -15.0 < self.kappa <= 1000.0:
+            raise ConfigError(f"sensors.ukf.kappa: must be in (-15, 1000] (the error state has "
+                              f"15 dimensions and 15 + kappa must be positive), got {self.kappa}",
+                              "sensors.ukf.kappa")
+        if not 0.0 < self.process_noise_scale <= 1000.0:
+            raise ConfigError(f"sensors.ukf.process_noise_scale: must be in (0, 1000], got "
+                              f"{self.process_noise_scale}", "sensors.ukf.process_noise_scale")
+        for name in ("initial_position_std", "initial_velocity_std", "initial_attitude_std",
+                     "reset_velocity_std", "degraded_after"):
+            _positive(f"sensors.ukf.{name}", getattr(self, name))
+        for name in ("imu_outage_accel_density", "imu_outage_gyro_density"):
+            _at_least(f"sensors.ukf.{name}", getattr(self, name), 0.0)
+        if not (isinstance(self.max_consecutive_rejections, int)
+                and 0 <= self.max_consecutive_rejections <= 10**6):
+            raise ConfigError(f"sensors.ukf.max_consecutive_rejections: must be an integer in "
+                              f"[0, 1e6] (0: never re-initialize), got "
+                              f"{self.max_consecutive_rejections!r}",
+                              "sensors.ukf.max_consecutive_rejections")
+
 
 @dc.dataclass
 class SensorsConfig:
@@ -472,6 +632,52 @@ class SensorsConfig:
     mocap: MocapConfig = dc.field(default_factory=MocapConfig)
     ft: FtConfig = dc.field(default_factory=FtConfig)
     ukf: UkfConfig = dc.field(default_factory=UkfConfig)
+
+    def check(self) -> None:
+        """The IMU, motion-capture and FT rules (the UKF's are in :class:`UkfConfig`)."""
+        for name in ("imu.rate", "imu.gyro_noise_density", "imu.accel_noise_density",
+                     "mocap.rate", "ft.rate", "ft.cutoff"):
+            group, field = name.split(".")
+            _positive(f"sensors.{name}", getattr(getattr(self, group), field))
+        for name in ("imu.gyro_bias_random_walk", "imu.accel_bias_random_walk",
+                     "imu.gyro_bias_initial", "imu.accel_bias_initial", "mocap.position_noise",
+                     "mocap.attitude_noise", "mocap.latency", "ft.force_noise", "ft.torque_noise",
+                     "ft.deadband", "ft.latency"):
+            group, field = name.split(".")
+            v = getattr(getattr(self, group), field)
+            if not (np.isfinite(v) and v >= 0):
+                raise ConfigError(f"sensors.{name}: must be finite and >= 0, got {v}",
+                                  f"sensors.{name}")
+        if self.ft.latency > 1.0:
+            raise ConfigError(f"sensors.ft.latency: must be at most 1 s, got {self.ft.latency}",
+                              "sensors.ft.latency")
+        ft_steps = self.ft.latency * self.ft.rate
+        if abs(ft_steps - round(ft_steps)) > 1e-6:
+            raise ConfigError(f"sensors.ft.latency: must be a whole number of sample periods "
+                              f"(1 / sensors.ft.rate = {1.0 / self.ft.rate:g} s), got "
+                              f"{self.ft.latency:g} s", "sensors.ft.latency")
+        if self.ft.cutoff >= 0.5 * self.ft.rate:
+            raise ConfigError(f"sensors.ft.cutoff: must be below the Nyquist frequency "
+                              f"sensors.ft.rate / 2 = {0.5 * self.ft.rate:g} Hz, got {self.ft.cutoff}",
+                              "sensors.ft.cutoff")
+        if self.ft.deadband_mode not in ("hard", "shifted"):
+            raise ConfigError(f"sensors.ft.deadband_mode: must be hard or shifted, got "
+                              f"{self.ft.deadband_mode!r}", "sensors.ft.deadband_mode")
+        if not 1 <= self.ft.order <= MAX_FILTER_ORDER:
+            raise ConfigError(f"sensors.ft.order: must be in [1, {MAX_FILTER_ORDER}] (see "
+                              f"apc_drake.config.MAX_FILTER_ORDER), got {self.ft.order}",
+                              "sensors.ft.order")
+        for i, w in enumerate(self.mocap.dropouts):
+            if len(w) != 2 or not 0.0 <= w[0] < w[1]:
+                raise ConfigError(f"sensors.mocap.dropouts[{i}]: needs [start, end] with "
+                                  f"0 <= start < end, got {w!r}", "sensors.mocap.dropouts")
+        for i, w in enumerate(self.imu.faults):
+            if len(w) != 2 or not 0.0 <= w[0] < w[1]:
+                raise ConfigError(f"sensors.imu.faults[{i}]: needs [start, end] with "
+                                  f"0 <= start < end, got {w!r}", f"sensors.imu.faults[{i}]")
+        if not (np.isfinite(self.ft.tool_mass) and self.ft.tool_mass >= 0):
+            raise ConfigError(f"sensors.ft.tool_mass: must be finite and >= 0, got {self.ft.tool_mass}",
+                              "sensors.ft.tool_mass")
 
 
 @dc.dataclass
@@ -503,6 +709,42 @@ class SimulationConfig:
     """SDFormat model of the hexarotor (links ``body`` and ``tool_tip``, fixed joint
     ``ft_sensor``); ``package://apc_drake/`` is this package's ``models/`` folder."""
 
+    def check(self) -> None:
+        """Run length, plant step, contact model, delays."""
+        _positive("simulation.duration", self.duration)
+        _positive("simulation.plant.time_step", self.plant.time_step)
+        _positive("simulation.publish_period", self.publish_period)
+        _length("simulation.initial_position", self.initial_position, 3)
+        _one_of("simulation.plant.discrete_contact_approximation",
+                self.plant.discrete_contact_approximation, ("sap", "tamsi", "similar", "lagged"))
+        _positive("simulation.plant.penetration_allowance", self.plant.penetration_allowance)
+        _positive("simulation.plant.stiction_tolerance", self.plant.stiction_tolerance)
+        _at_least("simulation.plant.sap_near_rigid_threshold", self.plant.sap_near_rigid_threshold,
+                  0.0)
+        _one_of("simulation.plant.contact_surface_representation",
+                self.plant.contact_surface_representation, ("triangle", "polygon"))
+        if self.plant.contact_model not in CONTACT_MODELS:
+            raise ConfigError(f"simulation.plant.contact_model: one of {list(CONTACT_MODELS)}"
+                              " (strict 'hydroelastic' has no fallback for the airframe's "
+                              f"box), got {self.plant.contact_model!r}",
+                              "simulation.plant.contact_model")
+        if not 0.0 <= self.rotor_time_constant <= 1.0:
+            raise ConfigError(f"simulation.rotor_time_constant: must be in [0, 1] s, got "
+                              f"{self.rotor_time_constant}", "simulation.rotor_time_constant")
+        if not (np.isfinite(self.control_delay) and self.control_delay >= 0):
+            raise ConfigError(f"simulation.control_delay: must be finite and >= 0, got "
+                              f"{self.control_delay}", "simulation.control_delay")
+        if self.plant.time_step > 0:
+            steps = self.control_delay / self.plant.time_step
+            if abs(steps - round(steps)) > 1e-9:
+                raise ConfigError("simulation.control_delay: must be a whole number of plant "
+                                  f"steps (simulation.plant.time_step = {self.plant.time_step:g} s), "
+                                  f"got {self.control_delay:g} s",
+                                  "simulation.control_delay")
+        if not isinstance(self.robot_model, str) or not self.robot_model.strip():
+            raise ConfigError(f"simulation.robot_model: must name an SDFormat file, got "
+                              f"{self.robot_model!r}", "simulation.robot_model")
+
 
 @dc.dataclass
 class MismatchConfig:
@@ -525,6 +767,26 @@ class MismatchConfig:
     thrust_scale: float = 1.0
     """Every rotor's thrust (and drag moment) times this: a thrust coefficient off by
     ``thrust_scale - 1``."""
+
+    def check(self) -> None:
+        """Scales within [0.2, 5], offsets of three numbers and bounded length."""
+        if not 0.2 <= self.mass_scale <= 5.0:
+            raise ConfigError(f"mismatch.mass_scale: must be in [0.2, 5], got {self.mass_scale}",
+                              "mismatch.mass_scale")
+        if not 0.2 <= self.thrust_scale <= 5.0:
+            raise ConfigError(f"mismatch.thrust_scale: must be in [0.2, 5], got {self.thrust_scale}",
+                              "mismatch.thrust_scale")
+        for name in ("com_offset", "tool_offset"):
+            _length(f"mismatch.{name}", getattr(self, name), 3)
+        if not 0.2 <= self.inertia_scale <= 5.0:
+            raise ConfigError(f"mismatch.inertia_scale: must be in [0.2, 5], got "
+                              f"{self.inertia_scale}", "mismatch.inertia_scale")
+        if not float(np.linalg.norm(self.com_offset)) <= 0.1:
+            raise ConfigError(f"mismatch.com_offset: must be at most 0.1 m long, got "
+                              f"{self.com_offset}", "mismatch.com_offset")
+        if not float(np.linalg.norm(self.tool_offset)) <= 0.2:
+            raise ConfigError(f"mismatch.tool_offset: must be at most 0.2 m long, got "
+                              f"{self.tool_offset}", "mismatch.tool_offset")
 
 
 CONTACT_MODELS = ("point", "hydroelastic_with_fallback")
@@ -569,6 +831,22 @@ class UncertaintyConfig:
     parameters: list[UncertainParameter] = dc.field(default_factory=list)
     """The randomized fields, each drawn independently per sample."""
 
+    def check(self) -> None:
+        """Each randomized field known, randomized once, with a proper distribution."""
+        for i, p in enumerate(self.parameters):
+            path = f"uncertainty.parameters[{i}]"
+            if p.field not in UNCERTAIN_FIELDS:
+                raise ConfigError(f"{path}.field: must be one of {', '.join(UNCERTAIN_FIELDS)}, "
+                                  f"got {p.field!r}", f"{path}.field")
+            if p.field in [q.field for q in self.parameters[:i]]:
+                raise ConfigError(f"{path}.field: {p.field} is randomized twice", f"{path}.field")
+            _one_of(f"{path}.distribution", p.distribution, ("uniform", "normal"))
+            if p.distribution == "uniform" and not p.low <= p.high:
+                raise ConfigError(f"{path}.high: must be >= low ({p.high} < {p.low})",
+                                  f"{path}.high")
+            if p.distribution == "normal" and not p.std >= 0.0:
+                raise ConfigError(f"{path}.std: must be >= 0, got {p.std}", f"{path}.std")
+
 
 @dc.dataclass
 class Scenario:
@@ -607,6 +885,49 @@ class Scenario:
         default_factory=lambda: VisualizationConfig(publish_period=1.0 / 30.0))
     """Drake's VisualizationConfig, applied with ``ApplyVisualizationConfig`` when a
     Meshcat is given (live view or recording)."""
+
+    def check(self) -> None:
+        """The top-level fields and the rules between sections (the Drake structs,
+        which have no ``check`` of their own, are checked here too)."""
+        s = self
+        if not (isinstance(s.name, str) and NAME_PATTERN.match(s.name)):
+            raise ConfigError(f"name: must be a plain file name (letters, digits, '_', '-', "
+                              f"'.', '+', at most 100, not starting with '.'), got {s.name!r}",
+                              "name")
+        if s.controller not in CONTROLLERS:
+            raise ConfigError(f"controller: must be one of {CONTROLLERS}, got "
+                              f"{s.controller!r}", "controller")
+        if not (s.estimation is True or s.estimation in ESTIMATION):
+            raise ConfigError(f"estimation: must be true or perfect, got {s.estimation!r}",
+                              "estimation")
+        if not (isinstance(s.random_seed, int) and 0 <= s.random_seed < 2**32):
+            raise ConfigError(f"random_seed: must be an integer in [0, 2^32), got "
+                              f"{s.random_seed!r}", "random_seed")
+        n, sim, se = s.nmpc, s.simulation, s.sensors
+        ctrl_steps = 1.0 / (n.rate * sim.plant.time_step)
+        if abs(ctrl_steps - round(ctrl_steps)) > 1e-9:
+            raise ConfigError("simulation.plant.time_step: the control period 1/nmpc.rate must "
+                              f"be a whole number of plant steps, got {1.0 / n.rate:g} s / "
+                              f"{sim.plant.time_step:g} s", "simulation.plant.time_step")
+        sc = s.simulator
+        _one_of("simulator.integration_scheme", sc.integration_scheme, GetIntegrationSchemes())
+        _positive("simulator.max_step_size", sc.max_step_size)
+        _positive("simulator.accuracy", sc.accuracy)
+        _at_least("simulator.target_realtime_rate", sc.target_realtime_rate, 0.0)
+        if sc.start_time != 0.0:
+            raise ConfigError(f"simulator.start_time: runs start at 0 s (the scenario's times "
+                              f"count from there), got {sc.start_time}", "simulator.start_time")
+        _positive("visualization.publish_period", s.visualization.publish_period)
+        if uses_estimation(s):
+            plant_rate = 1.0 / sim.plant.time_step
+            for name in ("imu.rate", "mocap.rate", "ft.rate"):
+                group, field = name.split(".")
+                rate = getattr(getattr(se, group), field)
+                if rate > plant_rate * (1 + 1e-9):
+                    raise ConfigError(f"sensors.{name}: {rate:g} Hz is above the plant rate "
+                                      f"{plant_rate:g} Hz (1 / simulation.plant.time_step): "
+                                      "the sensors sample the plant, which changes once per "
+                                      "step", f"sensors.{name}")
 
 
 FEEDBACK_CONTROLLERS = ("pac", "sota")
@@ -756,273 +1077,34 @@ def _resource_limits(s: "Scenario") -> None:
                           f"{MAX_MEMORY / 2**30:g} GiB", field)
 
 
+def check_sections(obj) -> None:
+    """Run the rules of every section of the config tree ``obj``: each section's own
+    ``check()`` (its rules stand beside its fields), its subsections' first."""
+    if not dc.is_dataclass(obj):
+        return
+    for f in dc.fields(obj):
+        value = getattr(obj, f.name)
+        if dc.is_dataclass(value):
+            check_sections(value)
+        elif isinstance(value, list):
+            for item in value:
+                check_sections(item)
+    if hasattr(obj, "check"):
+        obj.check()
+
+
 def validate(s: Scenario) -> Scenario:
     """Check every rule on the scenario; raise :class:`ConfigError` naming the field.
 
-    Returns the scenario so calls can be chained.
+    The rules are where their fields are: every number finite and bounded
+    (:func:`_finite_everywhere`), each field's physical range (:func:`ranged`, read by
+    :func:`check_ranges`), each section's ``check()`` (:func:`check_sections`), the rules
+    between sections (:meth:`Scenario.check`), then the size of the run
+    (:func:`_resource_limits`).  Returns the scenario so calls can be chained.
     """
     _finite_everywhere(s)
     check_ranges(s)
-    if not (isinstance(s.name, str) and NAME_PATTERN.match(s.name)):
-        raise ConfigError(f"name: must be a plain file name (letters, digits, '_', '-', '.', "
-                          f"'+', at most 100, not starting with '.'), got {s.name!r}", "name")
-    r = s.robot
-    for name in ("mass", "arm_length", "thrust_coefficient", "drag_coefficient",
-                 "rotor_speed_min", "rotor_speed_max"):
-        _positive(f"robot.{name}", getattr(r, name))
-    _length("robot.inertia", r.inertia, 3)
-    _positive("robot.inertia", r.inertia)
-    _length("robot.tool_offset", r.tool_offset, 3)
-    if not np.all(np.isfinite(r.tool_offset)):
-        raise ConfigError(f"robot.tool_offset: must be finite, got {r.tool_offset!r}",
-                          "robot.tool_offset")
-    if not 0.0 <= r.tilt_deg < 60.0:
-        raise ConfigError(f"robot.tilt_deg: must be in [0, 60) deg, got {r.tilt_deg}",
-                          "robot.tilt_deg")
-    if r.rotor_speed_max <= r.rotor_speed_min:
-        raise ConfigError("robot.rotor_speed_max: must exceed robot.rotor_speed_min "
-                          f"({r.rotor_speed_max} <= {r.rotor_speed_min})", "robot.rotor_speed_max")
-    Ix, Iy, Iz = r.inertia
-    if Ix + Iy < Iz or Iy + Iz < Ix or Ix + Iz < Iy:
-        raise ConfigError(f"robot.inertia: violates the triangle inequality: {r.inertia}",
-                          "robot.inertia")
-    _length("robot.thrust_rate_limits", r.thrust_rate_limits, 2)
-    lo, hi = r.thrust_rate_limits
-    if not (lo < 0.0 < hi):
-        raise ConfigError(f"robot.thrust_rate_limits: need min < 0 < max, got {r.thrust_rate_limits}",
-                          "robot.thrust_rate_limits")
-    if r.rotor_acceleration_limits:
-        _length("robot.rotor_acceleration_limits", r.rotor_acceleration_limits, 2)
-        lo, hi = r.rotor_acceleration_limits
-        if not (lo < 0.0 < hi):
-            raise ConfigError("robot.rotor_acceleration_limits: need min < 0 < max, "
-                              f"got {r.rotor_acceleration_limits}",
-                              "robot.rotor_acceleration_limits")
-    imp = s.impedance
-    if imp.mass or imp.damping or imp.stiffness:
-        for name in ("mass", "damping", "stiffness"):
-            _length(f"impedance.{name}", getattr(imp, name), 3)
-            _positive(f"impedance.{name}", getattr(imp, name))
-    else:
-        for name in ("apparent_mass", "natural_frequency", "damping_ratio"):
-            _positive(f"impedance.{name}", getattr(imp, name))
-
-    n = s.nmpc
-    _positive("nmpc.horizon", n.horizon)
-    if n.num_intervals < 1:
-        raise ConfigError(f"nmpc.num_intervals: must be >= 1, got {n.num_intervals}",
-                          "nmpc.num_intervals")
-    _positive("nmpc.rate", n.rate)
-    steps = n.interval * n.rate
-    if abs(steps - round(steps)) > 1e-9:
-        raise ConfigError(
-            f"nmpc.horizon: the shooting interval nmpc.horizon / nmpc.num_intervals = "
-            f"{n.interval:g} s is not a whole number of control periods (1 / nmpc.rate = "
-            f"{1.0 / n.rate:g} s)", "nmpc.horizon")
-    for name in ("weight_position", "weight_velocity", "weight_acceleration", "weight_attitude",
-                 "weight_angular_velocity", "weight_angular_acceleration"):
-        w = getattr(n, name)
-        if not (np.isfinite(w) and w >= 0):
-            raise ConfigError(f"nmpc.{name}: must be finite and >= 0, got {w}", f"nmpc.{name}")
-    if not (np.isfinite(n.input_weight) and n.input_weight >= 0):
-        raise ConfigError(f"nmpc.input_weight: must be finite and >= 0, got {n.input_weight}",
-                          "nmpc.input_weight")
-    for name in ("qp_eps_abs", "qp_eps_rel"):
-        v = getattr(n, name)
-        if not (np.isfinite(v) and v > 0):
-            raise ConfigError(f"nmpc.{name}: must be finite and > 0, got {v}", f"nmpc.{name}")
-    if n.qp_solver not in ("osqp", "clarabel"):
-        raise ConfigError(f"nmpc.qp_solver: must be osqp or clarabel, got {n.qp_solver!r}",
-                          "nmpc.qp_solver")
-    if not 1 <= n.qp_max_iter <= 100000:
-        raise ConfigError(f"nmpc.qp_max_iter: must be in [1, 100000], got {n.qp_max_iter}",
-                          "nmpc.qp_max_iter")
-    _at_least("nmpc.max_consecutive_failures", n.max_consecutive_failures, 1)
-    if n.step_budget is not None:
-        _positive("nmpc.step_budget", n.step_budget)
-
-    if s.controller not in CONTROLLERS:
-        raise ConfigError(f"controller: must be one of {CONTROLLERS}, got {s.controller!r}",
-                          "controller")
-
-    if not (s.estimation is True or s.estimation in ESTIMATION):
-        raise ConfigError(f"estimation: must be true or perfect, got {s.estimation!r}",
-                          "estimation")
-    last_t = -np.inf
-    for i, wp in enumerate(s.reference.waypoints):
-        if len(wp) != 4 or not np.all(np.isfinite(wp)):
-            raise ConfigError(f"reference.waypoints[{i}]: needs 4 finite numbers [t, x, y, z], "
-                              f"got {wp!r}", f"reference.waypoints[{i}]")
-        if wp[0] < 0.0:
-            raise ConfigError(f"reference.waypoints[{i}]: times count from the start of the "
-                              f"run and must be >= 0, got t = {wp[0]}", "reference.waypoints")
-        if wp[0] <= last_t:
-            raise ConfigError(f"reference.waypoints[{i}]: times must increase, got t = {wp[0]}",
-                              f"reference.waypoints[{i}]")
-        last_t = wp[0]
-    se = s.sensors
-    for name in ("imu.rate", "imu.gyro_noise_density", "imu.accel_noise_density",
-                 "mocap.rate", "ft.rate", "ft.cutoff"):
-        group, field = name.split(".")
-        _positive(f"sensors.{name}", getattr(getattr(se, group), field))
-    for name in ("imu.gyro_bias_random_walk", "imu.accel_bias_random_walk",
-                 "imu.gyro_bias_initial", "imu.accel_bias_initial", "mocap.position_noise",
-                 "mocap.attitude_noise", "mocap.latency", "ft.force_noise", "ft.torque_noise",
-                 "ft.deadband", "ft.latency"):
-        group, field = name.split(".")
-        v = getattr(getattr(se, group), field)
-        if not (np.isfinite(v) and v >= 0):
-            raise ConfigError(f"sensors.{name}: must be finite and >= 0, got {v}",
-                              f"sensors.{name}")
-    if se.ft.latency > 1.0:
-        raise ConfigError(f"sensors.ft.latency: must be at most 1 s, got {se.ft.latency}",
-                          "sensors.ft.latency")
-    ft_steps = se.ft.latency * se.ft.rate
-    if abs(ft_steps - round(ft_steps)) > 1e-6:
-        raise ConfigError(f"sensors.ft.latency: must be a whole number of sample periods "
-                          f"(1 / sensors.ft.rate = {1.0 / se.ft.rate:g} s), got "
-                          f"{se.ft.latency:g} s", "sensors.ft.latency")
-    if se.ft.cutoff >= 0.5 * se.ft.rate:
-        raise ConfigError(f"sensors.ft.cutoff: must be below the Nyquist frequency "
-                          f"sensors.ft.rate / 2 = {0.5 * se.ft.rate:g} Hz, got {se.ft.cutoff}",
-                          "sensors.ft.cutoff")
-    if se.ft.deadband_mode not in ("hard", "shifted"):
-        raise ConfigError(f"sensors.ft.deadband_mode: must be hard or shifted, got "
-                          f"{se.ft.deadband_mode!r}", "sensors.ft.deadband_mode")
-    if not 1 <= se.ft.order <= MAX_FILTER_ORDER:
-        raise ConfigError(f"sensors.ft.order: must be in [1, {MAX_FILTER_ORDER}] (see "
-                          f"apc_drake.config.MAX_FILTER_ORDER), got {se.ft.order}",
-                          "sensors.ft.order")
-    for i, w in enumerate(se.mocap.dropouts):
-        if len(w) != 2 or not 0.0 <= w[0] < w[1]:
-            raise ConfigError(f"sensors.mocap.dropouts[{i}]: needs [start, end] with "
-                              f"0 <= start < end, got {w!r}", "sensors.mocap.dropouts")
-    for i, w in enumerate(se.imu.faults):
-        if len(w) != 2 or not 0.0 <= w[0] < w[1]:
-            raise ConfigError(f"sensors.imu.faults[{i}]: needs [start, end] with "
-                              f"0 <= start < end, got {w!r}", f"sensors.imu.faults[{i}]")
-    u = se.ukf
-    if not 1e-4 <= u.alpha <= 10.0:
-        raise ConfigError(f"sensors.ukf.alpha: must be in [1e-4, 10] (sigma-point spread; "
-                          f"1e-3 to 1 is usual), got {u.alpha}", "sensors.ukf.alpha")
-    if not 0.0 <= u.beta <= 100.0:
-        raise ConfigError(f"sensors.ukf.beta: must be in [0, 100] (2 is optimal for "
-                          f"Gaussians), got {u.beta}", "sensors.ukf.beta")
-    if not -15.0 < u.kappa <= 1000.0:
-        raise ConfigError(f"sensors.ukf.kappa: must be in (-15, 1000] (the error state has "
-                          f"15 dimensions and 15 + kappa must be positive), got {u.kappa}",
-                          "sensors.ukf.kappa")
-    if not 0.0 < u.process_noise_scale <= 1000.0:
-        raise ConfigError(f"sensors.ukf.process_noise_scale: must be in (0, 1000], got "
-                          f"{u.process_noise_scale}", "sensors.ukf.process_noise_scale")
-    for name in ("initial_position_std", "initial_velocity_std", "initial_attitude_std",
-                 "reset_velocity_std", "degraded_after"):
-        _positive(f"sensors.ukf.{name}", getattr(u, name))
-    for name in ("imu_outage_accel_density", "imu_outage_gyro_density"):
-        _at_least(f"sensors.ukf.{name}", getattr(u, name), 0.0)
-    if not (isinstance(u.max_consecutive_rejections, int)
-            and 0 <= u.max_consecutive_rejections <= 10**6):
-        raise ConfigError(f"sensors.ukf.max_consecutive_rejections: must be an integer in "
-                          f"[0, 1e6] (0: never re-initialize), got "
-                          f"{u.max_consecutive_rejections!r}",
-                          "sensors.ukf.max_consecutive_rejections")
-    ef = s.external_force
-    _length("external_force.force", ef.force, 3)
-    if not np.all(np.isfinite(ef.force)):
-        raise ConfigError(f"external_force.force: must be finite, got {ef.force!r}",
-                          "external_force.force")
-    if ef.enabled and ef.start < 0.0:
-        raise ConfigError(f"external_force.start: times count from the start of the run "
-                          f"and must be >= 0, got {ef.start}", "external_force.start")
-    if ef.enabled and ef.end < ef.start:
-        raise ConfigError(f"external_force.end: must be >= external_force.start "
-                          f"({ef.end} < {ef.start})", "external_force.end")
-    if ef.enabled and 0.0 < ef.end - ef.start < PULSE_RESOLUTION:
-        raise ConfigError(f"external_force.end: the pulse must last at least "
-                          f"{PULSE_RESOLUTION:g} s or not at all (end = external_force.start), "
-                          f"got {ef.end - ef.start:g} s", "external_force.end")
-    if ef.enabled and 0.0 < ef.start < PULSE_RESOLUTION:
-        raise ConfigError(f"external_force.start: must be 0 or at least {PULSE_RESOLUTION:g} "
-                          f"s, got {ef.start:g}", "external_force.start")
-
-    if not (isinstance(s.random_seed, int) and 0 <= s.random_seed < 2**32):
-        raise ConfigError(f"random_seed: must be an integer in [0, 2^32), got {s.random_seed!r}",
-                          "random_seed")
-    if not (np.isfinite(se.ft.tool_mass) and se.ft.tool_mass >= 0):
-        raise ConfigError(f"sensors.ft.tool_mass: must be finite and >= 0, got {se.ft.tool_mass}",
-                          "sensors.ft.tool_mass")
-    sim = s.simulation
-    _positive("simulation.duration", sim.duration)
-    _positive("simulation.plant.time_step", sim.plant.time_step)
-    _positive("simulation.publish_period", sim.publish_period)
-    _length("simulation.initial_position", sim.initial_position, 3)
-    _one_of("simulation.plant.discrete_contact_approximation",
-            sim.plant.discrete_contact_approximation, ("sap", "tamsi", "similar", "lagged"))
-    _positive("simulation.plant.penetration_allowance", sim.plant.penetration_allowance)
-    _positive("simulation.plant.stiction_tolerance", sim.plant.stiction_tolerance)
-    _at_least("simulation.plant.sap_near_rigid_threshold", sim.plant.sap_near_rigid_threshold,
-              0.0)
-    _one_of("simulation.plant.contact_surface_representation",
-            sim.plant.contact_surface_representation, ("triangle", "polygon"))
-    if sim.plant.contact_model not in CONTACT_MODELS:
-        raise ConfigError(f"simulation.plant.contact_model: one of {list(CONTACT_MODELS)}"
-                          " (strict 'hydroelastic' has no fallback for the airframe's "
-                          f"box), got {sim.plant.contact_model!r}",
-                          "simulation.plant.contact_model")
-    if not (np.isfinite(s.wall.tip_stiffness) and 0.0 <= s.wall.tip_stiffness <= 1e9):
-        raise ConfigError(f"wall.tip_stiffness: must be in [0, 1e9] N/m (0: the model's "
-                          f"value), got {s.wall.tip_stiffness}", "wall.tip_stiffness")
-    if not (np.isfinite(s.wall.tip_relaxation_time) and 0.0 <= s.wall.tip_relaxation_time <= 1.0):
-        raise ConfigError(f"wall.tip_relaxation_time: must be in [0, 1] s (0: the model's "
-                          f"value), got {s.wall.tip_relaxation_time}", "wall.tip_relaxation_time")
-    if not 0.0 <= sim.rotor_time_constant <= 1.0:
-        raise ConfigError(f"simulation.rotor_time_constant: must be in [0, 1] s, got "
-                          f"{sim.rotor_time_constant}", "simulation.rotor_time_constant")
-    if not (np.isfinite(sim.control_delay) and sim.control_delay >= 0):
-        raise ConfigError(f"simulation.control_delay: must be finite and >= 0, got "
-                          f"{sim.control_delay}", "simulation.control_delay")
-    if sim.plant.time_step > 0:
-        steps = sim.control_delay / sim.plant.time_step
-        if abs(steps - round(steps)) > 1e-9:
-            raise ConfigError("simulation.control_delay: must be a whole number of plant "
-                              f"steps (simulation.plant.time_step = {sim.plant.time_step:g} s), "
-                              f"got {sim.control_delay:g} s",
-                              "simulation.control_delay")
-    ctrl_steps = 1.0 / (n.rate * sim.plant.time_step)
-    if abs(ctrl_steps - round(ctrl_steps)) > 1e-9:
-        raise ConfigError("simulation.plant.time_step: the control period 1/nmpc.rate must be a "
-                          f"whole number of plant steps, got {1.0 / n.rate:g} s / "
-                          f"{sim.plant.time_step:g} s", "simulation.plant.time_step")
-    if not isinstance(sim.robot_model, str) or not sim.robot_model.strip():
-        raise ConfigError(f"simulation.robot_model: must name an SDFormat file, got "
-                          f"{sim.robot_model!r}", "simulation.robot_model")
-    sc = s.simulator
-    _one_of("simulator.integration_scheme", sc.integration_scheme, GetIntegrationSchemes())
-    _positive("simulator.max_step_size", sc.max_step_size)
-    _positive("simulator.accuracy", sc.accuracy)
-    _at_least("simulator.target_realtime_rate", sc.target_realtime_rate, 0.0)
-    if sc.start_time != 0.0:
-        raise ConfigError(f"simulator.start_time: runs start at 0 s (the scenario's times "
-                          f"count from there), got {sc.start_time}", "simulator.start_time")
-    _positive("visualization.publish_period", s.visualization.publish_period)
-    if uses_estimation(s):
-        plant_rate = 1.0 / sim.plant.time_step
-        for name in ("imu.rate", "mocap.rate", "ft.rate"):
-            group, field = name.split(".")
-            rate = getattr(getattr(se, group), field)
-            if rate > plant_rate * (1 + 1e-9):
-                raise ConfigError(f"sensors.{name}: {rate:g} Hz is above the plant rate "
-                                  f"{plant_rate:g} Hz (1 / simulation.plant.time_step): the "
-                                  "sensors sample the plant, which changes once per step",
-                                  f"sensors.{name}")
-    se_ = s.surface_estimator
-    _length("surface_estimator.normal", se_.normal, 3)
-    if float(np.linalg.norm(se_.normal)) < 0.5:
-        raise ConfigError(f"surface_estimator.normal: needs a direction (length near 1), got "
-                          f"{se_.normal}", "surface_estimator.normal")
-    if se_.point:
-        _length("surface_estimator.point", se_.point, 3)
-    _validate_mismatch(s)
+    check_sections(s)
     _resource_limits(s)
     return s
 
@@ -1049,40 +1131,6 @@ def scenario_warnings(s: Scenario) -> list[str]:
         out.append(f"reference.waypoints: {len(late)} waypoint(s) after the end of the run "
                    f"({end:g} s) are not reached")
     return out
-
-
-def _validate_mismatch(s: Scenario) -> None:
-    mm = s.mismatch
-    if not 0.2 <= mm.mass_scale <= 5.0:
-        raise ConfigError(f"mismatch.mass_scale: must be in [0.2, 5], got {mm.mass_scale}",
-                          "mismatch.mass_scale")
-    if not 0.2 <= mm.thrust_scale <= 5.0:
-        raise ConfigError(f"mismatch.thrust_scale: must be in [0.2, 5], got {mm.thrust_scale}",
-                          "mismatch.thrust_scale")
-    for name in ("com_offset", "tool_offset"):
-        _length(f"mismatch.{name}", getattr(mm, name), 3)
-    if not 0.2 <= mm.inertia_scale <= 5.0:
-        raise ConfigError(f"mismatch.inertia_scale: must be in [0.2, 5], got "
-                          f"{mm.inertia_scale}", "mismatch.inertia_scale")
-    if not float(np.linalg.norm(mm.com_offset)) <= 0.1:
-        raise ConfigError(f"mismatch.com_offset: must be at most 0.1 m long, got "
-                          f"{mm.com_offset}", "mismatch.com_offset")
-    if not float(np.linalg.norm(mm.tool_offset)) <= 0.2:
-        raise ConfigError(f"mismatch.tool_offset: must be at most 0.2 m long, got "
-                          f"{mm.tool_offset}", "mismatch.tool_offset")
-    for i, p in enumerate(s.uncertainty.parameters):
-        path = f"uncertainty.parameters[{i}]"
-        if p.field not in UNCERTAIN_FIELDS:
-            raise ConfigError(f"{path}.field: must be one of {', '.join(UNCERTAIN_FIELDS)}, "
-                              f"got {p.field!r}", f"{path}.field")
-        if p.field in [q.field for q in s.uncertainty.parameters[:i]]:
-            raise ConfigError(f"{path}.field: {p.field} is randomized twice", f"{path}.field")
-        _one_of(f"{path}.distribution", p.distribution, ("uniform", "normal"))
-        if p.distribution == "uniform" and not p.low <= p.high:
-            raise ConfigError(f"{path}.high: must be >= low ({p.high} < {p.low})",
-                              f"{path}.high")
-        if p.distribution == "normal" and not p.std >= 0.0:
-            raise ConfigError(f"{path}.std: must be >= 0, got {p.std}", f"{path}.std")
 
 
 def load_scenario(path: str | Path | None = None, overrides: list[str] | None = None,

@@ -1,0 +1,31 @@
+"""The README's Python example runs as printed, and its commands exist."""
+
+import re
+
+from apc_drake.cli import build_parser
+from conftest import ROOT
+
+README = (ROOT / "README.md").read_text()
+
+
+def test_the_python_example_builds_and_swaps_a_block():
+    (code,) = re.findall(r"```python\n(.*?)```", README, flags=re.S)
+    scope = {}
+    exec(compile(code, "README.md", "exec"), scope)
+    # the last diagram built holds the baseline, and both simulated half a second
+    assert scope["make_controller"].__name__ == "make_sota_controller"
+    assert scope["simulator"].get_context().get_time() == 0.5
+
+
+def test_every_command_the_readme_names_exists():
+    commands = set(re.findall(r"^apc (\w+)", README, flags=re.M))
+    commands |= set(re.findall(r"^apc \w+ / apc (\w+)", README, flags=re.M))
+    choices = build_parser()._subparsers._group_actions[0].choices
+    assert commands and commands <= set(choices), commands - set(choices)
+
+
+def test_the_readme_is_short_and_links_only_to_files_that_exist():
+    assert len(README.splitlines()) <= 200
+    for target in re.findall(r"\]\(([^)#]+)\)", README):
+        if not target.startswith("http"):
+            assert (ROOT / target).exists(), target
