@@ -458,14 +458,14 @@ class SurfaceEstimatorConfig:
     normal_time_constant: float = ranged(0.2, 1e-4, 100.0, "s")
     """Low-pass time constant of the normal estimate (from the force direction)."""
     state_noise: list[float] = ranged([2.0e-4, 2.0e-3], 0.0, 10.0, "m, m/s")
-    """With ``estimation: true``: standard deviations of the estimated tool-tip position
+    """With ``estimation: ukf``: standard deviations of the estimated tool-tip position
     and velocity along the normal (measured on the shipped wall push: 0.19 mm and
     1.9 mm/s).  The fit's residual variance is ``force_noise^2 + (k sigma_p)^2 +
     (d sigma_v)^2``, so that the estimate's noise, comparable to the sub-millimetre
     penetrations of a steady push, weighs the data down instead of biasing ``k`` to
     small values (errors in variables)."""
     align_with_force_path: bool = True
-    """With ``estimation: true``, pass the tool state through the same Butterworth filter
+    """With ``estimation: ukf``, pass the tool state through the same Butterworth filter
     as the force before the fit (the model is linear in its parameters, so filtering both
     sides keeps it exact), and use a sample only once contact has lasted four force-path
     delays (:func:`apc_drake.sensing.ft.force_path_delay`: 4 x 23.5 ms with the defaults
@@ -626,7 +626,7 @@ class UkfConfig:
 
 @dc.dataclass
 class SensorsConfig:
-    """Sensor models and the estimator (used with ``estimation: true``).  Their noise
+    """Sensor models and the estimator (used with ``estimation: ukf``).  Their noise
     comes from Drake ``RandomSource`` blocks seeded by ``Scenario.random_seed``."""
     imu: ImuConfig = dc.field(default_factory=ImuConfig)
     mocap: MocapConfig = dc.field(default_factory=MocapConfig)
@@ -865,9 +865,10 @@ class Scenario:
     surface_estimator: SurfaceEstimatorConfig = dc.field(
         default_factory=SurfaceEstimatorConfig)
     """The online contact-surface estimate (logged; see :class:`SurfaceEstimatorConfig`)."""
-    estimation: typing.Union[bool, str] = "perfect"
-    """``perfect``: the controller reads the plant's true state and the true force;
-    ``true``: the UKF estimate and the filtered force/torque-sensor reading."""
+    estimation: str = "perfect"
+    """Which estimate the controller reads: ``perfect``, the plant's true state and the
+    true tool force; ``ukf``, the Unscented Kalman Filter's estimate (IMU + motion
+    capture) and the force path's reading of the FT sensor (the paper's set-up)."""
     sensors: SensorsConfig = dc.field(default_factory=SensorsConfig)
     simulation: SimulationConfig = dc.field(default_factory=SimulationConfig)
     mismatch: MismatchConfig = dc.field(default_factory=MismatchConfig)
@@ -897,9 +898,9 @@ class Scenario:
         if s.controller not in CONTROLLERS:
             raise ConfigError(f"controller: must be one of {CONTROLLERS}, got "
                               f"{s.controller!r}", "controller")
-        if not (s.estimation is True or s.estimation in ESTIMATION):
-            raise ConfigError(f"estimation: must be true or perfect, got {s.estimation!r}",
-                              "estimation")
+        if s.estimation not in ESTIMATION:
+            raise ConfigError(f"estimation: must be one of {', '.join(ESTIMATION)} (the "
+                              f"estimator's name), got {s.estimation!r}", "estimation")
         if not (isinstance(s.random_seed, int) and 0 <= s.random_seed < 2**32):
             raise ConfigError(f"random_seed: must be an integer in [0, 2^32), got "
                               f"{s.random_seed!r}", "random_seed")
@@ -935,12 +936,13 @@ FEEDBACK_CONTROLLERS = ("pac", "sota")
 study compares, in this order."""
 CONTROLLERS = ("none",) + FEEDBACK_CONTROLLERS
 """What ``controller`` may be: a controller block, or ``none`` (rotors held at hover)."""
-ESTIMATION = ("perfect", "true")
+ESTIMATION = ("perfect", "ukf")
+"""What ``estimation`` may name: the true state, or the UKF."""
 
 
 def uses_estimation(s: "Scenario") -> bool:
-    """Whether the controller reads the estimator and the sensor chain (``estimation: true``)."""
-    return s.estimation is True or s.estimation == "true"
+    """Whether the controller reads the estimator and the sensor chain (``estimation: ukf``)."""
+    return s.estimation == "ukf"
 
 
 def wall_normal(wall: "WallConfig") -> np.ndarray:

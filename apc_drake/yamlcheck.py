@@ -236,6 +236,9 @@ def _walk(node, tp, path: str, source: Source, provenance: Provenance) -> None:
         # Drake's loader takes a plain scalar as YAML resolves it: 123, 1.5, .nan, yes,
         # on are not strings to it
         tag = _RESOLVER.resolve(yaml.ScalarNode, value, (True, False))
+        if tag != "tag:yaml.org,2002:str" and path in NAMED_CHOICES:
+            raise YamlFieldError(path, f"must be one of {', '.join(NAMED_CHOICES[path])}, "
+                                       f"got {value!r}", where)
         if tag != "tag:yaml.org,2002:str":
             kind = tag.rsplit(":", 1)[-1]
             raise YamlFieldError(path, f"must be a string, got {value!r} (YAML reads it as "
@@ -243,6 +246,10 @@ def _walk(node, tp, path: str, source: Source, provenance: Provenance) -> None:
 
 
 _RESOLVER = yaml.resolver.Resolver()
+
+NAMED_CHOICES = {"estimation": ("perfect", "ukf")}
+"""String fields that name one of a few choices: a plain ``true`` or a number there is
+refused with the choices, not with advice to quote it."""
 
 
 def _number(text: str) -> float:

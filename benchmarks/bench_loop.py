@@ -124,7 +124,7 @@ def measure(controller, estimation, seconds):
     plant_only = _station_alone("perfect", seconds)
     plant_py["perfect"] = dict(TIMERS)
     TIMERS.clear()
-    with_sensors = _station_alone("true", seconds) if estimation == "true" else None
+    with_sensors = _station_alone("ukf", seconds) if estimation == "ukf" else None
     sensors_py = dict(TIMERS)
     TIMERS.clear()
     total = _simulate(build_closed_loop(scenario).diagram, seconds)
@@ -152,7 +152,7 @@ def main():
     args = parser.parse_args()
     warm_up()
     _instrument()
-    configs = [(c, e) for e in ("true", "perfect") for c in ("pac", "sota")]
+    configs = [(c, e) for e in ("ukf", "perfect") for c in ("pac", "sota")]
     results = {cfg: collections.defaultdict(list) for cfg in configs}
     for _ in range(args.repeat):
         for cfg in configs:                 # interleaved, so machine noise hits all alike
@@ -162,7 +162,7 @@ def main():
           f"(free-flight pulse), {threads.thread_count()} thread(s) per process")
     names = sorted({k for r in results.values() for k in r if k != "total"},
                    key=lambda k: (k.startswith("other"), k))
-    header = "| block | " + " | ".join(f"{c.upper()} {'sensors' if e == 'true' else 'perfect'}"
+    header = "| block | " + " | ".join(f"{c.upper()} {'sensors' if e == 'ukf' else 'perfect'}"
                                        for c, e in configs) + " |"
     print(header)
     print("|---" * (len(configs) + 1) + "|")

@@ -12,6 +12,6 @@ external_force:
   force: [-4.0, 0.0, 0.0]
   start: 5.0
   end: 20.0
-estimation: true
+estimation: ukf
 simulation:
   duration: 25.0

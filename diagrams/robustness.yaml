@@ -15,7 +15,7 @@ external_force:
   force: [-4.0, 0.0, 0.0]
   start: 1.0
   end: 7.0
-estimation: true
+estimation: ukf
 simulation:
   duration: 8.0
 uncertainty:

@@ -22,7 +22,7 @@ wall:
   # the model's tip, written out so that the study can draw around it
   tip_stiffness: 2.0e4
   tip_relaxation_time: 0.002
-estimation: true
+estimation: ukf
 sensors:
   ft:
     latency: 0.001

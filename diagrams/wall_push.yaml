@@ -40,7 +40,7 @@ reference:
 wall:
   enabled: true
   face_x: 0.45
-estimation: true
+estimation: ukf
 sensors:
   ft:
     latency: 0.001

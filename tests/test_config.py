@@ -94,3 +94,13 @@ def test_impedance_design_eq11():
 def test_every_shipped_yaml_loads(path):
     s = load_scenario(path)
     assert s.name == path.stem
+
+
+@pytest.mark.parametrize("value", ["true", "'true'", "1"])
+def test_estimation_names_its_estimator(value):
+    """``estimation`` is a named choice (perfect, ukf): a boolean, the old spelling, or
+    a number is refused with the choices."""
+    with pytest.raises(ConfigError, match=r"estimation: must be one of perfect, ukf") as exc:
+        load_scenario(overrides=[f"{{estimation: {value}}}"])
+    assert exc.value.path == "estimation"
+    assert load_scenario(overrides=["{estimation: ukf}"]).estimation == "ukf"

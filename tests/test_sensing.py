@@ -163,7 +163,7 @@ def test_ukf_rejects_nan_samples(rng):
 @pytest.mark.slow
 @pytest.mark.parametrize("pulse", [False, True], ids=["hover", "pulse"])
 def test_closed_loop_estimation_consistency(pulse):
-    overrides = ["{estimation: true, simulation: {duration: 6.0}, "
+    overrides = ["{estimation: ukf, simulation: {duration: 6.0}, "
                  f"external_force: {{enabled: {str(pulse).lower()}, start: 2.0, end: 4.5}}}}"]
     result = run(load_scenario(FREE_FLIGHT, overrides=overrides), progress=False, plots=False)
     m = result.metrics
@@ -185,7 +185,7 @@ def test_mocap_dropout_and_sensor_nan_in_closed_loop():
     """A 0.5 s motion-capture dropout in hover, then 0.1 s of NaN IMU samples exactly at
     the onset of the 4 N pulse: the estimate stays within millimetres, PAC still follows
     its impedance, and the run reports the degradation without calling it a failure."""
-    overrides = ["{estimation: true, simulation: {duration: 4.0}, "
+    overrides = ["{estimation: ukf, simulation: {duration: 4.0}, "
                  "external_force: {start: 2.5, end: 4.0}, "
                  "sensors: {mocap: {dropouts: [[1.0, 1.5]], latency: 0.01}, "
                  "imu: {faults: [[2.5, 2.6]]}}}"]

@@ -29,7 +29,7 @@ def _scenario(*extra):
         "{simulation: {duration: 1.0}, external_force: {start: 0.2, end: 1.0}}", *extra])
 
 
-@pytest.mark.parametrize("estimation", ["true", "perfect"])
+@pytest.mark.parametrize("estimation", ["ukf", "perfect"])
 def test_station_ports(estimation):
     station = make_hexarotor_station(_scenario(f"estimation: {estimation}"))
     inputs = [station.get_input_port(i).get_name() for i in range(station.num_input_ports())]
@@ -38,7 +38,7 @@ def test_station_ports(estimation):
     assert inputs == ["thrust_rate_command", "external_force"]
     for name, size in zip(STATION_OUTPUTS, (13, 3, 13, 3, 6)):
         assert outputs[name].size() == size
-    assert ("ukf" in [s.get_name() for s in station.GetSystems()]) == (estimation == "true")
+    assert ("ukf" in [s.get_name() for s in station.GetSystems()]) == (estimation == "ukf")
 
 
 def test_pac_drives_and_sota_shadows_on_one_station():

@@ -171,7 +171,7 @@ def test_non_finite_inputs_are_refused_and_the_config_is_checked():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("estimation", ["true"])       # "perfect" too, by hand (README)
+@pytest.mark.parametrize("estimation", ["ukf"])       # "perfect" too, by hand (docs/results.md)
 def test_on_the_wall_push_it_finds_the_wall(estimation, tmp_path):
     """The shipped wall push with the estimator on (logged only): the estimated surface
     point is the wall face (the tool tip's sphere touches it), the normal is +x_W, and

@@ -116,7 +116,7 @@ def test_wall_scenario_metrics_and_report(tmp_path):
     (window,) = m["steady_windows"]
     assert window["start"] == pytest.approx(3.0)
     assert window["normal_force_mean"] > 1.0
-    # the FT chain (estimation: true in wall_push.yaml) against the contact results: in
+    # the FT chain (estimation: ukf in wall_push.yaml) against the contact results: in
     # steady contact the hard deadband passes the force unbiased, within noise and lag
     assert scenario.sensors.ft.deadband_mode == "hard"
     true_f, measured = result.signals["force"], result.signals["measured_force"]

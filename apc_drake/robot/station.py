@@ -68,11 +68,11 @@ _G = {name: i for i, name in enumerate(GUARD_FIELDS)}
 
 def check_station_scenario(scenario: Scenario) -> Scenario:
     """The checks of ``apc run`` plus what the robot interface needs: sensors
-    (``estimation: true``) and a controller."""
+    (``estimation: ukf``) and a controller."""
     check_scenario(scenario)
     if not uses_estimation(scenario):
         raise ConfigError("estimation: the robot interface carries sensor readings, so "
-                          "apc station and apc controller need estimation: true, got "
+                          "apc station and apc controller need estimation: ukf, got "
                           f"{scenario.estimation!r}", "estimation")
     if scenario.controller == "none":
         raise ConfigError("controller: apc station and apc controller need a controller "

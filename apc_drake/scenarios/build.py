@@ -30,7 +30,7 @@ from apc_drake.scenarios.station import make_hexarotor_station, station_plant
 LOG_SIGNALS = ("state", "thrust", "force", "reference", "ideal_impedance",
                # with a controller
                "command", "impedance_state", "solver_status", "prediction",
-               # with estimation: true
+               # with estimation: ukf
                "estimated_state", "body_estimate", "covariance", "estimate_time",
                "estimator_status", "plant_state", "imu_bias", "measured_force",
                # with surface_estimator.enabled

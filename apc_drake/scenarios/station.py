@@ -24,7 +24,7 @@ Inputs: ``thrust_rate_command`` (6, N/s) to the rotor actuators; ``external_forc
 N, on the tool tip at E, in W; zero when unconnected is not allowed: connect a source).
 
 Outputs: ``estimated_state`` (13, ``[p_WE, v_WE, q_WB, w_WB_B]``) and ``measured_force``
-(3, N, W) are what a controller reads: with ``estimation: true`` the UKF estimate (IMU +
+(3, N, W) are what a controller reads: with ``estimation: ukf`` the UKF estimate (IMU +
 motion capture) and the force path's filtered FT reading; with ``estimation: perfect``
 the station has no sensors and these two ports carry the truth.  ``true_state`` (13) is
 the plant's state in the same terms, ``true_force`` (3) the total environment force on

@@ -252,7 +252,7 @@ def predicted_force(surface: np.ndarray, p: np.ndarray, v: np.ndarray) -> np.nda
 
 def make_surface_estimator(scenario: Scenario) -> SurfaceEstimator:
     """The scenario's :class:`SurfaceEstimator`: its prior point from the wall face when
-    ``surface_estimator.point`` is empty, and with ``estimation: true`` and
+    ``surface_estimator.point`` is empty, and with ``estimation: ukf`` and
     ``align_with_force_path`` the tool state passed through the force path's
     Butterworth filter (at this block's rate), samples used once contact has lasted four
     times the force path's delay (:func:`apc_drake.sensing.ft.force_path_delay`)."""
