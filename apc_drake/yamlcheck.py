@@ -13,6 +13,14 @@ from (file and line, or which ``--set`` snippet):
 * scalars that are not a number, an integer, a boolean or a string as the field needs
   (quoted numbers count as strings).
 
+Each of these is what Drake's loader lacks, not a second loader: on its own it reports
+an unknown field without its section, a duplicate key not at all, a wrong scalar without
+its field (``could not convert string to float: 'abc'``) and a wrong kind of node as a
+bare ``AssertionError`` or ``TypeError``, and never a line
+(``tests/test_bad_input.py::test_drakes_loader_alone_does_not_say_which_field`` keeps
+that true; when Drake's messages name the field and line, these checks can go).
+Values are still loaded by Drake's ``yaml_load_typed`` only.
+
 It also records, for every field a source sets, which source set it last
 (:class:`Provenance`), so a semantic error found later by ``validate`` can say where the
 offending value came from.  Non-finite numbers (``.nan``, ``.inf``) pass here: the

@@ -263,3 +263,26 @@ def test_bad_paths_and_options_are_exit_2(index, tmp_path, capsys):
     assert code == 2, err
     assert needle in err, err
     assert "Traceback" not in err
+
+
+@pytest.mark.parametrize("text", ["robot: {mass: abc}", "robot: 5", "robot: {inertia: 3}",
+                                  "robot: {mass: 1.0, mass: 2.0}"])
+def test_drakes_loader_alone_does_not_say_which_field(text):
+    """Why apc_drake.yamlcheck walks the YAML before Drake's loader: on these inputs the
+    loader alone either accepts the text (a duplicate key keeps the last value) or fails
+    without naming the field's path and line, while apc's loader names both.  If this
+    test fails, Drake's messages have caught up and the matching check can go."""
+    from pydrake.common.yaml import yaml_load_typed
+
+    from apc_drake.config import ConfigError, Scenario, load_scenario
+
+    with pytest.raises(ConfigError, match=r"^robot(\.mass|\.inertia)?: .*\(--set #1"):
+        load_scenario(overrides=[text])
+    try:
+        yaml_load_typed(schema=Scenario, data=text)
+    except Exception as exc:        # noqa: BLE001 - whatever the loader raises
+        message = str(exc)
+        assert "robot.mass" not in message and "robot.inertia" not in message
+        assert "line" not in message
+    else:
+        assert "mass: 1.0, mass: 2.0" in text     # accepted silently: the duplicate key
