@@ -33,7 +33,7 @@ import numpy as np
 from pydrake.common import RandomGenerator
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
-from pydrake.systems.primitives import LogVectorOutput, PassThrough
+from pydrake.systems.primitives import LogVectorOutput
 
 from apc_drake import io as aio
 from apc_drake import threads
@@ -42,15 +42,14 @@ from apc_drake.analysis.signals import Signal
 from apc_drake.config import ConfigError, Scenario, scenario_warnings, uses_estimation
 from apc_drake.control.blocks import SOLVER_STATUS_FIELDS, TIMING_FIELDS, make_admittance_filter
 from apc_drake.hexarotor.allocation import RobotModel
-from apc_drake.hexarotor.plant import add_hexarotor_plant, apply_mismatch
+from apc_drake.hexarotor.plant import apply_mismatch
 from apc_drake.robot import interface as itf
 from apc_drake.robot import messages as msg
 from apc_drake.scenarios.build import reference_source
-from apc_drake.scenarios.contact import ToolContactForce
 from apc_drake.scenarios.run import (RunMonitor, RunResult, STATE_COLUMNS, check_scenario,
                                      write_results)
 from apc_drake.scenarios.sources import make_force_source
-from apc_drake.scenarios.station import TrueState
+from apc_drake.scenarios.station import add_station_plant
 from apc_drake.sensing.ft import make_butterworth, make_ft_sensor
 from apc_drake.sensing.imu import make_imu
 from apc_drake.sensing.mocap import make_mocap
@@ -93,28 +92,9 @@ def make_robot_station(scenario: Scenario, meshcat=None):
     ``true_force`` (3), ``plant_state``, ``contact_results``, ``query_object``."""
     from pydrake.visualization import ApplyVisualizationConfig
 
-    sim, robot = scenario.simulation, scenario.robot
     builder = DiagramBuilder()
-    hx = add_hexarotor_plant(builder, robot, sim.plant, scenario.wall, sim.initial_position,
-                             sim.initial_yaw_deg, sim.robot_model,
-                             control_delay=sim.control_delay,
-                             thrust_scale=scenario.mismatch.thrust_scale,
-                             rotor_time_constant=sim.rotor_time_constant)
+    hx, true_state, true_force = add_station_plant(builder, scenario)
     plant = hx.plant
-    builder.ExportInput(hx.actuators.get_input_port(), "thrust_rate_command")
-    force_in = builder.ExportInput(hx.force_applier.get_input_port(), "external_force")
-    true_state = builder.AddNamedSystem("true_state", TrueState(
-        np.asarray(robot.tool_offset, float) + np.asarray(scenario.mismatch.tool_offset)))
-    builder.Connect(plant.get_state_output_port(), true_state.get_input_port())
-    if scenario.wall.enabled:
-        true_force = builder.AddNamedSystem("true_force", ToolContactForce(
-            hx.tool_tip.index(), plant.GetCollisionGeometriesForBody(hx.tool_tip)))
-        builder.Connect(plant.get_contact_results_output_port(),
-                        true_force.GetInputPort("contact_results"))
-        builder.ConnectInput(force_in, true_force.GetInputPort("external_force"))
-    else:
-        true_force = builder.AddNamedSystem("true_force", PassThrough(3))
-        builder.ConnectInput(force_in, true_force.get_input_port())
     se = scenario.sensors
     imu = builder.AddNamedSystem("imu", make_imu(se.imu, hx.body,
                                                  plant.gravity_field().gravity_vector()))

@@ -81,12 +81,13 @@ class TrueState(LeafSystem):
                                                        self._o_BE))
 
 
-def make_hexarotor_station(scenario: Scenario, meshcat=None):
-    """The station of ``scenario`` (see the module docstring).  Uses the sections
-    ``robot``, ``simulation``, ``wall``, ``estimation``, ``sensors`` and, with a
-    ``meshcat``, ``visualization``."""
+def add_station_plant(builder: DiagramBuilder, scenario: Scenario):
+    """What every station has: the plant of ``scenario`` with its rotors and wall, the
+    exported inputs ``thrust_rate_command`` and ``external_force``, and the truth
+    (``TrueState`` of the plant's tool, and the true tool force: contact plus the applied
+    force with the wall, the applied force alone without).  Returns
+    ``(HexarotorPlant, true_state, true_force)``; the caller exports what it needs."""
     sim, robot = scenario.simulation, scenario.robot
-    builder = DiagramBuilder()
     hx = add_hexarotor_plant(builder, robot, sim.plant, scenario.wall, sim.initial_position,
                              sim.initial_yaw_deg, sim.robot_model,
                              control_delay=sim.control_delay,
@@ -109,6 +110,17 @@ def make_hexarotor_station(scenario: Scenario, meshcat=None):
         # nothing to touch without the wall: the environment's force is the applied one
         true_force = builder.AddNamedSystem("true_force", PassThrough(3))
         builder.ConnectInput(force_in, true_force.get_input_port())
+    return hx, true_state, true_force
+
+
+def make_hexarotor_station(scenario: Scenario, meshcat=None):
+    """The station of ``scenario`` (see the module docstring).  Uses the sections
+    ``robot``, ``simulation``, ``wall``, ``estimation``, ``sensors`` and, with a
+    ``meshcat``, ``visualization``."""
+    sim, robot = scenario.simulation, scenario.robot
+    builder = DiagramBuilder()
+    hx, true_state, true_force = add_station_plant(builder, scenario)
+    plant = hx.plant
 
     if uses_estimation(scenario):
         se = scenario.sensors
