@@ -7,8 +7,9 @@ overridden from the command line with YAML snippets, is validated by
 :func:`validate` (every error names the offending field), and is written back
 next to every result with :func:`dump_scenario`.
 
-Defaults are those of ``shared/design/METHOD.md`` (paper Table I / II, and the
-"defaults where the paper is silent" table).
+Defaults are the paper's (Table I for the robot, Table II for the NMPC weights); where
+the paper is silent, each default says where its value comes from.  Every field is
+listed, with its range and meaning, in ``docs/scenario_fields.md`` (``apc fields``).
 """
 
 

@@ -8,9 +8,8 @@
 # mass = robot mass, w_n = 2 rad/s, zeta = 1).  The paper gives none for the wall, and
 # with the same impedance the wall result compares with the free-flight one.  The
 # steady forces are then K * 0.12 = 1.34 N and K * 0.20 = 2.24 N, well inside the 5.4 N
-# push capacity at level attitude (`apc capacity`).  (Until this round the file used
-# K = 25 N/m, chosen to reach 3 N and 5 N; `apc grid` shows that K hides the baseline's
-# ringing: see the README's wall study.)
+# push capacity at level attitude (`apc capacity`).  A stiffer impedance (K = 25 N/m)
+# hides most of the baseline's ringing (docs/results.md, the wall grid).
 #
 # Contact, actuators and sensors, each from what the tool and the robot are:
 # - the tool tip is a 30 mm rubber-like sphere (models/hexarotor.sdf): point stiffness

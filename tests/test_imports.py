@@ -1,5 +1,6 @@
 """The package's structure: no import cycles (late imports included), imports run
-downward through the layers of ARCHITECTURE.md, and the installed package is complete."""
+downward through the layers of :data:`LAYERS` (README's "Layout"), and the installed
+package is complete."""
 
 import ast
 import sys

@@ -1,4 +1,4 @@
-"""The state layout and the constant parameters of the NMPC prediction model (METHOD.md).
+"""The state layout and the constant parameters of the NMPC prediction model (paper eq. 2-5).
 
 Robot state ``x = [p, v, q, w, gamma, f]`` (22 numbers, see :data:`X`):
 ``p = p_WE`` end-effector position in W, ``v = v_WE`` its velocity in W, ``q`` the body
