@@ -68,15 +68,32 @@ def bad_snippets(draw):
     return ".".join(path), yaml.safe_dump(tree, default_flow_style=True).strip()
 
 
-# The default run is reproducible (derandomized, 120 examples); a longer random search:
-# APC_PROPERTY_EXAMPLES=2000 python -m pytest tests/test_config_properties.py
+# The default runs are reproducible (derandomized: 30 examples in the fast tests, 300 in
+# the long ones); a longer random search:
+# APC_PROPERTY_EXAMPLES=2000 python -m pytest -m slow tests/test_config_properties.py
 EXAMPLES = int(os.environ.get("APC_PROPERTY_EXAMPLES", "0"))
 
 
-@settings(max_examples=EXAMPLES or 120, deadline=None, derandomize=not EXAMPLES,
-          database=None, suppress_health_check=[HealthCheck.too_slow])
+def _property(examples):
+    return settings(max_examples=EXAMPLES or examples, deadline=None,
+                    derandomize=not EXAMPLES, database=None,
+                    suppress_health_check=[HealthCheck.too_slow])
+
+
+@_property(30)
 @given(bad_snippets())
 def test_any_bad_field_is_a_named_error_or_a_run(case):
+    _named_error_or_run(case)
+
+
+@pytest.mark.slow
+@_property(300)
+@given(bad_snippets())
+def test_any_bad_field_is_a_named_error_or_a_run_long_search(case):
+    _named_error_or_run(case)
+
+
+def _named_error_or_run(case):
     field, snippet = case
     try:
         scenario = load_scenario(PULSE, overrides=[snippet], checks=check_scenario)

@@ -78,4 +78,8 @@ def test_grid_runs_every_cell_for_both_controllers_and_resumes(tmp_path):
     assert (folder / "metrics.json").stat().st_mtime_ns == stamp      # not run again
     assert again == rows
     assert main(["report", str(out)]) == 0
-    assert (out / "report.md").read_text() == (out / "grid.md").read_text()
+    # the page is the grid's table, stamped with where its runs came from
+    page = (out / "report.md").read_text().splitlines()
+    grid = (out / "grid.md").read_text().splitlines()
+    assert page[0] == grid[0] and page[2].startswith("Produced by apc_drake")
+    assert page[4:] == grid[1:]

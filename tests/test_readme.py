@@ -29,3 +29,16 @@ def test_the_readme_is_short_and_links_only_to_files_that_exist():
     for target in re.findall(r"\]\(([^)#]+)\)", README):
         if not target.startswith("http"):
             assert (ROOT / target).exists(), target
+
+
+def test_ci_runs_the_readmes_commands():
+    """.ci/run runs the README's set-up and test commands (with its own venv)."""
+    ci = (ROOT / ".ci" / "run").read_text()
+    blocks = re.findall(r"```bash\n(.*?)```", README, flags=re.S)
+    setup, tests = blocks[0].strip(), blocks[1].strip()
+    assert "pip install -e '.[test]'" in setup and "install --quiet -e '.[test]'" in ci
+    assert "apc run diagrams/free_flight_pulse.yaml" in setup
+    assert 'apc" run "$ROOT/diagrams/free_flight_pulse.yaml"' in ci
+    assert tests == ".venv/bin/python -m pytest -q -n auto"
+    assert '"$VENV/bin/python" -m pytest -q -n auto' in ci
+    assert '"$VENV/bin/python" -m pytest -q -m slow' in ci
