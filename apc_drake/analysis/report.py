@@ -124,6 +124,8 @@ def report_text(folder) -> str:
         return stamped((folder / "grid.md").read_text(), folder)
     if (folder / "montecarlo.json").is_file():
         return stamped((folder / "summary.md").read_text(), folder)
+    if (folder / "compare.md").is_file():
+        return (folder / "compare.md").read_text()     # stamped when it was written
     return write_report(folder).read_text()
 
 
@@ -170,6 +172,15 @@ WALL_ROWS = (("first contact (s)", "first_contact_time"),
 def _window(metrics: dict, i: int):
     windows = metrics.get("steady_windows") or []
     return windows[i] if i < len(windows) else None
+
+
+def _compare_stamp(run_dirs) -> str:
+    records = []
+    for d in run_dirs:
+        p = folder_provenance(d)
+        if p not in records:
+            records.append(p)
+    return " / ".join(stamp(p) for p in records)
 
 
 def compare_report(run_dirs, out_dir) -> Path:
@@ -220,5 +231,7 @@ def compare_report(run_dirs, out_dir) -> Path:
             f"{w['normal_force_std'] / base:.2f}" if (w and base) else "-" for w in ws) + " |")
     lines += ["", "## Figures", ""] + [f"![{p.stem}]({p.name})" for p in pngs]
     page = out_dir / "compare.md"
-    aio.write_text(page, stamped("\n".join(lines) + "\n", run_dirs[0]))
+    lines.insert(1, "")
+    lines.insert(2, _compare_stamp(run_dirs))
+    aio.write_text(page, "\n".join(lines) + "\n")
     return page
