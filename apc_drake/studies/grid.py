@@ -25,8 +25,6 @@ import csv
 import io
 import itertools
 import json
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -35,10 +33,11 @@ import yaml
 from apc_drake import io as aio
 from apc_drake.config import (FEEDBACK_CONTROLLERS, ConfigError, Scenario, dump_scenario,
                               load_scenario)
-from apc_drake.scenarios.run import run_record, stored_metrics, store_files
-from apc_drake.studies.runner import RECYCLE_AFTER, DaskRunner, RunsInterrupted
+from apc_drake.scenarios.run import run_record
+from apc_drake.studies.runner import RECYCLE_AFTER
+from apc_drake.studies.study import RunItem, Study, run_study
 
-__all__ = ["parse_axis", "cell_overrides", "run_grid", "CONTROLLERS"]
+__all__ = ["parse_axis", "cell_overrides", "grid_items", "run_grid", "CONTROLLERS"]
 
 CONTROLLERS = FEEDBACK_CONTROLLERS
 
@@ -113,10 +112,9 @@ def cell_scenario(base_yaml: str, cell: dict, controller: str) -> Scenario:
 
 
 def _run_one(args):
-    """On a Dask worker: one run; returns (record, files)."""
+    """On a Dask worker: one run; returns (metrics, files)."""
     base_yaml, cell, controller, keep_signals = args
-    metrics, files = run_record(cell_scenario(base_yaml, cell, controller), keep_signals)
-    return {"cell": cell, "controller": controller, "metrics": metrics}, files
+    return run_record(cell_scenario(base_yaml, cell, controller), keep_signals)
 
 
 def _row(cell: dict, controller: str, m: dict) -> dict:
@@ -134,65 +132,46 @@ def _row(cell: dict, controller: str, m: dict) -> dict:
     return row
 
 
+def grid_items(base: Scenario, axes: list[tuple[str, list]], keep_signals: bool = False,
+               controllers=CONTROLLERS) -> list[RunItem]:
+    """Every run of the grid (each cell with each controller), each validated."""
+    if not axes:
+        raise ConfigError("--axis: give at least one axis", "--axis")
+    base_yaml = dump_scenario(base)
+    items = []
+    for cell in cell_overrides(axes):
+        for c in controllers:
+            name = f"{cell_name(cell, axes)}_{c}"
+            items.append(RunItem(
+                key=name, folder=name,
+                scenario_yaml=dump_scenario(cell_scenario(base_yaml, cell, c)),
+                task=(base_yaml, cell, c, keep_signals),
+                manifest={"cell": cell, "controller": c},
+                title=f"{cell_name(cell, axes)} {c}"))
+    return items
+
+
 def run_grid(base: Scenario, axes: list[tuple[str, list]], out_dir, jobs: int = 2,
              scheduler: str | None = None, keep_signals: bool = False,
              progress: bool = True, recycle_after: int = RECYCLE_AFTER,
              controllers=CONTROLLERS) -> list[dict]:
     """Run the grid (see the module docstring); returns the rows, one per run."""
-    if not axes:
-        raise ConfigError("--axis: give at least one axis", "--axis")
-    cells = cell_overrides(axes)
-    base_yaml = dump_scenario(base)
-    runs = []
-    for cell in cells:                              # every cell valid before running
-        for c in controllers:
-            runs.append((cell, c, dump_scenario(cell_scenario(base_yaml, cell, c))))
-    with aio.study_folder(out_dir, "grid", "runs") as out_dir:
-        rows, todo = [], []
-        for cell, c, text in runs:
-            metrics = stored_metrics(out_dir / "runs" / f"{cell_name(cell, axes)}_{c}", text)
-            if metrics is not None:
-                rows.append(_row(cell, c, metrics))
-            else:
-                todo.append((base_yaml, cell, c, keep_signals))
-        if progress and rows:
-            print(f"[grid] {len(rows)} of {len(runs)} runs already complete in {out_dir}; "
-                  f"running the other {len(todo)}", file=sys.stderr, flush=True)
-        aio.write_text(out_dir / "scenario.yaml", base_yaml)
-        failed: dict = {}
+    items = grid_items(base, axes, keep_signals, controllers)   # all valid before running
+    rows: list[dict] = []
 
-        def on_result(item, value):
-            record, files = value
-            name = f"{cell_name(record['cell'], axes)}_{record['controller']}"
-            store_files(out_dir / "runs" / name, files,
-                        {"cell": record["cell"], "controller": record["controller"]},
-                        lock=False)
-            rows.append(_row(record["cell"], record["controller"], record["metrics"]))
+    def summary(outcome):
+        rows.extend(_row(it.manifest["cell"], it.manifest["controller"],
+                         outcome.results[it.key])
+                    for it in items if it.key in outcome.results)
+        write_grid(rows, axes, out_dir, outcome.wall, outcome.failed, outcome.interrupted,
+                   len(items))
 
-        def on_failure(item, message):
-            _, cell, c, _ = item
-            failed[f"{cell_name(cell, axes)}_{c}"] = message
-            if progress:
-                print(f"[grid] {cell_name(cell, axes)} {c}: FAILED: {message}",
-                      file=sys.stderr, flush=True)
-
-        t0 = time.perf_counter()
-        interrupted = None
-        if todo:
-            try:
-                with DaskRunner(jobs=jobs, scheduler=scheduler, progress=progress,
-                                label="grid", recycle_after=recycle_after) as runner:
-                    runner.map(_run_one, todo, on_result, on_failure)
-            except RunsInterrupted as exc:
-                interrupted = exc.signal_name
-        wall = time.perf_counter() - t0
-        order = {(json.dumps(cell, sort_keys=True), c): i for i, (cell, c, _) in enumerate(runs)}
-        rows.sort(key=lambda r: order[(json.dumps({f: r[f] for f, _ in axes}, sort_keys=True),
-                                       r["controller"])])
-        write_grid(rows, axes, out_dir, wall, failed, interrupted, len(runs))
-        if interrupted:
-            raise RunsInterrupted(interrupted)
-        return rows
+    out_dir = Path(out_dir)
+    study = Study(kind="grid", run=_run_one, summary=summary, container="runs",
+                  base_yaml=dump_scenario(base))
+    run_study(study, items, out_dir, jobs=jobs, scheduler=scheduler, progress=progress,
+              recycle_after=recycle_after)
+    return rows
 
 
 def _fmt(v) -> str:

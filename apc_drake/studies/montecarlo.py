@@ -23,8 +23,6 @@ from __future__ import annotations
 import copy
 import csv
 import json
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -35,8 +33,9 @@ from apc_drake import io as aio
 from apc_drake.analysis.plots import save_figure, subplots
 from apc_drake.config import (FEEDBACK_CONTROLLERS, ConfigError, Scenario, dump_scenario,
                               load_scenario, validate)
-from apc_drake.scenarios.run import run_record, store_files, stored_metrics
-from apc_drake.studies.runner import RECYCLE_AFTER, DaskRunner, RunsInterrupted
+from apc_drake.scenarios.run import run_record, store_files
+from apc_drake.studies.runner import RECYCLE_AFTER
+from apc_drake.studies.study import RunItem, Study, run_study
 
 CONTROLLERS = FEEDBACK_CONTROLLERS
 SUMMARY_KEYS = ("e_p_rms_window", "e_v_rms_window", "e_p_max_window")
@@ -101,14 +100,14 @@ def run_name(k: int, controller: str) -> str:
 
 
 def _run_one(args):
-    """On a Dask worker: sample k with one controller; returns the record and files."""
+    """On a Dask worker: sample k with one controller; returns (metrics, files)."""
     base_yaml, k, controller, keep_signals = args
     base = load_scenario(data=base_yaml)
     s, drawn = draw_sample(base, k)
     s.controller = controller
     metrics, files = run_record(s, keep_signals)
     files["drawn.json"] = aio.json_text(drawn).encode()
-    return {"sample": k, "controller": controller, "drawn": drawn, "metrics": metrics}, files
+    return metrics, files
 
 
 LOST_DISTANCE = 1.0
@@ -138,74 +137,49 @@ def _record_row(record: dict) -> dict:
     return row
 
 
+def montecarlo_items(base: Scenario, samples: int,
+                     keep_signals: bool = False) -> tuple[list[RunItem], dict]:
+    """Both controllers on each of ``samples`` draws, every draw validated: the run
+    items and ``{run name: drawn values}``."""
+    if samples < 1:
+        raise ConfigError(f"--samples: must be >= 1, got {samples}", "samples")
+    base_yaml = dump_scenario(base)
+    items, drawn_of = [], {}
+    for k in range(samples):
+        s, drawn = draw_sample(base, k)
+        for c in CONTROLLERS:
+            s.controller = c
+            items.append(RunItem(
+                key=run_name(k, c), folder=run_name(k, c), scenario_yaml=dump_scenario(s),
+                task=(base_yaml, k, c, keep_signals),
+                manifest={"sample": k, "controller": c}, title=f"sample {k} {c}"))
+            drawn_of[run_name(k, c)] = drawn
+    return items, drawn_of
+
+
 def run_montecarlo(base: Scenario, samples: int, out_dir, jobs: int = 2,
                    scheduler: str | None = None, keep_signals: bool = False,
                    progress: bool = True, recycle_after: int = RECYCLE_AFTER) -> list[dict]:
     """Run ``samples`` paired samples of ``base`` (see the module docstring); returns the
     summary rows (one per run).  ``recycle_after``: see
     :class:`apc_drake.studies.runner.DaskRunner`."""
-    if samples < 1:
-        raise ConfigError(f"--samples: must be >= 1, got {samples}", "samples")
-    for k in range(samples):
-        draw_sample(base, k)                             # every draw valid before writing
-    with aio.study_folder(out_dir, "montecarlo", "samples") as out_dir:
-        return _run_montecarlo(base, samples, out_dir, jobs, scheduler, keep_signals,
-                               progress, recycle_after)
+    items, drawn = montecarlo_items(base, samples, keep_signals)  # all valid before writing
+    rows: list[dict] = []
 
+    def summary(outcome):
+        for it in items:
+            if it.key in outcome.results:
+                rows.append(_record_row({**it.manifest, "drawn": drawn[it.key],
+                                         "metrics": outcome.results[it.key]}))
+        rows.sort(key=lambda r: (r["sample"], r["controller"]))
+        write_summary(rows, Path(out_dir), base, samples, outcome.wall, outcome.workers,
+                      outcome.failed, outcome.interrupted)
 
-def _run_montecarlo(base, samples, out_dir, jobs, scheduler, keep_signals, progress,
-                    recycle_after):
-    base_yaml = dump_scenario(base)
-    rows, todo = [], []
-    for k in range(samples):
-        s, drawn = draw_sample(base, k)                  # every draw valid before running
-        for c in CONTROLLERS:
-            s.controller = c
-            metrics = stored_metrics(out_dir / "samples" / run_name(k, c), dump_scenario(s))
-            if metrics is not None:
-                rows.append(_record_row({"sample": k, "controller": c, "drawn": drawn,
-                                         "metrics": metrics}))
-            else:
-                todo.append((base_yaml, k, c, keep_signals))
-    if todo:
-        (out_dir / aio.COMPLETE_MARKER).unlink(missing_ok=True)
-    if progress and rows:
-        print(f"[montecarlo] {len(rows)} of {2 * samples} runs already complete in {out_dir};"
-              f" running the other {len(todo)}", file=sys.stderr, flush=True)
-    aio.write_text(out_dir / "scenario.yaml", base_yaml)
-    failed = {}
-    t0 = time.perf_counter()
-
-    def on_result(item, value):
-        record, files = value
-        store_files(out_dir / "samples" / run_name(record["sample"], record["controller"]),
-                    files, {"sample": record["sample"], "controller": record["controller"]},
-                    lock=False)
-        rows.append(_record_row(record))
-
-    def on_failure(item, message):
-        _, k, c, _ = item
-        failed[run_name(k, c)] = message
-        if progress:
-            print(f"[montecarlo] sample {k} {c}: FAILED: {message}", file=sys.stderr,
-                  flush=True)
-
-    interrupted, workers = None, None
-    if todo:
-        try:
-            with DaskRunner(jobs=jobs, scheduler=scheduler, progress=progress,
-                            label="montecarlo", recycle_after=recycle_after) as runner:
-                workers = runner.workers()
-                runner.map(_run_one, todo, on_result, on_failure)
-        except RunsInterrupted as exc:
-            interrupted = exc.signal_name
-    wall = time.perf_counter() - t0
-    rows.sort(key=lambda r: (r["sample"], r["controller"]))
-    write_summary(rows, out_dir, base, samples, wall, workers, failed, interrupted)
-    if interrupted:
-        raise RunsInterrupted(interrupted)
-    if not failed and len(rows) == 2 * samples:
-        aio.write_json(out_dir / aio.COMPLETE_MARKER, {"samples": samples, "runs": len(rows)})
+    study = Study(kind="montecarlo", run=_run_one, summary=summary, container="samples",
+                  base_yaml=dump_scenario(base),
+                  complete_info=lambda outcome: {"samples": samples, "runs": len(rows)})
+    run_study(study, items, out_dir, jobs=jobs, scheduler=scheduler, progress=progress,
+              recycle_after=recycle_after)
     return rows
 
 
@@ -241,9 +215,9 @@ def rerun_sample(base: Scenario, k: int, out_dir, keep_signals: bool = True) -> 
         aio.check_folder_target(Path(out_dir) / run_name(k, c), "run")
     out = {}
     for c in CONTROLLERS:
-        record, files = _run_one((dump_scenario(base), k, c, keep_signals))
+        metrics, files = _run_one((dump_scenario(base), k, c, keep_signals))
         store_files(Path(out_dir) / run_name(k, c), files, {"sample": k, "controller": c})
-        out[c] = record["metrics"]
+        out[c] = metrics
     return out
 
 

@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses as dc
-import sys
-import time
 
 import numpy as np
 from pathlib import Path
@@ -22,8 +20,9 @@ from apc_drake import io as aio
 from apc_drake.analysis.plots import plot_sweep_figures
 from apc_drake.config import (FEEDBACK_CONTROLLERS, ImpedanceConfig, Scenario, dump_scenario,
                               load_scenario, validate)
-from apc_drake.scenarios.run import run_to_files, store_files, stored_metrics
-from apc_drake.studies.runner import RECYCLE_AFTER, DaskRunner, RunsInterrupted
+from apc_drake.scenarios.run import run_to_files
+from apc_drake.studies.runner import RECYCLE_AFTER
+from apc_drake.studies.study import RunItem, Study, run_study
 
 MASS_FACTORS = (0.1, 1.0, 10.0)
 DAMPING_RATIOS = (0.5, 1.0, 1.5)
@@ -58,12 +57,19 @@ def cell_scenario(base: Scenario, cell: Cell) -> Scenario:
 
 
 def _run_cell(args):
-    """On a Dask worker: one cell, returned as (metrics, files of its folder, wall s)."""
+    """On a Dask worker: one cell, returned as (metrics, files of its folder)."""
     base_yaml, cell = args     # YAML text: Drake's config types do not pickle
-    t0 = time.perf_counter()
-    base = load_scenario(data=base_yaml)
-    metrics, files = run_to_files(cell_scenario(base, cell))
-    return metrics, files, time.perf_counter() - t0
+    return run_to_files(cell_scenario(load_scenario(data=base_yaml), cell))
+
+
+def sweep_items(base: Scenario, mass_factors=MASS_FACTORS,
+                damping_ratios=DAMPING_RATIOS) -> list[RunItem]:
+    """One run item per cell (key: the :class:`Cell`), each scenario validated.  What a
+    cell changes in the base scenario is :func:`cell_scenario`'s business alone."""
+    base_yaml = dump_scenario(base)
+    return [RunItem(key=c, folder=c.name, scenario_yaml=dump_scenario(cell_scenario(base, c)),
+                    task=(base_yaml, c), manifest={"scenario": base.name, "cell": c.name})
+            for c in cells(mass_factors, damping_ratios)]
 
 
 def run_sweep(base: Scenario, out_dir, jobs: int = 2, progress: bool = True,
@@ -76,70 +82,28 @@ def run_sweep(base: Scenario, out_dir, jobs: int = 2, progress: bool = True,
     Resumable: a cell whose folder is complete and holds the same resolved scenario is
     not run again.  SIGINT or SIGTERM cancels the queued cells, ends the local workers
     (they also die with this process), writes a partial summary that lists the missing
-    cells, and raises :class:`apc_drake.studies.runner.RunsInterrupted`.  A cell that fails is reported in the
-    summary and the other cells go on.
+    cells, and raises :class:`apc_drake.studies.runner.RunsInterrupted`.  A cell that
+    fails is reported in the summary and the other cells go on.  The loop is
+    :func:`apc_drake.studies.study.run_study`.
     """
-    for c in cells(mass_factors, damping_ratios):
-        cell_scenario(base, c)                      # every cell valid before anything runs
-    with aio.study_folder(out_dir, "sweep") as out_dir:
-        return _run_sweep(base, out_dir, jobs, progress, mass_factors, damping_ratios,
-                          scheduler, recycle_after)
+    items = sweep_items(base, mass_factors, damping_ratios)  # all valid before running
+    out_dir = Path(out_dir)
 
+    def summary(outcome):
+        write_summary(outcome.results, out_dir, wall_time=outcome.wall,
+                      mass_factors=mass_factors, damping_ratios=damping_ratios,
+                      missing=[it.key for it in outcome.missing], failed=outcome.failed,
+                      interrupted=outcome.interrupted)
+        if not outcome.interrupted:
+            plot_sweep_figures(out_dir, base, mass_factors, damping_ratios,
+                               lambda c, m, z: Cell(c, m, z).name)
 
-def _run_sweep(base, out_dir, jobs, progress, mass_factors, damping_ratios, scheduler,
-               recycle_after):
-    base_yaml = dump_scenario(base)
-    results, failed, todo = {}, {}, []
-    for c in cells(mass_factors, damping_ratios):
-        metrics = stored_metrics(out_dir / c.name, dump_scenario(cell_scenario(base, c)))
-        if metrics is not None:
-            results[c] = metrics
-        else:
-            todo.append(c)
-    if todo:                                        # no longer a complete sweep
-        (out_dir / aio.COMPLETE_MARKER).unlink(missing_ok=True)
-    if progress and results:
-        print(f"[sweep] {len(results)} of {len(results) + len(todo)} cells already complete "
-              f"in {out_dir}; running the other {len(todo)}", file=sys.stderr, flush=True)
-    t0 = time.perf_counter()
-    interrupted = None
-
-    def on_result(item, value):
-        cell = item[1]
-        metrics, files, wall = value
-        store_files(out_dir / cell.name, files, {"scenario": base.name, "cell": cell.name})
-        results[cell] = metrics
-        if progress:
-            print(f"[sweep] {cell.name}: e_p_rms {_milli(metrics['e_p_rms_window'])} mm in "
-                  f"{wall:.0f} s", file=sys.stderr, flush=True)
-
-    def on_failure(item, message):
-        cell = item[1]
-        failed[cell] = message
-        if progress:
-            print(f"[sweep] {cell.name}: FAILED: {message}", file=sys.stderr, flush=True)
-
-    if todo:
-        try:
-            with DaskRunner(jobs=min(jobs, len(todo)), scheduler=scheduler,
-                            progress=progress, label="sweep",
-                            recycle_after=recycle_after) as runner:
-                runner.map(_run_cell, [(base_yaml, c) for c in todo], on_result, on_failure)
-        except RunsInterrupted as exc:
-            interrupted = exc.signal_name
-    all_cells = cells(mass_factors, damping_ratios)
-    missing = [c for c in all_cells if c not in results]
-    write_summary(results, out_dir, wall_time=time.perf_counter() - t0,
-                  mass_factors=mass_factors, damping_ratios=damping_ratios,
-                  missing=missing, failed=failed, interrupted=interrupted)
-    if interrupted:
-        raise RunsInterrupted(interrupted)
-    plot_sweep_figures(out_dir, base, mass_factors, damping_ratios,
-                       lambda c, m, z: Cell(c, m, z).name)
-    if not missing:
-        aio.write_json(out_dir / aio.COMPLETE_MARKER,
-                       {"cells": [c.name for c in all_cells]})
-    return results
+    study = Study(kind="sweep", run=_run_cell, summary=summary, noun="cells",
+                  lock_runs=True,
+                  complete_info=lambda outcome: {"cells": [it.folder for it in items]},
+                  describe=lambda m: f"e_p_rms {_milli(m['e_p_rms_window'])} mm")
+    return run_study(study, items, out_dir, jobs=jobs, scheduler=scheduler,
+                     progress=progress, recycle_after=recycle_after).results
 
 
 def summary_rows(results: dict, mass_factors=MASS_FACTORS,
