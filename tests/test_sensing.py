@@ -9,9 +9,10 @@ from apc_drake.hexarotor.rotation import quat_exp, quat_log, quat_multiply, quat
 from apc_drake.config import FtConfig, ImuConfig, MocapConfig, UkfConfig, load_scenario
 from apc_drake.sensing.estimator import UkfEstimator
 from apc_drake.sensing.ft import ForcePath, butterworth_state_space, deadband, make_butterworth
-from apc_drake.sensing.ukf import Ukf, imu_step, local, retract
+from apc_drake.sensing.ukf import Ukf, local, retract
 from apc_drake.scenarios.run import run
 from conftest import ROOT
+from ukf_reference import ReferenceUkf, estimate, imu_step
 
 FREE_FLIGHT = ROOT / "diagrams" / "free_flight_pulse.yaml"
 
@@ -237,7 +238,8 @@ def test_drake_blocks_reject_nan_and_say_so():
 
 
 def test_compiled_ukf_equals_the_numpy_reference(rng):
-    """The numba kernels of the filter against the NumPy reference, sample for sample."""
+    """The numba kernels of the filter against the NumPy reference (tests/ukf_reference.py),
+    sample for sample."""
     from apc_drake.sensing import ukf_kernels
     from apc_drake.config import GRAVITY
 
@@ -245,26 +247,26 @@ def test_compiled_ukf_equals_the_numpy_reference(rng):
     x0 = np.zeros(16)
     x0[2], x0[6] = 1.0, 1.0
     a = Ukf(UkfConfig(), ImuConfig(), MocapConfig(), x0)
-    b = Ukf(UkfConfig(), ImuConfig(), MocapConfig(), x0)
+    b = ReferenceUkf(UkfConfig(), ImuConfig(), MocapConfig(), x0)
     for k in range(300):
         gyro = rng.normal(size=3) * 0.2
         accel = np.array([0.0, 0.0, GRAVITY]) + rng.normal(size=3) * 0.3
         a.predict([(0.002, gyro, accel)])
-        b.predict([(0.002, gyro, accel)], compiled=False)
+        b.predict([(0.002, gyro, accel)])
         if k % 3 == 0:
             p = a.x[0:3] + rng.normal(size=3) * 5e-4
             q = quat_multiply(a.x[6:10], quat_exp(rng.normal(size=3) * 3e-3))
             if k == 150:
                 p = p + 1.0                       # an outlier: both gates reject it
-            assert a.update_mocap(p, q) == b.update_mocap(p, q, compiled=False)
+            assert a.update_mocap(p, q) == b.update_mocap(p, q)
     np.testing.assert_allclose(a.x, b.x, atol=1e-12)
     np.testing.assert_allclose(a.P, b.P, atol=1e-15)
     assert a.stats == b.stats and a.stats.mocap_rejected == 1
 
 
 def test_compiled_estimate_output_matches_numpy_reference():
-    """estimated_state (compiled propagation + tool transform) against imu_step and
-    tool_state in NumPy, between two ticks with a tilted, rotating, biased filter state."""
+    """estimated_state (compiled propagation + tool transform) against the NumPy
+    imu_step and tool_state of tests/ukf_reference.py, between two ticks with a tilted, rotating, biased filter state."""
     imu, mocap, ukf = ImuConfig(), MocapConfig(), UkfConfig()
     x0 = np.zeros(16)
     x0[0:3] = [0.1, -0.2, 1.0]
@@ -280,7 +282,7 @@ def test_compiled_estimate_output_matches_numpy_reference():
     block.GetInputPort("mocap_sample").FixValue(ctx, np.zeros(9))
     simulator.AdvanceTo(0.0031)          # 1.1 ms after the tick at 2 ms
     est = block.GetOutputPort("estimated_state").Eval(ctx)
-    np.testing.assert_allclose(est, block.estimate_reference(ctx), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(est, estimate(block, ctx), rtol=1e-12, atol=1e-12)
     # the output is propagated past the last tick (1.1 ms at 0.3 m/s: 0.3 mm), so the
     # comparison covers the propagation, not only the tool transform
     s = block.GetMyContextFromRoot(ctx).get_discrete_state(0).get_value()

@@ -45,7 +45,7 @@ import numpy as np
 from pydrake.systems.framework import LeafSystem
 
 from apc_drake.config import GRAVITY, ImuConfig, MocapConfig, UkfConfig
-from apc_drake.hexarotor.tool import ESTIMATED_STATE_SIZE, tool_state
+from apc_drake.hexarotor.tool import ESTIMATED_STATE_SIZE
 from apc_drake.sensing import ukf_kernels
 from apc_drake.sensing.ukf import NE, NX, Ukf
 
@@ -122,19 +122,6 @@ class UkfEstimator(LeafSystem):
         out = np.empty(ESTIMATED_STATE_SIZE)
         ukf_kernels.estimate_at(self._state(context), float(context.get_time()), self.o_BE, out)
         output.SetFromVector(out)
-
-    def estimate_reference(self, context) -> np.ndarray:
-        """``estimated_state`` computed in NumPy (:func:`ukf_kernels.imu_step` and
-        :func:`apc_drake.hexarotor.tool.tool_state`), for tests of the compiled output."""
-        s = self._state(context)
-        x = np.array(s[0:16], float)
-        gyro, accel = np.array(s[243:246], float), np.array(s[246:249], float)
-        dt = context.get_time() - s[241]
-        if dt > 0.0:
-            propagated = np.empty(NX)
-            ukf_kernels.imu_step(x, gyro, accel, float(dt), propagated)
-            x = propagated
-        return tool_state(x[0:3], x[3:6], x[6:10], gyro - x[10:13], self.o_BE)
 
 
 def initial_nominal_state(initial_position, initial_yaw_deg: float) -> np.ndarray:

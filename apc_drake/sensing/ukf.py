@@ -1,4 +1,4 @@
-"""Error-state Unscented Kalman Filter on the manifold of the body pose (plain numpy).
+"""Error-state Unscented Kalman Filter on the manifold of the body pose.
 
 Nominal state (16): ``p_WB`` (3), ``v_WB`` (3), ``q_WB`` (4, w first), gyro bias ``b_g``
 (3, rad/s), accelerometer bias ``b_a`` (3, m/s^2).  The covariance lives on the 15-d
@@ -9,8 +9,12 @@ quaternion and the attitude mean is taken in the tangent space (plain Euclidean 
 points on a quaternion would be wrong).
 
 Propagation is driven by IMU samples (gyro and specific force in B); updates use motion
-capture position and attitude.  Drake systems wrap this in
-:class:`apc_drake.sensing.estimator.UkfEstimator`.
+capture position and attitude.  The filter's algebra is compiled
+(:mod:`apc_drake.sensing.ukf_kernels`); :class:`Ukf` holds its weights and noise from
+the configuration and drives the kernels sample by sample.  Drake systems use it
+through :class:`apc_drake.sensing.estimator.UkfEstimator`.  :func:`retract` and
+:func:`local` are the manifold operations in NumPy, for the metrics that measure an
+estimate's error (the tests hold a NumPy reference filter that checks the kernels).
 """
 
 from __future__ import annotations
@@ -19,13 +23,12 @@ import dataclasses as dc
 
 import numpy as np
 
-from apc_drake.config import GRAVITY, ImuConfig, MocapConfig, UkfConfig
-from apc_drake.hexarotor.rotation import quat_exp, quat_log, quat_multiply, quat_to_rotation
+from apc_drake.config import ImuConfig, MocapConfig, UkfConfig
+from apc_drake.hexarotor.rotation import quat_exp, quat_log, quat_multiply
 from apc_drake.sensing import ukf_kernels
 
 NX = 16
 NE = 15
-G_W = np.array([0.0, 0.0, -GRAVITY])
 
 
 class E:
@@ -58,20 +61,6 @@ def local(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     d[..., E.th] = quat_log(quat_multiply(conj, y[..., 6:10]))
     d[..., 9:15] = y[..., 10:16] - x[..., 10:16]
     return d
-
-
-def imu_step(X: np.ndarray, gyro: np.ndarray, accel: np.ndarray, dt: float) -> np.ndarray:
-    """Strapdown propagation of nominal states (n,16) over one IMU sample."""
-    w = gyro - X[:, 10:13]
-    a_B = accel - X[:, 13:16]
-    R = quat_to_rotation(X[:, 6:10])
-    a_W = np.einsum("nij,nj->ni", R, a_B) + G_W
-    out = X.copy()
-    out[:, 0:3] += X[:, 3:6] * dt + 0.5 * a_W * dt * dt
-    out[:, 3:6] += a_W * dt
-    q = quat_multiply(X[:, 6:10], quat_exp(w * dt))
-    out[:, 6:10] = q / np.linalg.norm(q, axis=1, keepdims=True)
-    return out
 
 
 @dc.dataclass
@@ -127,22 +116,11 @@ class Ukf:
                                      np.full(3, np.deg2rad(mocap.attitude_noise) ** 2)])
         self.stats = UkfStats()
 
-    def _sigma_offsets(self) -> np.ndarray:
-        P = 0.5 * (self.P + self.P.T)
-        try:
-            L = np.linalg.cholesky(P)
-        except np.linalg.LinAlgError:
-            w, V = np.linalg.eigh(P)
-            L = V * np.sqrt(np.maximum(w, 1e-12))
-        D = self._scale * L.T           # rows: sigma directions
-        return np.vstack([np.zeros(NE), D, -D])
-
-    def predict(self, samples, compiled: bool = True) -> int:
+    def predict(self, samples) -> int:
         """Propagate through IMU samples ``[(dt, gyro (3), accel (3)), ...]`` in order, one
-        unscented transform per sample (the compiled kernel of
-        :mod:`apc_drake.sensing.ukf_kernels`, or with ``compiled=False`` the NumPy
-        reference).  Non-finite samples are skipped (counted in ``stats.imu_rejected``);
-        returns the number used."""
+        unscented transform per sample (:func:`ukf_kernels.ukf_predict`).  Non-finite
+        samples are skipped (counted in ``stats.imu_rejected``); returns the number
+        used."""
         used = 0
         for dt, gyro, accel in samples:
             gyro = np.array(gyro, float)      # fresh C-ordered copies for the kernels
@@ -151,64 +129,24 @@ class Ukf:
                     and np.all(np.isfinite(accel))):
                 self.stats.imu_rejected += 1
                 continue
-            if compiled:
-                self.x, self.P = ukf_kernels.ukf_predict(np.array(self.x, float),
-                                                         np.array(self.P, float), gyro, accel,
-                                                         float(dt), self.wm, self.wc,
-                                                         float(self._scale), self._q_rates)
-            else:
-                self._predict_reference(dt, gyro, accel)
+            self.x, self.P = ukf_kernels.ukf_predict(np.array(self.x, float),
+                                                     np.array(self.P, float), gyro, accel,
+                                                     float(dt), self.wm, self.wc,
+                                                     float(self._scale), self._q_rates)
             used += 1
         return used
 
-    def _predict_reference(self, dt, gyro, accel) -> None:
-        Xs = retract(self.x[None, :], self._sigma_offsets())
-        Xs = imu_step(Xs, gyro, accel, dt)
-        d = local(Xs[0:1], Xs)
-        mean = self.wm @ d
-        self.x = retract(Xs[0], mean)
-        dev = d - mean
-        self.P = (dev.T * self.wc) @ dev + np.diag(self._q_rates * dt)
-
-    def update_mocap(self, p_meas: np.ndarray, q_meas: np.ndarray,
-                     compiled: bool = True) -> bool:
-        """Fuse one motion-capture sample (p_WB, q_WB).  Rejects non-finite or outlying
-        samples (counted) and returns whether the sample was used."""
-        p_meas = np.array(p_meas, float)
-        q_meas = np.array(q_meas, float)
-        if compiled:
-            self.x, self.P, code = ukf_kernels.ukf_update(
-                np.array(self.x, float), np.array(self.P, float), p_meas, q_meas, self.wm,
-                self.wc, float(self._scale),
-                self.R_mocap, float(self.GATE))
-            used = code == 1
-        else:
-            used = self._update_reference(p_meas, q_meas)
+    def update_mocap(self, p_meas: np.ndarray, q_meas: np.ndarray) -> bool:
+        """Fuse one motion-capture sample (p_WB, q_WB) (:func:`ukf_kernels.ukf_update`).
+        Rejects non-finite or outlying samples (counted) and returns whether the sample
+        was used."""
+        self.x, self.P, code = ukf_kernels.ukf_update(
+            np.array(self.x, float), np.array(self.P, float), np.array(p_meas, float),
+            np.array(q_meas, float), self.wm, self.wc, float(self._scale), self.R_mocap,
+            float(self.GATE))
+        used = code == 1
         if used:
             self.stats.mocap_updates += 1
         else:
             self.stats.mocap_rejected += 1
         return used
-
-    def _update_reference(self, p_meas, q_meas) -> bool:
-        if not (np.all(np.isfinite(p_meas)) and np.all(np.isfinite(q_meas))
-                and np.linalg.norm(q_meas) > 0.5):
-            return False
-        q_meas = q_meas / np.linalg.norm(q_meas)
-        D = self._sigma_offsets()
-        Xs = retract(self.x[None, :], D)
-        conj = self.x[6:10] * np.array([1.0, -1.0, -1.0, -1.0])
-        Z = np.hstack([Xs[:, 0:3], quat_log(quat_multiply(conj, Xs[:, 6:10]))])
-        z_mean = self.wm @ Z
-        dz = Z - z_mean
-        S = (dz.T * self.wc) @ dz + self.R_mocap
-        C = (D.T * self.wc) @ dz
-        nu = np.r_[p_meas, quat_log(quat_multiply(conj, q_meas))] - z_mean
-        Sinv_nu = np.linalg.solve(S, nu)
-        if not float(nu @ Sinv_nu) <= self.GATE:
-            return False
-        K = np.linalg.solve(S, C.T).T
-        self.x = retract(self.x, K @ nu)
-        self.P = self.P - K @ S @ K.T
-        self.P = 0.5 * (self.P + self.P.T)
-        return True

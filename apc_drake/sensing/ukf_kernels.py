@@ -1,7 +1,7 @@
 """Compiled (numba) kernels of the error-state UKF of :mod:`apc_drake.sensing.ukf`.
 
-The same algebra as the NumPy reference in :mod:`apc_drake.sensing.ukf` (the tests
-check that both agree to rounding): sigma points drawn in the 15-d error space and
+The tests check them against a NumPy reference filter written from the same equations
+(``tests/ukf_reference.py``), to rounding: sigma points drawn in the 15-d error space and
 retracted onto the pose manifold, strapdown propagation through one IMU sample, the
 attitude mean taken in the tangent space, the motion-capture update with a chi-square
 gate.  Quaternions are Hamilton, w first; attitude errors act on the body side.
