@@ -132,7 +132,8 @@ def run_study(study: Study, items: list[RunItem], out_dir, jobs: int = 2,
     per run to do) or the cluster at ``scheduler``; ``recycle_after``: see
     :class:`apc_drake.studies.runner.DaskRunner`."""
     items = list(items)
-    if len({it.key for it in items}) != len(items) or len({it.folder for it in items}) != len(items):
+    if len(items) != len({it.key for it in items}) or len(items) != len({it.folder
+                                                                        for it in items}):
         raise ValueError(f"{study.kind}: two runs share a key or a folder")
     with aio.study_folder(out_dir, study.kind, study.container) as out_dir:
         runs = Path(out_dir) / study.container if study.container else Path(out_dir)
