@@ -198,9 +198,10 @@ def test_editing_the_sdf_changes_the_plant(tmp_path, monkeypatch):
     assert hx.plant.CalcTotalMass(hx.plant.CreateDefaultContext()) == pytest.approx(3.1)
 
 
-def _run_actuator(robot, commands, period=1e-3):
-    """Thrust after each periodic update, one command per update."""
-    act = RotorActuators(robot, period)
+def _run_actuator(robot, commands, period=1e-3, act=None):
+    """Thrust after each periodic update, one command per update (of ``act``, by default
+    a RotorActuators)."""
+    act = RotorActuators(robot, period) if act is None else act
     simulator = Simulator(act)
     context = simulator.get_mutable_context()
     out = []
@@ -235,27 +236,25 @@ def test_actuator_matches_analytic_ramp_and_holds_on_nan():
     np.testing.assert_allclose(held[-1], hover_thrusts(robot))
 
 
-def test_primitive_actuators_equal_the_leaf_system(rng):
-    """The Drake-primitive actuators (constant rate bounds) and RotorActuators give the
-    same thrusts under random commands that hit every limit."""
+@pytest.mark.parametrize("steps", [1, 3])
+def test_delayed_actuators_match_the_shifted_analytic_ramp_and_hold_on_nan(steps):
+    """With a control-path delay of ``steps`` periods (Drake's DiscreteTimeDelay in
+    front of RotorActuators) a held command ramps the thrust from ``steps`` periods later
+    on: before it the thrust holds at hover (zero rate); a non-finite command, delayed
+    like any other, then holds the thrust it reached."""
     from apc_drake.hexarotor.plant import make_rotor_actuators
-    robot = RobotConfig()
-    # long pushes each way (0.5 s at up to 25 N/s: from hover to both thrust limits)
-    blocks = [np.tile(rng.uniform(-60, 60, 6) * sign, (500, 1)) for sign in (1, -1, 1, -1)]
-    commands = np.vstack(blocks + [rng.uniform(-60, 60, size=(500, 6))])
-    leaf = _run_actuator(robot, commands)
-    prim = make_rotor_actuators(robot, 1e-3)
-    assert not isinstance(prim, RotorActuators)
-    simulator = Simulator(prim)
-    context = simulator.get_mutable_context()
-    out = []
-    for k, u in enumerate(commands):
-        prim.get_input_port().FixValue(context, u)
-        simulator.AdvanceTo((k + 0.5) * 1e-3)
-        out.append(prim.get_output_port().Eval(context).copy())
-    np.testing.assert_allclose(np.array(out), leaf, atol=1e-12)
-    model = RobotModel.from_config(robot)
-    assert np.any(np.isclose(leaf, model.thrust_min)) and np.any(np.isclose(leaf, model.thrust_max))
+
+    robot, period = RobotConfig(), 1e-3
+    u = np.array([10.0, -10.0, 5.0, -5.0, 20.0, -15.0])
+    block = make_rotor_actuators(robot, period, delay_steps=steps)
+    assert not isinstance(block, RotorActuators)           # a Diagram with the delay
+    commands = [u] * 50 + [np.full(6, np.nan)] * 20
+    gammas = _run_actuator(robot, commands, period, block)
+    t = period * np.arange(1, 71)                         # after the update at (k - 1) T
+    active = np.clip(t - steps * period, 0.0, 50 * period)  # NaN from (50 + steps) T: hold
+    expected = hover_thrusts(robot)[None, :] + active[:, None] * u[None, :]
+    np.testing.assert_allclose(gammas, expected, atol=1e-12)
+    assert np.all(gammas[:steps] == hover_thrusts(robot))
 
 
 def test_rotor_lag_step_response_is_first_order():

@@ -7,8 +7,10 @@
   the wall is enabled, ``models/wall.sdf`` welded to the world with its face at
   ``x = wall.face_x``;
 * Drake's ``Propeller`` system for the six tilted rotors (command = thrust in N);
-* :class:`RotorActuators`, which integrates the commanded thrust rates into thrusts with
-  both the thrust and the thrust-rate limits enforced;
+* the rotor actuators (:func:`make_rotor_actuators`): :class:`RotorActuators`, which
+  integrates the commanded thrust rates into thrusts with both the thrust and the
+  thrust-rate limits enforced, behind a Drake ``DiscreteTimeDelay`` for the control-path
+  latency;
 * :class:`ToolForceApplier`, which turns a 3-vector force at the tool tip E (in W) into
   an ``ExternallyAppliedSpatialForce``;
 * :class:`FtSensorWrench`, which reads the ``ft_sensor`` joint reaction.
@@ -36,9 +38,7 @@ from pydrake.multibody.plant import (AddMultibodyPlant, ExternallyAppliedSpatial
                                      ExternallyAppliedSpatialForceMultiplexer,
                                      MultibodyPlantConfig, Propeller)
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
-from pydrake.systems.primitives import (Adder, ConstantVectorSource, Gain, LinearSystem,
-                                        Saturation,
-                                        ZeroOrderHold)
+from pydrake.systems.primitives import DiscreteTimeDelay, LinearSystem
 
 from apc_drake.config import ConfigError, RobotConfig, WallConfig
 from apc_drake.hexarotor.allocation import NUM_ROTORS, RobotModel, propeller_infos
@@ -143,40 +143,32 @@ class RotorActuators(LeafSystem):
         - thrust
 
     ``thrust_rate_command`` (6, N/s) is sampled every ``period`` seconds; each rate is
-    clamped to the bounds of :meth:`RobotModel.thrust_rate_bounds` at the current thrust,
-    the thrust is advanced by ``period * rate`` (exact for a held command) and clamped to
+    clamped to the bounds of :meth:`RobotModel.thrust_rate_bounds` at the current thrust
+    (constant, or thrust-dependent with rotor acceleration limits), the thrust is
+    advanced by ``period * rate`` (exact for a held command) and clamped to
     [thrust_min, thrust_max].  ``thrust`` (6, N) is the discrete state; it starts at the
-    hover thrusts (or ``initial_thrust``).  A non-finite command entry is treated as zero
-    rate for that rotor (hold the thrust).  With ``delay_steps`` a command acts that many
-    periods after it arrives (the control-path latency; zero-rate commands before).
+    hover thrusts (or ``initial_thrust``).
+
+    Non-finite commands: a NaN or infinite entry is zero rate for that rotor (its
+    thrust is held), so a broken command never reaches the propellers; the thrust
+    stays finite and within its limits whatever the command.
     """
 
-    def __init__(self, robot: RobotConfig | RobotModel, period: float, initial_thrust=None,
-                 delay_steps: int = 0):
+    def __init__(self, robot: RobotConfig | RobotModel, period: float, initial_thrust=None):
         super().__init__()
         model = robot if isinstance(robot, RobotModel) else RobotModel.from_config(robot)
         self._robot = model
         self._period = float(period)
-        self._delay = int(delay_steps)
         gamma0 = model.hover_thrust if initial_thrust is None else np.asarray(initial_thrust)
         self.DeclareVectorInputPort("thrust_rate_command", NUM_ROTORS)
         self._gamma = self.DeclareDiscreteState(np.clip(gamma0, model.thrust_min,
                                                         model.thrust_max))
-        if self._delay:
-            # commands received but not yet acting, oldest first
-            self._pending = self.DeclareDiscreteState(np.zeros(NUM_ROTORS * self._delay))
         self.DeclarePeriodicDiscreteUpdateEvent(self._period, 0.0, self._update)
         self.DeclareStateOutputPort("thrust", self._gamma)
 
     def _update(self, context, discrete_state):
         gamma = context.get_discrete_state(self._gamma).get_value()
         u = np.array(self.get_input_port(0).Eval(context), dtype=float)
-        if self._delay:
-            pending = context.get_discrete_state(self._pending).get_value().reshape(
-                self._delay, NUM_ROTORS)
-            discrete_state.get_mutable_vector(self._pending).SetFromVector(
-                np.vstack([pending[1:], u]).ravel())
-            u = pending[0].copy()
         u[~np.isfinite(u)] = 0.0
         lo, hi = self._robot.thrust_rate_bounds(gamma)
         u = np.clip(u, lo, hi)
@@ -187,42 +179,24 @@ class RotorActuators(LeafSystem):
 
 def make_rotor_actuators(robot: RobotConfig | RobotModel, period: float, initial_thrust=None,
                          delay_steps: int = 0):
-    """The rotor actuators.  With constant thrust-rate bounds and no delay, the same update
-    as :class:`RotorActuators`, ``gamma+ = clip(gamma + period clip(u, lo, hi), g_min,
-    g_max)``, built from Drake primitives (a ``ZeroOrderHold`` holding the thrust offset
-    from its initial value, ``Saturation``, ``Gain``, ``Adder``) so that no Python runs at
-    the plant rate; otherwise (thrust-dependent bounds from rotor acceleration limits, or
-    a control-path delay) the :class:`RotorActuators` LeafSystem.  A non-finite command
-    reaches the thrust in the primitive version (the run monitor then reports a
-    non-finite state); the controllers never send one.  Ports as :class:`RotorActuators`."""
-    model = robot if isinstance(robot, RobotModel) else RobotModel.from_config(robot)
-    if model.config.rotor_acceleration_limits or delay_steps:
-        return RotorActuators(model, period, initial_thrust, delay_steps)
-    gamma0 = np.clip(model.hover_thrust if initial_thrust is None else
-                     np.asarray(initial_thrust, float), model.thrust_min, model.thrust_max)
-    lo, hi = (np.full(NUM_ROTORS, float(v)) for v in model.config.thrust_rate_limits)
+    """The rotor-actuator block: :class:`RotorActuators`, and with ``delay_steps`` > 0 a
+    Drake ``DiscreteTimeDelay`` of that many periods in front of it (the control-path
+    latency: a command sampled at ``t`` acts from ``t + delay_steps * period``; zero
+    rate, so the initial thrust held, before the first one arrives), as a Diagram
+    ``rotor_actuators``.  Ports as :class:`RotorActuators`."""
+    actuators = RotorActuators(robot, period, initial_thrust)
+    if not delay_steps:
+        return actuators
     builder = DiagramBuilder()
-    held = builder.AddNamedSystem("thrust_offset", ZeroOrderHold(period, NUM_ROTORS))
-    initial = builder.AddNamedSystem("initial_thrust", ConstantVectorSource(gamma0))
-    negated = builder.AddNamedSystem("minus_initial_thrust", ConstantVectorSource(-gamma0))
-    thrust = builder.AddNamedSystem("thrust", Adder(2, NUM_ROTORS))
-    builder.Connect(held.get_output_port(), thrust.get_input_port(0))
-    builder.Connect(initial.get_output_port(), thrust.get_input_port(1))
-    rate = builder.AddNamedSystem("rate_limits", Saturation(lo, hi))
-    builder.ExportInput(rate.get_input_port(), "thrust_rate_command")
-    step = builder.AddNamedSystem("step", Gain(float(period), NUM_ROTORS))
-    builder.Connect(rate.get_output_port(), step.get_input_port())
-    advanced = builder.AddNamedSystem("advanced", Adder(2, NUM_ROTORS))
-    builder.Connect(thrust.get_output_port(), advanced.get_input_port(0))
-    builder.Connect(step.get_output_port(), advanced.get_input_port(1))
-    limits = builder.AddNamedSystem("thrust_limits", Saturation(
-        np.full(NUM_ROTORS, model.thrust_min), np.full(NUM_ROTORS, model.thrust_max)))
-    builder.Connect(advanced.get_output_port(), limits.get_input_port())
-    offset = builder.AddNamedSystem("next_offset", Adder(2, NUM_ROTORS))
-    builder.Connect(limits.get_output_port(), offset.get_input_port(0))
-    builder.Connect(negated.get_output_port(), offset.get_input_port(1))
-    builder.Connect(offset.get_output_port(), held.get_input_port())
-    builder.ExportOutput(thrust.get_output_port(), "thrust")
+    # DiscreteTimeDelay(period, n) outputs after its update at t the sample it took at
+    # t - n period; RotorActuators, updated at the same instants, reads the output of the
+    # previous period: one period more, so n = delay_steps - 1
+    delay = builder.AddNamedSystem("command_delay", DiscreteTimeDelay(
+        float(period), int(delay_steps) - 1, NUM_ROTORS))
+    builder.AddNamedSystem("actuators", actuators)
+    builder.Connect(delay.get_output_port(), actuators.get_input_port())
+    builder.ExportInput(delay.get_input_port(), "thrust_rate_command")
+    builder.ExportOutput(actuators.get_output_port(), "thrust")
     diagram = builder.Build()
     diagram.set_name("rotor_actuators")
     return diagram
@@ -309,7 +283,7 @@ class HexarotorPlant:
     tool_tip: object
     ft_joint: object
     propeller: Propeller
-    actuators: object        # RotorActuators or its Drake-primitive equivalent
+    actuators: object        # make_rotor_actuators: RotorActuators, or with a delay a Diagram
     force_applier: ToolForceApplier
     ft_wrench: FtSensorWrench
     model: RobotModel
