@@ -164,10 +164,21 @@ def test_free_flight_pac_follows_ideal_impedance_better_than_sota():
 
 
 def test_diagram_renders_with_named_blocks():
+    """The named blocks are nodes of the rendered diagram: each node's label carries
+    ``name=<system name>`` on a line of its own, so a port called ``reference`` (the
+    controller's input, the source's output) or a logger ``log_reference`` does not
+    count as the block."""
+    import re
+
     scenario = load_scenario(DIAGRAMS[0].parent / "free_flight_pulse.yaml")
-    dot = build_closed_loop(scenario).diagram.GetGraphvizString(max_depth=1)
+    diagram = build_closed_loop(scenario).diagram
+    dot = diagram.GetGraphvizString(max_depth=1)
+    nodes = re.findall(r"^name=([^\s<]+)$", dot, flags=re.MULTILINE)
+    assert nodes[0] == diagram.get_name()                  # the diagram, then its blocks
+    blocks = set(nodes[1:])
+    assert blocks == {s.get_name() for s in diagram.GetSystems()}
     for block in ("controller", "station", "reference", "ideal_impedance", "external_force"):
-        assert block in dot, block
+        assert block in blocks, (block, sorted(blocks))
 
 
 def test_pac_impedance_state_is_aligned_with_the_ideal_impedance():
