@@ -82,4 +82,4 @@ def test_grid_runs_every_cell_for_both_controllers_and_resumes(tmp_path):
     page = (out / "report.md").read_text().splitlines()
     grid = (out / "grid.md").read_text().splitlines()
     assert page[0] == grid[0] and page[2].startswith("Produced by apc_drake")
-    assert page[4:] == grid[1:]
+    assert page[3:] == grid[1:]
