@@ -135,6 +135,58 @@ class RobotConfig:
 
 
 @dc.dataclass
+class RotationalImpedanceConfig:
+    """Desired rotational mass-spring-damper about the tool frame E's axes, diagonal:
+    ``Jbar theta_ddot + D theta_dot + K theta = tau_E``, with ``tau_E`` the measured torque
+    of the environment on the tool tip about E, in E, and ``theta`` the rotation vector of
+    the commanded attitude away from the reference, in E: the reference attitude becomes
+    ``q_r ⊗ exp(theta / 2)`` (see ``docs/rotational_impedance.md``).  E is aligned with the
+    body frame B, so these are the body axes; the tool tip E is the point the rotation is
+    about (the NMPC tracks the tip's position).
+
+    Either give ``inertia``, ``damping``, ``stiffness`` directly (3 entries each), or
+    leave them empty and give ``apparent_inertia``, ``natural_frequency`` and
+    ``damping_ratio`` (the analogue of eq. 11: k = Jbar w_n^2, d = 2 zeta sqrt(k Jbar)).
+    Off by default: the attitude is then tracked and a torque on the tool is a
+    disturbance, as in the paper."""
+
+    enabled: bool = False
+    """Shape the response to the tool torque (PAC's prediction, the baseline's admittance
+    filter)."""
+    inertia: list[float] = ranged([0.5, 0.5, 0.5], 1e-4, 1e3, "kg m^2")
+    """Jbar diagonal (kg m^2), about E's axes.  The default is near the robot's inertia
+    about E for pitch and yaw (0.115 + 2.8 * 0.4^2 = 0.56 kg m^2)."""
+    damping: list[float] = ranged([2.0, 2.0, 2.0], 1e-4, 1e4, "N m s/rad")
+    """D diagonal (N m s/rad)."""
+    stiffness: list[float] = ranged([2.0, 2.0, 2.0], 1e-4, 1e5, "N m/rad")
+    """K diagonal (N m/rad); with the defaults w_n = 2 rad/s, critically damped."""
+    apparent_inertia: float = ranged(0.0, 1e-4, 1e3, "kg m^2", zero_unused=True)
+    """Jbar (kg m^2) of the design form; used only when ``inertia`` is empty."""
+    natural_frequency: float = ranged(2.0, 1e-3, 1e3, "rad/s")
+    """w_n (rad/s) of the design form."""
+    damping_ratio: float = ranged(1.0, 1e-3, 100.0, "-")
+    """zeta (-) of the design form."""
+
+    @staticmethod
+    def from_design(apparent_inertia: float, natural_frequency: float,
+                    damping_ratio: float, enabled: bool = True) -> "RotationalImpedanceConfig":
+        """A rotational impedance given by its design parameters."""
+        return RotationalImpedanceConfig(enabled=enabled, inertia=[], damping=[],
+                                         stiffness=[], apparent_inertia=apparent_inertia,
+                                         natural_frequency=natural_frequency,
+                                         damping_ratio=damping_ratio)
+
+    def diagonals(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(Jbar, D, K), each of length 3: as given, or from the design form."""
+        if self.inertia:
+            return (np.array(self.inertia, float), np.array(self.damping, float),
+                    np.array(self.stiffness, float))
+        J, wn, zeta = self.apparent_inertia, self.natural_frequency, self.damping_ratio
+        k = J * wn ** 2
+        return np.full(3, float(J)), np.full(3, 2.0 * zeta * math.sqrt(k * J)), np.full(3, k)
+
+
+@dc.dataclass
 class ImpedanceConfig:
     """Desired translational mass-spring-damper (eq. 5), diagonal, in world axes.
 
@@ -156,6 +208,9 @@ class ImpedanceConfig:
     """w_n (rad/s) for eq. 11."""
     damping_ratio: float = ranged(1.0, 1e-3, 100.0, "-")
     """zeta (-) for eq. 11."""
+    rotational: RotationalImpedanceConfig = dc.field(
+        default_factory=RotationalImpedanceConfig)
+    """The rotational impedance about the tool frame (off by default)."""
 
     @staticmethod
     def from_design(apparent_mass: float, natural_frequency: float,
@@ -165,6 +220,10 @@ class ImpedanceConfig:
                                apparent_mass=apparent_mass,
                                natural_frequency=natural_frequency,
                                damping_ratio=damping_ratio)
+
+    def rotational_enabled(self) -> bool:
+        """Whether the rotational impedance is on."""
+        return bool(self.rotational.enabled)
 
 
 @dc.dataclass
@@ -246,6 +305,9 @@ class ExternalForceConfig:
     enabled: bool = False
     force: list[float] = dc.field(default_factory=lambda: [-4.0, 0.0, 0.0])
     """N, in W."""
+    torque: list[float] = ranged([0.0, 0.0, 0.0], 0.0, 100.0, "N m", magnitude=True)
+    """A torque on the tool tip about E, in E (N m), applied with the force, over the same
+    interval; zero by default."""
     start: float = 5.0
     end: float = 20.0
 
@@ -391,6 +453,13 @@ class FtConfig:
     """Butterworth order."""
     deadband: float = ranged(0.2, 0.0, 10.0, "N")
     """Deadband half-width per axis after the filter (N)."""
+    torque_deadband: float = ranged(0.02, 0.0, 1.0, "N m")
+    """Deadband half-width per axis of the measured torque after the filter (N m; four
+    times the default ``torque_noise``, as the force's 0.2 N is four times its noise)."""
+    tool_com: list[float] = ranged([-0.015, 0.0, 0.0], 0.0, 1.0, "m", magnitude=True)
+    """Centre of mass of the tool tip beyond the sensor, from E, in E (m; the SDF's
+    ``tool_tip`` inertial pose): the moment of its weight about E is removed from the
+    measured torque."""
     latency: float = ranged(0.0, 0.0, 1.0, "s")
     """Time from a sample to its reading at the signal chain (s; a whole number of
     sample periods): the sensor's internal filtering and its bus.  0 by default: the
@@ -780,6 +849,16 @@ def validate(s: Scenario) -> Scenario:
     else:
         for name in ("apparent_mass", "natural_frequency", "damping_ratio"):
             _positive(f"impedance.{name}", getattr(imp, name))
+    rot = imp.rotational
+    if rot.inertia or rot.damping or rot.stiffness:
+        for name in ("inertia", "damping", "stiffness"):
+            _length(f"impedance.rotational.{name}", getattr(rot, name), 3)
+            _positive(f"impedance.rotational.{name}", getattr(rot, name))
+    else:
+        for name in ("apparent_inertia", "natural_frequency", "damping_ratio"):
+            _positive(f"impedance.rotational.{name}", getattr(rot, name))
+    _length("external_force.torque", s.external_force.torque, 3)
+    _length("sensors.ft.tool_com", s.sensors.ft.tool_com, 3)
 
     n = s.nmpc
     _positive("nmpc.horizon", n.horizon)

@@ -28,6 +28,7 @@ from apc_drake.hexarotor.allocation import RobotModel
 from apc_drake.hexarotor.model import CHI, NU, X, ModelParams, impedance_matrices
 from apc_drake.nmpc.models import hexarotor as hexarotor_model
 from apc_drake.nmpc.models import pac as pac_model
+from apc_drake.nmpc.models import rotational as rotational_model
 from apc_drake.nmpc.models import tracking as tracking_model
 
 
@@ -56,19 +57,39 @@ def hover_reference(p_WE, num_nodes: int, q_WB=(1.0, 0.0, 0.0, 0.0)) -> np.ndarr
     return ref
 
 
-def model_parameters(P: ModelParams, use_impedance: bool) -> np.ndarray:
+def model_parameters(P: ModelParams, use_impedance: bool, rotational=None) -> np.ndarray:
     """The parameter vector of the PAC (``use_impedance``) or tracking prediction model
-    (:mod:`apc_drake.nmpc.models`) from the model's parameters."""
+    (:mod:`apc_drake.nmpc.models`) from the model's parameters; with ``rotational``, the
+    (Jbar, D, K) diagonals of the rotational impedance, PAC's appends those of
+    :mod:`apc_drake.nmpc.models.rotational`."""
     p = hexarotor_model.parameter_vector(P)
     if use_impedance:
         p = np.concatenate((p, P.K / P.M, P.D / P.M, 1.0 / P.M))
+        if rotational is not None:
+            J, D, K = rotational
+            p = np.concatenate((p, K / J, D / J, 1.0 / J))
     return np.ascontiguousarray(p)
+
+
+def _mass_spring_damper(M, D, K):
+    """(A (6x6), B (6x3)) of ``y_ddot = M^-1 (u - D y_dot - K y)``, state [y, y_dot]."""
+    A = np.zeros((6, 6))
+    A[0:3, 3:6] = np.eye(3)
+    A[3:6, 0:3] = np.diag(-K / M)
+    A[3:6, 3:6] = np.diag(-D / M)
+    B = np.zeros((6, 3))
+    B[3:6, :] = np.diag(1.0 / M)
+    return A, B
 
 
 class OcpModel:
     """Discrete dynamics, residuals and bounds of the NMPC of eq. 6-8.
 
-    Attributes ``nx`` (22 or 28), ``N``, ``h``, and the 18 diagonal weights ``weights``.
+    Attributes ``nx`` (22 or 28; with ``impedance.rotational.enabled`` 25 or 37, see
+    :mod:`apc_drake.nmpc.models.rotational`), ``N``, ``h``, and the 18 diagonal weights
+    ``weights``.  ``robot_size``: the entries of the state the controller measures (22, or
+    25 with the held torque); ``chi``: the impedance state's slice (6 or 12 entries),
+    driven by the held entries ``held`` (f, or [f, tau]) through (Phi, Gamma).
     """
 
     def __init__(self, robot: RobotConfig, nmpc: NmpcConfig,
@@ -79,9 +100,16 @@ class OcpModel:
         self.P = ModelParams.from_config(self.robot, impedance)
         self.N = int(nmpc.num_intervals)
         self.h = float(nmpc.interval)
-        self.nx = X.size + (CHI.size if self.use_impedance else 0)
+        self.rotational = bool(impedance is not None and impedance.rotational.enabled)
+        self.robot_size = rotational_model.ROBOT_SIZE if self.rotational else X.size
+        self.chi_size = rotational_model.CHI_SIZE if self.rotational else CHI.size
+        self.held = (np.r_[np.arange(X.f.start, X.f.stop), np.arange(
+            rotational_model.TAU.start, rotational_model.TAU.stop)] if self.rotational
+            else np.arange(X.f.start, X.f.stop))
+        self.nx = self.robot_size + (self.chi_size if self.use_impedance else 0)
         self.nu = NU
-        self.chi = slice(X.size, X.size + CHI.size)  # only meaningful with impedance
+        # only meaningful with impedance
+        self.chi = slice(self.robot_size, self.robot_size + self.chi_size)
         w = nmpc
         self.weights = np.repeat([w.weight_position, w.weight_velocity, w.weight_acceleration,
                                   w.weight_attitude, w.weight_angular_velocity,
@@ -90,15 +118,25 @@ class OcpModel:
         # Impedance ODE (eq. 5) chi_dot = A chi + B f: one RK4 step of the linear ODE is
         # exactly chi+ = Phi chi + Gamma f.
         A, B = impedance_matrices(self.P)
+        self.rotational_diagonals = None
+        if self.rotational:
+            # [delta, delta_dot, theta, theta_dot] driven by [f, tau]: block diagonal
+            self.rotational_diagonals = impedance.rotational.diagonals()
+            A_r, B_r = _mass_spring_damper(*self.rotational_diagonals)
+            A, B = scipy.linalg.block_diag(A, A_r), scipy.linalg.block_diag(B, B_r)
         self.A_chi, self.B_chi = A, B
         hA = self.h * A
-        I6 = np.eye(6)
+        I6 = np.eye(self.chi_size)
         self.Phi = I6 + hA + hA @ hA / 2 + hA @ hA @ hA / 6 + hA @ hA @ hA @ hA / 24
         self.Gamma = self.h * (I6 + hA / 2 + hA @ hA / 6 + hA @ hA @ hA / 24) @ B
         # the prediction model, its derivatives generated (apc_drake.nmpc.models)
-        self.model = (pac_model if self.use_impedance else tracking_model).compiled(
-            tuple(self.active_rows))
-        self.params = model_parameters(self.P, self.use_impedance)
+        rows = tuple(self.active_rows)
+        if self.rotational:
+            self.model = (rotational_model.pac_compiled if self.use_impedance
+                          else rotational_model.tracking_compiled)(rows)
+        else:
+            self.model = (pac_model if self.use_impedance else tracking_model).compiled(rows)
+        self.params = model_parameters(self.P, self.use_impedance, self.rotational_diagonals)
 
     # ------------------------------------------------------------------ dynamics
     def step(self, Xs: np.ndarray, Us: np.ndarray, h: float | None = None) -> np.ndarray:
@@ -120,7 +158,7 @@ class OcpModel:
         B = np.zeros((N, nx, NU))
         if self.use_impedance:
             A[:, self.chi, self.chi] = self.Phi
-            A[:, self.chi, X.f] = self.Gamma
+            A[:, self.chi, self.held] = self.Gamma
         return np.empty((N, nx)), A, B
 
     def step_and_jacobians(self, Xs: np.ndarray, Us: np.ndarray, out=None):
@@ -175,9 +213,11 @@ class OcpModel:
         return self.robot.thrust_rate_bounds(gammas)
 
     def impedance_transition(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        """Exact (Phi, Gamma) of eq. 5 over ``dt`` (held force): chi(t+dt) = Phi chi + Gamma f."""
-        M = np.zeros((9, 9))
-        M[:6, :6] = self.A_chi
-        M[:6, 6:] = self.B_chi
+        """Exact (Phi, Gamma) of eq. 5 over ``dt`` (held force): chi(t+dt) = Phi chi + Gamma f
+        (with the rotational impedance: chi of 12, driven by [f, tau])."""
+        n, m = self.B_chi.shape
+        M = np.zeros((n + m, n + m))
+        M[:n, :n] = self.A_chi
+        M[:n, n:] = self.B_chi
         E = scipy.linalg.expm(M * dt)
-        return E[:6, :6], E[:6, 6:]
+        return E[:n, :n], E[:n, n:]

@@ -44,11 +44,15 @@ def skew(v) -> sp.Matrix:
     return sp.Matrix([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
 
 
-def robot():
+def robot(torque: bool = False):
     """Symbols and equations of the robot: a dict with ``x`` (22), ``u`` (6), ``p``
     (the parameters), ``xdot`` (eq. 2-4) and the accelerations ``a`` (pddot, W) and
-    ``w_dot`` (B) the residuals use."""
-    x, u = _symbols("x", 22), _symbols("u", 6)
+    ``w_dot`` (B) the residuals use.
+
+    With ``torque`` the state has 25 entries: the contact torque on the tool tip about E,
+    in E, ``tau`` (x[22:25]), held over the horizon like f (eq. 4), acts on the body in
+    eq. 2b (a pure couple; E is aligned with B)."""
+    x, u = _symbols("x", 25 if torque else 22), _symbols("u", 6)
     p = _symbols("p", sum(n for _, n in PARAMETERS))
     mass = p[0]
     J = sp.Matrix(3, 3, p[1:10])
@@ -59,14 +63,17 @@ def robot():
     v, q, w, gamma, f = x[3:6, 0], x[6:10, 0], x[10:13, 0], x[13:19, 0], x[19:22, 0]
     R = rotation(q)
     # eq. 2b: J wdot = -w x J w + G_tau gamma + [o]x R^T f
-    w_dot = J_inv * (-w.cross(J * w) + G_tau * gamma + o.cross(R.T * f))
+    moment = -w.cross(J * w) + G_tau * gamma + o.cross(R.T * f)
+    if torque:
+        moment += x[22:25, 0]
+    w_dot = J_inv * moment
     # eq. 2a: pddot = -g z_W + R G_f gamma / m + f / m + R (wdot x o + w x (w x o))
     a = (R * (G_f * gamma / mass + w_dot.cross(o) + w.cross(w.cross(o))) + f / mass
          + sp.Matrix([0, 0, -GRAVITY]))
     # eq. 2c: qdot = 1/2 q ⊗ [0, w]
     s, r = q[0], q[1:4, 0]
     q_dot = sp.Matrix([-r.dot(w) / 2]).col_join((s * w + r.cross(w)) / 2)
-    xdot = sp.Matrix.vstack(v, a, q_dot, w_dot, u, sp.zeros(3, 1))   # eq. 3, eq. 4
+    xdot = sp.Matrix.vstack(v, a, q_dot, w_dot, u, sp.zeros(3 if not torque else 6, 1))  # eq. 3, 4
     return dict(x=x, u=u, p=p, xdot=xdot, a=a, w_dot=w_dot)
 
 
