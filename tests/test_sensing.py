@@ -231,9 +231,9 @@ def test_drake_blocks_reject_nan_and_say_so():
     # the body holds the tip up (its weight) and the wall pushes it back with 3 N along -x
     m_g = FtConfig().tool_mass * 9.81
     path.GetInputPort("filtered_wrench").FixValue(c, [0, 0, 0, 3.0, 0, m_g])
-    np.testing.assert_allclose(path.get_output_port().Eval(c), [-3.0, 0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(path.GetOutputPort("measured_force").Eval(c), [-3.0, 0.0, 0.0], atol=1e-12)
     path.GetInputPort("filtered_wrench").FixValue(c, [0, 0, 0, np.nan, 0, 0.2])
-    np.testing.assert_array_equal(path.get_output_port().Eval(c), 0.0)
+    np.testing.assert_array_equal(path.GetOutputPort("measured_force").Eval(c), 0.0)
 
 
 def test_compiled_ukf_equals_the_numpy_reference(rng):

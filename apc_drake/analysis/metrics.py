@@ -10,6 +10,12 @@ Signals are a dict ``name -> Signal`` (see :mod:`apc_drake.scenarios.run`).  Def
   (PAC: its chi_0, eq. 6e; SoTA: its admittance filter), i.e. how well each controller
   tracks its own modified reference.  With the sensor chain the two differ by what the
   estimator and the force path do to the force.
+* With the rotational impedance (``impedance.rotational.enabled``): ``e_rot`` (rad), the
+  rotation vector of the body attitude away from the ideal one, ``log((q_r ⊗
+  exp(theta / 2))^* ⊗ q)``, with ``theta`` the *ideal* rotational impedance response to
+  the true torque (the LinearSystem ``ideal_rotational_impedance``); ``e_w`` (rad/s),
+  ``w - (w_r + theta_dot)``.  Their RMS and maxima are of the vector norms;
+  ``e_rot_own`` uses the controller's own theta instead.
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ import numpy as np
 from apc_drake.analysis.signals import Signal  # noqa: F401  (re-exported for users)
 from apc_drake.config import Scenario
 from apc_drake.hexarotor.allocation import RobotModel
+from apc_drake.hexarotor.rotation import quat_conjugate, quat_exp, quat_log, quat_multiply
 from apc_drake.nmpc.ocp import REF
 from apc_drake.sensing.ukf import NE, local
 
@@ -55,6 +62,57 @@ def own_impedance_errors(signals: dict):
     e_p = (st.col("p_WE_x")[:n] - ref.data[:n, REF.p.start]) - delta
     e_v = (st.col("v_WE_x")[:n] - ref.data[:n, REF.v.start]) - delta_dot
     return t, e_p, e_v
+
+
+def rotational_errors(signals: dict, own: bool = False):
+    """(t, e_rot (n, 3) rad, e_w (n, 3) rad/s) against the ideal rotational impedance
+    (``own``: the controller's own ``rotational_impedance_state``, interpolated to the
+    state's sample times); None without the rotational impedance's signals."""
+    key = "rotational_impedance_state" if own else "ideal_rotational_impedance"
+    if key not in signals:
+        return None
+    st, ref, rot = signals["state"], signals["reference"], signals[key]
+    n = min(len(st.t), len(ref.t), len(rot.t)) if not own else min(len(st.t), len(ref.t))
+    t = st.t[:n]
+    axes = ("x", "y", "z")
+    if own:
+        theta = np.column_stack([np.interp(t, rot.t, rot.col(f"theta_{a}")) for a in axes])
+        theta_dot = np.column_stack([np.interp(t, rot.t, rot.col(f"theta_dot_{a}"))
+                                     for a in axes])
+    else:
+        theta = np.column_stack([rot.col(f"theta_{a}")[:n] for a in axes])
+        theta_dot = np.column_stack([rot.col(f"theta_dot_{a}")[:n] for a in axes])
+    q = np.column_stack([st.col(c)[:n] for c in ("q_w", "q_x", "q_y", "q_z")])
+    w = np.column_stack([st.col(f"w_{a}")[:n] for a in axes])
+    q_d = quat_multiply(ref.data[:n, REF.q], quat_exp(theta))
+    e_rot = quat_log(quat_multiply(quat_conjugate(q_d), q))
+    e_w = w - ref.data[:n, REF.w] - theta_dot
+    return t, e_rot, e_w
+
+
+def rotational_metrics(scenario: Scenario, signals: dict) -> dict:
+    """``e_rot_rms_window`` (rad), ``e_rot_max_window``, ``e_w_rms_window`` (rad/s),
+    ``e_w_max_window``, over the external force/torque window, and the same over the whole
+    run (no ``_window``) and against the controller's own theta (``e_rot_own_*``); empty
+    without the rotational impedance."""
+    errors = rotational_errors(signals)
+    if errors is None:
+        return {}
+    ef = scenario.external_force
+    m = {}
+    for suffix, own in (("", False), ("_own", True)):
+        errors = rotational_errors(signals, own=own)
+        if errors is None:
+            continue
+        t, e_rot, e_w = errors
+        window = (t >= ef.start) & (t <= ef.end) if ef.enabled else np.zeros_like(t, bool)
+        nr, nw = np.linalg.norm(e_rot, axis=1), np.linalg.norm(e_w, axis=1)
+        m.update({f"e_rot{suffix}_rms": _rms(nr), f"e_rot{suffix}_max": _max_abs(nr),
+                  f"e_rot{suffix}_rms_window": _rms(nr[window]),
+                  f"e_rot{suffix}_max_window": _max_abs(nr[window]),
+                  f"e_w{suffix}_rms_window": _rms(nw[window]),
+                  f"e_w{suffix}_max_window": _max_abs(nw[window])})
+    return m
 
 
 def solve_time_table(signals: dict) -> dict:
@@ -151,6 +209,7 @@ def compute_metrics(scenario: Scenario, signals: dict, wall_time: float,
                  qp_cond_max=float("nan"), qp_failures=0,
                  qp_inaccurate=0, qp_failed_or_inaccurate_fraction=0.0,
                  rate_saturated_fraction=0.0, any_limit_fraction=float(np.mean(at_limit)))
+    m.update(rotational_metrics(scenario, signals))
     st = signals["state"]
     m["tracking_error_max"] = float(np.max(np.linalg.norm(
         st.data[:, 0:3] - signals["reference"].data[:len(st.t), REF.p], axis=1)))

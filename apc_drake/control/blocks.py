@@ -10,17 +10,24 @@ Both present, from the outside:
     - thrust
     - contact_force
     - reference
+    - contact_torque
     output_ports:
     - thrust_rate_command
     - prediction
     - solver_status
     - impedance_state
+    - rotational_impedance_state
 
 * ``estimated_state`` (13): [p_WE (m), v_WE (m/s), q_WB (w first), w_WB_B (rad/s)].
 * ``thrust`` (6, N): the rotor thrusts (actuator state).
 * ``contact_force`` (3, N): f_c, the force on the end effector, in W.
 * ``reference`` ((N+1) x 19, row-major): the motion reference at the shooting nodes,
   rows [p_r, v_r, a_r, q_r, w_r, w_dot_r] (see :class:`apc_drake.nmpc.ocp.REF`).
+* ``contact_torque`` (3, N m): tau, the environment's torque on the tool tip about E, in
+  E.  Read only with ``impedance.rotational.enabled`` (then it must be connected): PAC
+  holds it over its horizon in the robot's eq. 2b and drives its rotational impedance
+  state with it; SoTA's rotational admittance filter turns it into attitude, rate and
+  acceleration offsets of the reference, and its tracking NMPC holds it in eq. 2b.
 * ``thrust_rate_command`` (6, N/s), held between the 250 Hz updates (with
   ``nmpc.solve_time_as_delay``, the previous command until the step's measured solve
   time has passed).
@@ -31,6 +38,8 @@ Both present, from the outside:
 * ``impedance_state`` (6): [delta, delta_dot] the controller uses at the current time
   (PAC: its last chi_0 propagated to now with the held force, which is exactly the chi_0
   of its next update; SoTA: the admittance filter's state).
+* ``rotational_impedance_state`` (6): [theta, theta_dot] (rad, rad/s, in E), the same for
+  the rotational impedance (zero when it is off).
 
 PAC (:class:`NmpcSystem` with the impedance model) is one LeafSystem.  SoTA
 (:func:`make_controller` with ``"sota"``) is a Diagram: the admittance filter (a Drake
@@ -41,6 +50,8 @@ constant over the horizon), and :class:`NmpcSystem` in tracking mode.
 
 from __future__ import annotations
 
+import dataclasses as dc
+
 import numpy as np
 import scipy.linalg
 from pydrake.common.value import AbstractValue
@@ -50,8 +61,10 @@ from pydrake.systems.primitives import Adder, Demultiplexer, LinearSystem, Matri
 from apc_drake.config import ImpedanceConfig, NmpcConfig, RobotConfig
 from apc_drake.hexarotor.model import CHI, X, impedance_matrices
 from apc_drake.hexarotor.tool import ESTIMATED_STATE_SIZE
-from apc_drake.nmpc.ocp import REF, OcpModel
-from apc_drake.nmpc.rti import NmpcController, NmpcMemory
+from apc_drake.hexarotor.rotation import quat_exp, quat_multiply
+from apc_drake.nmpc.models.rotational import TAU
+from apc_drake.nmpc.ocp import REF, OcpModel, mass_spring_damper
+from apc_drake.nmpc.rti import STATUS_INVALID_INPUT, NmpcController, NmpcMemory
 
 SOLVER_STATUS_FIELDS = ("status", "qp_status", "qp_iterations", "failures", "inaccurate",
                         "qp_cond", "deadline_fallbacks")
@@ -98,9 +111,9 @@ class NmpcSystem(LeafSystem):
         self._ports = (self.DeclareVectorInputPort("estimated_state", ESTIMATED_STATE_SIZE),
                        self.DeclareVectorInputPort("thrust", 6),
                        self.DeclareVectorInputPort("contact_force", 3),
-                       self.DeclareVectorInputPort("reference", self._ref_size))
-        self._mem = self.DeclareAbstractState(AbstractValue.Make(
-            self.controller.initial_memory()))
+                       self.DeclareVectorInputPort("reference", self._ref_size),
+                       self.DeclareVectorInputPort("contact_torque", 3))
+        self._mem = self.DeclareAbstractState(AbstractValue.Make(self.initial_memory()))
         self.DeclarePeriodicUnrestrictedUpdateEvent(self.period, self.offset, self._update)
         deps = {self.abstract_state_ticket(self._mem)}
         # with the solve time fed back as delay the command depends on the time
@@ -113,7 +126,17 @@ class NmpcSystem(LeafSystem):
                                      self._calc_status, prerequisites_of_calc=deps)
         self.DeclareVectorOutputPort("impedance_state", CHI.size, self._calc_chi,
                                      prerequisites_of_calc=deps | {self.time_ticket()})
+        self.DeclareVectorOutputPort("rotational_impedance_state", 6, self._calc_theta,
+                                     prerequisites_of_calc=deps | {self.time_ticket()})
         self._timings = []
+
+    def initial_memory(self) -> NmpcMemory:
+        """The controller's memory before its first update (with the rotational
+        impedance in PAC's model, chi has its 12 entries)."""
+        m = self.controller.initial_memory()
+        if self.ocp.use_impedance and self.ocp.chi_size != m.chi.size:
+            m = dc.replace(m, chi=np.zeros(self.ocp.chi_size))
+        return m
 
     def memory(self, context) -> NmpcMemory:
         """The controller's memory in this system's ``context``."""
@@ -128,12 +151,22 @@ class NmpcSystem(LeafSystem):
 
     def _update(self, context, state):
         m = self.memory(context)
-        x = np.empty(X.size)
+        ocp = self.ocp
+        x = np.empty(ocp.robot_size)
         x[:X.gamma.start] = self._ports[0].Eval(context)
         x[X.gamma] = self._ports[1].Eval(context)
         x[X.f] = self._ports[2].Eval(context)
+        if ocp.rotational:
+            x[TAU] = self._ports[4].Eval(context)
         refs = self._ports[3].Eval(context).reshape(self.ocp.N + 1, REF.size)
         _, new, info = self.controller.control(m, x, refs)
+        if ocp.rotational and ocp.use_impedance and new.chi_force is not None:
+            # The RTI records the force it held (eq. 6e) for the next chi_0; the
+            # rotational chi is driven by the torque too, so the held input is [f, tau]
+            # (ocp.held; zero, as the RTI's force, after an invalid input).
+            chi, f = new.chi_force
+            tau = np.zeros(3) if new.status == STATUS_INVALID_INPUT else x[TAU]
+            new = dc.replace(new, chi_force=(chi, np.r_[f[:3], tau]))
         state.get_mutable_abstract_state(self._mem).set_value(new)
         self._timings.append((context.get_time(), 1e3 * info.t_linearize,
                               1e3 * info.t_condense, 1e3 * info.t_solve, 1e3 * info.t_total,
@@ -152,33 +185,49 @@ class NmpcSystem(LeafSystem):
         X_pred = self.memory(context).X
         pred = np.zeros((self.ocp.N + 1, PREDICTION_WIDTH))
         if X_pred is not None:
-            pred[:, :self.ocp.nx] = X_pred
+            # the robot's 22 and the translational chi (the held torque and the
+            # rotational chi of the rotational model are not part of this port)
+            pred[:, :X.size] = X_pred[:, :X.size]
+            if self.ocp.use_impedance:
+                pred[:, X.size:] = X_pred[:, self.ocp.chi][:, :CHI.size]
         output.SetFromVector(pred.ravel())
 
     def _calc_chi(self, context, output):
+        output.SetFromVector(self._chi_now(context)[:CHI.size])
+
+    def _calc_theta(self, context, output):
+        chi = self._chi_now(context)
+        output.SetFromVector(chi[CHI.size:] if chi.size > CHI.size else np.zeros(6))
+
+    def _chi_now(self, context):
         m = self.memory(context)
         if self.ocp.use_impedance:
-            output.SetFromVector(self.controller.impedance_at(m, context.get_time(),
-                                                              self.offset))
-        else:
-            output.SetFromVector(m.chi)
+            return self.controller.impedance_at(m, context.get_time(), self.offset)
+        return np.zeros(CHI.size)
 
 
-def admittance_matrices(impedance: ImpedanceConfig):
+def admittance_matrices(impedance: ImpedanceConfig, rotational: bool = False):
     """Continuous LTI of the admittance filter: chi_dot = A chi + B f,
-    y = [delta, delta_dot, delta_ddot] = C chi + D f (eq. 5)."""
-    A, B = impedance_matrices(impedance)
+    y = [delta, delta_dot, delta_ddot] = C chi + D f (eq. 5); with ``rotational``, that of
+    the rotational impedance (``impedance.rotational``): torque (E) -> [theta, theta_dot,
+    theta_ddot]."""
+    if rotational:
+        A, B = mass_spring_damper(*impedance.rotational.diagonals())
+    else:
+        A, B = impedance_matrices(impedance)
     C = np.vstack([np.eye(6), A[3:6]])
     D = np.vstack([np.zeros((6, 3)), B[3:6]])
     return A, B, C, D
 
 
-def make_admittance_filter(impedance: ImpedanceConfig, period: float | None = None) -> LinearSystem:
+def make_admittance_filter(impedance: ImpedanceConfig, period: float | None = None,
+                           rotational: bool = False) -> LinearSystem:
     """The admittance filter as a Drake ``LinearSystem``: force (3, W) -> [delta, delta_dot,
     delta_ddot] (9).  With ``period`` it is the exact zero-order-hold discretization
     (the SoTA filter integrated at the controller rate); without, continuous (the ideal
-    impedance)."""
-    A, B, C, D = admittance_matrices(impedance)
+    impedance).  With ``rotational``: the rotational impedance, torque (3, N m, in E) ->
+    [theta, theta_dot, theta_ddot] (9, rad, in E)."""
+    A, B, C, D = admittance_matrices(impedance, rotational)
     if period is None:
         return LinearSystem(A, B, C, D)
     M = np.zeros((9, 9))
@@ -196,6 +245,46 @@ def _offset_to_reference(N: int) -> np.ndarray:
         G[base + REF.v.start:base + REF.v.stop, 3:6] = np.eye(3)
         G[base + REF.a.start:base + REF.a.stop, 6:9] = np.eye(3)
     return G
+
+
+def rotated_reference(refs: np.ndarray, offset) -> np.ndarray:
+    """The reference nodes ``refs`` ((n, 19)) with the rotational offset ``offset`` =
+    [theta, theta_dot, theta_ddot] (9, in E) on every node: attitude ``q_r ⊗
+    exp(theta / 2)``, angular velocity ``w_r + theta_dot``, acceleration ``w_dot_r +
+    theta_ddot`` (the forms of :mod:`apc_drake.nmpc.models.rotational`)."""
+    out = np.array(refs, float)
+    offset = np.asarray(offset, float)
+    out[:, REF.q] = quat_multiply(out[:, REF.q], quat_exp(offset[0:3])[None, :])
+    out[:, REF.w] += offset[3:6]
+    out[:, REF.w_dot] += offset[6:9]
+    return out
+
+
+class RotationalReferenceOffset(LeafSystem):
+    """SoTA's rotational admittance applied to the reference (:func:`rotated_reference`,
+    the offset held over the horizon, as the translational offsets are).
+
+    .. pydrake_system::
+
+        name: RotationalReferenceOffset
+        input_ports:
+        - reference
+        - rotational_offset
+        output_ports:
+        - reference
+    """
+
+    def __init__(self, N: int):
+        super().__init__()
+        self._N = N
+        self.DeclareVectorInputPort("reference", (N + 1) * REF.size)
+        self.DeclareVectorInputPort("rotational_offset", 9)
+        self.DeclareVectorOutputPort("reference", (N + 1) * REF.size, self._calc)
+
+    def _calc(self, context, output):
+        refs = self.get_input_port(0).Eval(context).reshape(self._N + 1, REF.size)
+        output.SetFromVector(rotated_reference(refs, self.get_input_port(1).Eval(context))
+                             .ravel())
 
 
 class _PredictionWithOffset(LeafSystem):
@@ -247,7 +336,23 @@ def make_sota_controller(robot: RobotConfig, nmpc: NmpcConfig, impedance: Impeda
     builder.ExportInput(adder.get_input_port(0), "reference")
     builder.Connect(admittance.get_output_port(), to_ref.get_input_port())
     builder.Connect(to_ref.get_output_port(), adder.get_input_port(1))
-    builder.Connect(adder.get_output_port(), tracker.GetInputPort("reference"))
+    if impedance.rotational.enabled:
+        rot = builder.AddNamedSystem("rotational_admittance_filter", make_admittance_filter(
+            impedance, period, rotational=True))
+        rotate = builder.AddNamedSystem("rotated_reference", RotationalReferenceOffset(N))
+        builder.Connect(adder.get_output_port(), rotate.get_input_port(0))
+        builder.Connect(rot.get_output_port(), rotate.get_input_port(1))
+        builder.Connect(rotate.get_output_port(), tracker.GetInputPort("reference"))
+        torque_in = builder.ExportInput(rot.get_input_port(), "contact_torque")
+        builder.ConnectInput(torque_in, tracker.GetInputPort("contact_torque"))
+        rot_split = builder.AddNamedSystem("rotational_admittance_split",
+                                           Demultiplexer([6, 3]))
+        builder.Connect(rot.get_output_port(), rot_split.get_input_port())
+        theta_out = rot_split.get_output_port(0)
+    else:
+        builder.Connect(adder.get_output_port(), tracker.GetInputPort("reference"))
+        builder.ExportInput(tracker.GetInputPort("contact_torque"), "contact_torque")
+        theta_out = tracker.GetOutputPort("rotational_impedance_state")
     builder.Connect(admittance.get_output_port(), split.get_input_port())
     builder.Connect(tracker.GetOutputPort("prediction"), pred.get_input_port(0))
     builder.Connect(split.get_output_port(0), pred.get_input_port(1))
@@ -255,6 +360,7 @@ def make_sota_controller(robot: RobotConfig, nmpc: NmpcConfig, impedance: Impeda
     builder.ExportOutput(pred.get_output_port(), "prediction")
     builder.ExportOutput(tracker.GetOutputPort("solver_status"), "solver_status")
     builder.ExportOutput(split.get_output_port(0), "impedance_state")
+    builder.ExportOutput(theta_out, "rotational_impedance_state")
     diagram = builder.Build()
     diagram.set_name("sota_controller")
     return diagram

@@ -272,6 +272,46 @@ class ToolForceApplier(LeafSystem):
 _ZERO3 = np.zeros(3)
 
 
+class ToolTorqueApplier(LeafSystem):
+    """A torque on the tool tip about E, given in E, as an ``ExternallyAppliedSpatialForce``.
+
+    .. pydrake_system::
+
+        name: ToolTorqueApplier
+        input_ports:
+        - torque
+        - body_poses
+        output_ports:
+        - spatial_forces
+
+    ``torque`` (3, N m) is the torque *on* the tool tip about E, in E (the tool frame is
+    the tip body's frame); unconnected, none.  ``body_poses`` (the plant's) gives R_WE; it
+    is read only while the torque is not zero.
+    """
+
+    def __init__(self, tool_body_index):
+        super().__init__()
+        self._torque_port = self.DeclareVectorInputPort("torque", 3)
+        self._poses_port = self.DeclareAbstractInputPort("body_poses",
+                                                         Value([RigidTransform()]))
+        self._tool = int(tool_body_index)
+        self._applied = ExternallyAppliedSpatialForce()
+        self._applied.body_index = tool_body_index
+        self._applied.p_BoBq_B = _ZERO3
+        self.DeclareAbstractOutputPort(
+            "spatial_forces", lambda: Value([ExternallyAppliedSpatialForce()]), self._calc)
+
+    def _calc(self, context, output):
+        torque_W = _ZERO3
+        if self._torque_port.HasValue(context):
+            tau_E = self._torque_port.Eval(context)
+            if np.any(tau_E != 0.0):
+                R_WE = self._poses_port.Eval(context)[self._tool].rotation().matrix()
+                torque_W = R_WE @ tau_E
+        self._applied.F_Bq_W = SpatialForce(torque_W, _ZERO3)
+        output.set_value([self._applied])
+
+
 class FtSensorWrench(LeafSystem):
     """The ``ft_sensor`` joint reaction as a 6-vector.
 
@@ -313,6 +353,7 @@ class HexarotorPlant:
     force_applier: ToolForceApplier
     ft_wrench: FtSensorWrench
     model: RobotModel
+    torque_applier: ToolTorqueApplier | None = None
 
 
 def set_tip_contact(plant, scene_graph, tool_tip, wall: WallConfig) -> None:
@@ -384,7 +425,8 @@ def add_hexarotor_plant(builder: DiagramBuilder, robot: RobotConfig,
     actuators = builder.AddNamedSystem("rotor_actuators", make_rotor_actuators(
         model, period, initial_thrust, delay_steps=int(round(control_delay / period))))
     applier = builder.AddNamedSystem("tool_force_applier", ToolForceApplier(tool_tip.index()))
-    mux = builder.AddNamedSystem("applied_force_mux", ExternallyAppliedSpatialForceMultiplexer(2))
+    torque = builder.AddNamedSystem("tool_torque_applier", ToolTorqueApplier(tool_tip.index()))
+    mux = builder.AddNamedSystem("applied_force_mux", ExternallyAppliedSpatialForceMultiplexer(3))
     ft = builder.AddNamedSystem("ft_wrench", FtSensorWrench(ft_joint.index()))
 
     if rotor_time_constant > 0.0:
@@ -399,10 +441,12 @@ def add_hexarotor_plant(builder: DiagramBuilder, robot: RobotConfig,
     builder.Connect(plant.get_body_poses_output_port(), propeller.get_body_poses_input_port())
     builder.Connect(propeller.get_spatial_forces_output_port(), mux.get_input_port(0))
     builder.Connect(applier.get_output_port(), mux.get_input_port(1))
+    builder.Connect(torque.get_output_port(), mux.get_input_port(2))
+    builder.Connect(plant.get_body_poses_output_port(), torque.GetInputPort("body_poses"))
     builder.Connect(mux.get_output_port(), plant.get_applied_spatial_force_input_port())
     builder.Connect(plant.get_reaction_forces_output_port(), ft.get_input_port())
     return HexarotorPlant(plant, scene_graph, body, tool_tip, ft_joint, propeller, actuators,
-                          applier, ft, model)
+                          applier, ft, model, torque)
 
 
 def apply_mismatch(plant, plant_context, mismatch) -> None:

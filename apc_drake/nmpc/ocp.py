@@ -71,7 +71,7 @@ def model_parameters(P: ModelParams, use_impedance: bool, rotational=None) -> np
     return np.ascontiguousarray(p)
 
 
-def _mass_spring_damper(M, D, K):
+def mass_spring_damper(M, D, K):
     """(A (6x6), B (6x3)) of ``y_ddot = M^-1 (u - D y_dot - K y)``, state [y, y_dot]."""
     A = np.zeros((6, 6))
     A[0:3, 3:6] = np.eye(3)
@@ -122,7 +122,7 @@ class OcpModel:
         if self.rotational:
             # [delta, delta_dot, theta, theta_dot] driven by [f, tau]: block diagonal
             self.rotational_diagonals = impedance.rotational.diagonals()
-            A_r, B_r = _mass_spring_damper(*self.rotational_diagonals)
+            A_r, B_r = mass_spring_damper(*self.rotational_diagonals)
             A, B = scipy.linalg.block_diag(A, A_r), scipy.linalg.block_diag(B, B_r)
         self.A_chi, self.B_chi = A, B
         hA = self.h * A

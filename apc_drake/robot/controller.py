@@ -103,14 +103,14 @@ def make_controller_diagram(scenario: Scenario):
                     force_path.GetInputPort("estimated_state"))
     builder.Connect(ukf.GetOutputPort("estimated_state"),
                     controller.GetInputPort("estimated_state"))
-    builder.Connect(force_path.get_output_port(), controller.GetInputPort("contact_force"))
+    builder.Connect(force_path.GetOutputPort("measured_force"), controller.GetInputPort("contact_force"))
     builder.Connect(reference.get_output_port(), controller.GetInputPort("reference"))
     for port in ("thrust_rate_command", "impedance_state", "solver_status"):
         builder.ExportOutput(controller.GetOutputPort(port), port)
     builder.ExportOutput(ukf.GetOutputPort("estimated_state"), "estimated_state")
     builder.ExportOutput(ukf.GetOutputPort("estimator_status"), "estimator_status")
     builder.ExportOutput(ukf.GetOutputPort("body_state"), "body_estimate")
-    builder.ExportOutput(force_path.get_output_port(), "measured_force")
+    builder.ExportOutput(force_path.GetOutputPort("measured_force"), "measured_force")
     diagram = builder.Build()
     diagram.set_name(f"controller_process_{scenario.name}")
     return diagram, controller

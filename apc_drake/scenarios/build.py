@@ -7,6 +7,9 @@
      │              └──────────────────┴─────────────────┴─────────────────┘ │
      │  external force (TrajectorySource) ──────────────────────────────────┘
   ideal_impedance (LinearSystem driven by the station's true_force) ──► logger
+  (with impedance.rotational.enabled) ideal_rotational_impedance (LinearSystem driven by
+  the station's true_torque) ──► logger; the external torque source feeds the station's
+  external_torque, its measured_torque the controller's contact_torque
 
 The station (:mod:`apc_drake.scenarios.station`) holds the plant, the sensors, the
 estimator and the force path; the controller block reads its ``estimated_state`` and
@@ -24,7 +27,7 @@ from pydrake.systems.primitives import ConstantVectorSource, LogVectorOutput
 from apc_drake.config import Scenario, uses_estimation
 from apc_drake.control.blocks import make_admittance_filter, make_controller
 from apc_drake.hexarotor.tool import initial_tool_position
-from apc_drake.scenarios.sources import ReferenceSource, make_force_source
+from apc_drake.scenarios.sources import ReferenceSource, make_force_source, make_torque_source
 from apc_drake.scenarios.station import make_hexarotor_station, station_plant
 
 LOG_SIGNALS = ("state", "thrust", "force", "reference", "ideal_impedance",
@@ -34,7 +37,10 @@ LOG_SIGNALS = ("state", "thrust", "force", "reference", "ideal_impedance",
                "estimated_state", "body_estimate", "covariance", "estimate_time",
                "estimator_status", "plant_state", "imu_bias", "measured_force",
                # with surface_estimator.enabled
-               "surface_estimate")
+               "surface_estimate",
+               # with impedance.rotational.enabled
+               "torque", "measured_torque", "ideal_rotational_impedance",
+               "rotational_impedance_state")
 
 
 @dc.dataclass
@@ -88,6 +94,14 @@ def add_closed_loop(builder: DiagramBuilder, scenario: Scenario,
     ideal = builder.AddNamedSystem("ideal_impedance", make_admittance_filter(
         scenario.impedance, period=scenario.simulation.plant.time_step))
     builder.Connect(station.GetOutputPort("true_force"), ideal.get_input_port())
+    torque = builder.AddNamedSystem("external_torque",
+                                    make_torque_source(scenario.external_force))
+    builder.Connect(torque.get_output_port(), station.GetInputPort("external_torque"))
+    rotational = scenario.impedance.rotational.enabled
+    if rotational:
+        ideal_rot = builder.AddNamedSystem("ideal_rotational_impedance", make_admittance_filter(
+            scenario.impedance, period=scenario.simulation.plant.time_step, rotational=True))
+        builder.Connect(station.GetOutputPort("true_torque"), ideal_rot.get_input_port())
 
     loggers = {}
     period = 1.0 / scenario.nmpc.rate
@@ -109,7 +123,8 @@ def add_closed_loop(builder: DiagramBuilder, scenario: Scenario,
             scenario.controller, scenario.robot, scenario.nmpc, scenario.impedance))
         for station_port, controller_port in (("estimated_state", "estimated_state"),
                                               ("thrust", "thrust"),
-                                              ("measured_force", "contact_force")):
+                                              ("measured_force", "contact_force"),
+                                              ("measured_torque", "contact_torque")):
             builder.Connect(station.GetOutputPort(station_port),
                             controller.GetInputPort(controller_port))
         builder.Connect(reference.get_output_port(), controller.GetInputPort("reference"))
@@ -119,6 +134,9 @@ def add_closed_loop(builder: DiagramBuilder, scenario: Scenario,
         log("impedance_state", controller.GetOutputPort("impedance_state"), period)
         log("solver_status", controller.GetOutputPort("solver_status"), period)
         log("prediction", controller.GetOutputPort("prediction"), prediction_log_period)
+        if rotational:
+            log("rotational_impedance_state",
+                controller.GetOutputPort("rotational_impedance_state"), period)
 
     if scenario.surface_estimator.enabled:
         from apc_drake.sensing.surface import make_surface_estimator
@@ -135,6 +153,10 @@ def add_closed_loop(builder: DiagramBuilder, scenario: Scenario,
     log("force", station.GetOutputPort("true_force"), log_period)
     log("reference", reference.get_output_port(), log_period)
     log("ideal_impedance", ideal.get_output_port(), log_period)
+    if rotational:
+        log("torque", station.GetOutputPort("true_torque"), log_period)
+        log("measured_torque", station.GetOutputPort("measured_torque"), log_period)
+        log("ideal_rotational_impedance", ideal_rot.get_output_port(), log_period)
     if uses_estimation(scenario):
         for name in ("estimated_state", "body_estimate", "covariance", "estimate_time",
                      "estimator_status", "plant_state", "imu_bias"):

@@ -61,6 +61,13 @@ def _columns(name: str, width: int, N: int) -> list:
         return [f"f_{a}" for a in xyz]
     if name == "impedance_state":
         return [f"delta_{a}" for a in xyz] + [f"delta_dot_{a}" for a in xyz]
+    if name in ("torque", "measured_torque"):
+        return [f"tau_{a}" for a in xyz]
+    if name == "rotational_impedance_state":
+        return [f"theta_{a}" for a in xyz] + [f"theta_dot_{a}" for a in xyz]
+    if name == "ideal_rotational_impedance":
+        return ([f"theta_{a}" for a in xyz] + [f"theta_dot_{a}" for a in xyz]
+                + [f"theta_ddot_{a}" for a in xyz])
     if name == "ideal_impedance":
         return ([f"delta_{a}" for a in xyz] + [f"delta_dot_{a}" for a in xyz]
                 + [f"delta_ddot_{a}" for a in xyz])

@@ -99,7 +99,17 @@ def make_force_source(config: ExternalForceConfig) -> TrajectorySource:
     """The external force pulse as Drake's TrajectorySource on a zero-order-hold
     PiecewisePolynomial: ``force`` (N, on the tool tip, in W) during [start, end),
     zero elsewhere (and always zero when not enabled)."""
-    f = np.asarray(config.force, float)
+    return _pulse(config, config.force)
+
+
+def make_torque_source(config: ExternalForceConfig) -> TrajectorySource:
+    """The external torque pulse, as :func:`make_force_source`: ``torque`` (N m, on the
+    tool tip about E, in E) during [start, end), zero elsewhere."""
+    return _pulse(config, config.torque)
+
+
+def _pulse(config: ExternalForceConfig, value) -> TrajectorySource:
+    f = np.asarray(value, float)
     zero = np.zeros(3)
     # (the hold after the pulse needs a last breakpoint after ``end``: 1 s, or more where
     # ``end`` is so large that end + 1 == end)

@@ -8,12 +8,15 @@ caller wires a controller to it.
     input_ports:
     - thrust_rate_command
     - external_force
+    - external_torque
     output_ports:
     - estimated_state
     - measured_force
     - true_state
     - true_force
     - thrust
+    - measured_torque
+    - true_torque
     - plant_state
     - contact_results
     - query_object
@@ -21,7 +24,8 @@ caller wires a controller to it.
       filtered_wrench, estimator_status, body_estimate, covariance, estimate_time
 
 Inputs: ``thrust_rate_command`` (6, N/s) to the rotor actuators; ``external_force`` (3,
-N, on the tool tip at E, in W; zero when unconnected is not allowed: connect a source).
+N, on the tool tip at E, in W; zero when unconnected is not allowed: connect a source);
+``external_torque`` (3, N m, on the tool tip about E, in E; unconnected: none).
 
 Outputs: ``estimated_state`` (13, ``[p_WE, v_WE, q_WB, w_WB_B]``) and ``measured_force``
 (3, N, W) are what a controller reads: with ``estimation: true`` the UKF estimate (IMU +
@@ -31,8 +35,12 @@ the plant's state in the same terms, ``true_force`` (3) the total environment fo
 the tool tip (contact plus ``external_force``; without the wall there is nothing to touch
 and it is ``external_force`` itself), ``thrust`` (6, N) the rotor thrusts,
 ``plant_state`` the MultibodyPlant state, ``contact_results`` and ``query_object`` for
-visualizers.  With a ``meshcat``, Drake's ``ApplyVisualizationConfig`` (the scenario's
-``visualization``) draws the plant, the wall and the contact forces in it.
+visualizers.  ``measured_torque`` and ``true_torque`` (3, N m, in E) are the torque
+counterparts: the environment's torque on the tool tip about E (contact moments about E
+plus ``external_torque``), through the force path's torque output with the sensors
+(:class:`apc_drake.sensing.ft.ForcePath`), the truth with ``estimation: perfect``.  With
+a ``meshcat``, Drake's ``ApplyVisualizationConfig`` (the scenario's ``visualization``)
+draws the plant, the wall and the contact forces in it.
 """
 
 from __future__ import annotations
@@ -51,8 +59,64 @@ from apc_drake.sensing.ft import ForcePath, make_butterworth, make_ft_sensor
 from apc_drake.sensing.imu import make_imu
 from apc_drake.sensing.mocap import make_mocap
 
-STATION_OUTPUTS = ("estimated_state", "measured_force", "true_state", "true_force", "thrust")
+STATION_OUTPUTS = ("estimated_state", "measured_force", "true_state", "true_force", "thrust",
+                   "measured_torque", "true_torque")
 """The outputs every station has, whatever its sensors."""
+
+
+class ToolTorque(LeafSystem):
+    """The environment's torque on the tool tip about E, in E.
+
+    .. pydrake_system::
+
+        name: ToolTorque
+        input_ports:
+        - contact_results
+        - body_poses
+        - external_torque
+        output_ports:
+        - torque
+
+    The moments about E of the contact forces on the tip (point pairs at their contact
+    points; hydroelastic surfaces with their moment at the centroid), expressed in E (the
+    tip body's frame), plus ``external_torque`` (already in E).
+    """
+
+    def __init__(self, tool_body_index, tool_geometries=()):
+        super().__init__()
+        from pydrake.common.value import Value
+        from pydrake.math import RigidTransform
+        from pydrake.multibody.plant import ContactResults
+
+        self._tool = tool_body_index
+        self._geometries = frozenset(tool_geometries)
+        self.DeclareAbstractInputPort("contact_results", Value(ContactResults()))
+        self.DeclareAbstractInputPort("body_poses", Value([RigidTransform()]))
+        self.DeclareVectorInputPort("external_torque", 3)
+        self.DeclareVectorOutputPort("torque", 3, self._calc)
+
+    def _calc(self, context, output):
+        results = self.get_input_port(0).Eval(context)
+        X_WE = self.get_input_port(1).Eval(context)[int(self._tool)]
+        p_WE = X_WE.translation()
+        m_W = np.zeros(3)
+        for i in range(results.num_point_pair_contacts()):
+            info = results.point_pair_contact_info(i)
+            sign = (1.0 if info.bodyB_index() == self._tool
+                    else -1.0 if info.bodyA_index() == self._tool else 0.0)
+            if sign:
+                m_W += sign * np.cross(info.contact_point() - p_WE, info.contact_force())
+        for i in range(results.num_hydroelastic_contacts()):
+            info = results.hydroelastic_contact_info(i)
+            surface = info.contact_surface()
+            sign = (1.0 if surface.id_M() in self._geometries
+                    else -1.0 if surface.id_N() in self._geometries else 0.0)
+            if sign:
+                F = info.F_Ac_W()
+                m_W += sign * (F.rotational() + np.cross(surface.centroid() - p_WE,
+                                                         F.translational()))
+        output.SetFromVector(X_WE.rotation().matrix().T @ m_W
+                             + self.get_input_port(2).Eval(context))
 
 
 class TrueState(LeafSystem):
@@ -95,6 +159,7 @@ def make_hexarotor_station(scenario: Scenario, meshcat=None):
     plant = hx.plant
     builder.ExportInput(hx.actuators.get_input_port(), "thrust_rate_command")
     force_in = builder.ExportInput(hx.force_applier.get_input_port(), "external_force")
+    torque_in = builder.ExportInput(hx.torque_applier.GetInputPort("torque"), "external_torque")
     # the truth uses the plant's tool (a mismatched one included; see apply_mismatch)
     true_state = builder.AddNamedSystem("true_state", TrueState(
         np.asarray(robot.tool_offset, float) + np.asarray(scenario.mismatch.tool_offset)))
@@ -109,6 +174,17 @@ def make_hexarotor_station(scenario: Scenario, meshcat=None):
         # nothing to touch without the wall: the environment's force is the applied one
         true_force = builder.AddNamedSystem("true_force", PassThrough(3))
         builder.ConnectInput(force_in, true_force.get_input_port())
+    if scenario.wall.enabled:
+        true_torque = builder.AddNamedSystem("true_torque", ToolTorque(
+            hx.tool_tip.index(), plant.GetCollisionGeometriesForBody(hx.tool_tip)))
+        builder.Connect(plant.get_contact_results_output_port(),
+                        true_torque.GetInputPort("contact_results"))
+        builder.Connect(plant.get_body_poses_output_port(),
+                        true_torque.GetInputPort("body_poses"))
+        builder.ConnectInput(torque_in, true_torque.GetInputPort("external_torque"))
+    else:
+        true_torque = builder.AddNamedSystem("true_torque", PassThrough(3))
+        builder.ConnectInput(torque_in, true_torque.get_input_port())
 
     if uses_estimation(scenario):
         se = scenario.sensors
@@ -136,7 +212,7 @@ def make_hexarotor_station(scenario: Scenario, meshcat=None):
         builder.Connect(ukf.GetOutputPort("estimated_state"),
                         force_path.GetInputPort("estimated_state"))
         builder.ExportOutput(ukf.GetOutputPort("estimated_state"), "estimated_state")
-        builder.ExportOutput(force_path.get_output_port(), "measured_force")
+        builder.ExportOutput(force_path.GetOutputPort("measured_force"), "measured_force")
         builder.ExportOutput(imu.GetOutputPort("measurement"), "imu_measurement")
         builder.ExportOutput(imu.GetOutputPort("bias"), "imu_bias")
         builder.ExportOutput(mocap.GetOutputPort("sample"), "mocap_sample")
@@ -152,6 +228,11 @@ def make_hexarotor_station(scenario: Scenario, meshcat=None):
     builder.ExportOutput(true_state.get_output_port(), "true_state")
     builder.ExportOutput(true_force.get_output_port(), "true_force")
     builder.ExportOutput(hx.actuators.get_output_port(), "thrust")
+    if uses_estimation(scenario):
+        builder.ExportOutput(force_path.GetOutputPort("measured_torque"), "measured_torque")
+    else:
+        builder.ExportOutput(true_torque.get_output_port(), "measured_torque")
+    builder.ExportOutput(true_torque.get_output_port(), "true_torque")
     builder.ExportOutput(plant.get_state_output_port(), "plant_state")
     builder.ExportOutput(plant.get_contact_results_output_port(), "contact_results")
     builder.ExportOutput(hx.scene_graph.get_query_output_port(), "query_object")

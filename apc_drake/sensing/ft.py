@@ -10,7 +10,12 @@ the 2nd-order Butterworth low-pass (:func:`make_butterworth`, a discrete Drake
 ``LinearSystem`` at the sensor rate), then :class:`ForcePath` removes the tool tip's
 weight with the *estimated* attitude, applies the deadband per sensor axis and rotates
 the result to W: ``f_c = R_WB dead(-F_E - m_tip R_WB' g_W)``, the environment's force on
-the tip (quasi-static; E is aligned with B).
+the tip (quasi-static; E is aligned with B).  Its second output is the environment's
+torque on the tip about E, kept in the tool frame E (the frame the rotational impedance
+is defined in, see :class:`apc_drake.config.RotationalImpedanceConfig`):
+``tau_E = dead_tau(-T_E - c_E x m_tip R_WB' g_W)``, the moment of the tip's weight about
+E (its centre of mass at ``c_E`` = ``ft.tool_com``) removed, with its own deadband
+``ft.torque_deadband``.
 """
 
 from __future__ import annotations
@@ -103,10 +108,11 @@ class ForcePath(LeafSystem):
         - estimated_state
         output_ports:
         - measured_force
+        - measured_torque
 
     ``filtered_wrench`` (6, [torque; force] in E); ``estimated_state`` (13, the
-    estimator's ``[p_WE, v_WE, q_WB, w_B]``); ``measured_force`` (3, N, in W), see the
-    module docstring.  A non-finite wrench or attitude gives zero force (no contact
+    estimator's ``[p_WE, v_WE, q_WB, w_B]``); ``measured_force`` (3, N, in W),
+    ``measured_torque`` (3, N m, in E), see the module docstring.  A non-finite wrench or attitude gives zero force (no contact
     information; the controller's own input check then sees finite values).  Direct
     feedthrough: evaluated when the controller or a logger reads it.
     """
@@ -116,9 +122,12 @@ class ForcePath(LeafSystem):
         self.width, self.mode = float(ft.deadband), ft.deadband_mode
         deadband(0.0, self.width, self.mode)          # validates the mode
         self.m_tip = float(ft.tool_mass)
+        self.torque_width = float(ft.torque_deadband)
+        self.c_E = np.asarray(ft.tool_com, float)
         self._wrench_port = self.DeclareVectorInputPort("filtered_wrench", 6)
         self._state_port = self.DeclareVectorInputPort("estimated_state", ESTIMATED_STATE_SIZE)
         self.DeclareVectorOutputPort("measured_force", 3, self._calc)
+        self.DeclareVectorOutputPort("measured_torque", 3, self._calc_torque)
 
     def force(self, wrench, q_WB) -> np.ndarray | None:
         """The contact force in W from one filtered wrench and attitude; None when either
@@ -133,9 +142,28 @@ class ForcePath(LeafSystem):
         f_E = (self.m_tip * GRAVITY) * R[2] - F   # the environment's force on the tip, in E
         return R @ deadband(f_E, self.width, self.mode)
 
+    def torque(self, wrench, q_WB) -> np.ndarray | None:
+        """The environment's torque on the tip about E, in E, from one filtered wrench and
+        attitude; None when either is not finite."""
+        T = np.asarray(wrench, float)[0:3]
+        q = np.asarray(q_WB, float)
+        qq = float(q @ q)
+        if not (qq > 0.25 and np.isfinite(T).all() and math.isfinite(qq)):
+            return None
+        R = rotation_matrix_one(q / math.sqrt(qq))
+        # statics of the tip about E: T_E + tau_E + c_E x (m R' g_W) = 0, R' g_W = -g R[2]
+        weight_E = -(self.m_tip * GRAVITY) * R[2]
+        tau_E = -T - np.cross(self.c_E, weight_E)
+        return deadband(tau_E, self.torque_width, self.mode)
+
     def _calc(self, context, output):
         f = self.force(self._wrench_port.Eval(context), self._state_port.Eval(context)[6:10])
         output.SetFromVector(_ZERO3 if f is None else f)
+
+    def _calc_torque(self, context, output):
+        tau = self.torque(self._wrench_port.Eval(context),
+                          self._state_port.Eval(context)[6:10])
+        output.SetFromVector(_ZERO3 if tau is None else tau)
 
 
 _ZERO3 = np.zeros(3)
