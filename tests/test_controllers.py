@@ -27,8 +27,9 @@ def test_pac_and_sota_have_the_same_ports():
     sota = make_controller("sota", scenario.robot, scenario.nmpc, scenario.impedance)
     assert _ports(pac) == _ports(sota)
     names = [n for n, _ in _ports(pac)[0]] + [n for n, _ in _ports(pac)[1]]
-    assert names == ["estimated_state", "thrust", "contact_force", "reference",
-                     "thrust_rate_command", "prediction", "solver_status", "impedance_state"]
+    assert names == ["estimated_state", "thrust", "contact_force", "reference", "contact_torque",
+                     "thrust_rate_command", "prediction", "solver_status", "impedance_state",
+                     "rotational_impedance_state"]
     with pytest.raises(ValueError, match="mpc"):
         make_controller("mpc", scenario.robot, scenario.nmpc, scenario.impedance)
 
@@ -110,6 +111,12 @@ SMOKE = {
         "{simulation: {duration: 2.0}, wall: {face_x: 0.455, tip_stiffness: 1.2e4, "
         "tip_relaxation_time: 0.008}, mismatch: {mass_scale: 0.93}}",
         lambda m, s: m["first_contact_time"] is not None and m["peak_force"] > 1.0),
+    "torque_pulse.yaml": (    # the pulse from 0.1 s, perfect information: the body turns
+        "{estimation: perfect, simulation: {duration: 0.6}, "
+        "external_force: {start: 0.1, end: 0.6}}",
+        lambda m, s: s["torque"].col("tau_x")[-1] == 0.1
+        and s["rotational_impedance_state"].col("theta_x")[-1] > 5e-3
+        and m["e_rot_max_window"] < 2e-3),
     "wall_push.yaml": ("{simulation: {duration: 2.0}}",
                        lambda m, s: m["first_contact_time"] is not None
                        and m["peak_force"] > 1.0),

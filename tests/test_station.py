@@ -35,8 +35,8 @@ def test_station_ports(estimation):
     inputs = [station.get_input_port(i).get_name() for i in range(station.num_input_ports())]
     outputs = {station.get_output_port(i).get_name(): station.get_output_port(i)
                for i in range(station.num_output_ports())}
-    assert inputs == ["thrust_rate_command", "external_force"]
-    for name, size in zip(STATION_OUTPUTS, (13, 3, 13, 3, 6)):
+    assert inputs == ["thrust_rate_command", "external_force", "external_torque"]
+    for name, size in zip(STATION_OUTPUTS, (13, 3, 13, 3, 6, 3, 3), strict=True):
         assert outputs[name].size() == size
     assert ("ukf" in [s.get_name() for s in station.GetSystems()]) == (estimation == "true")
 
