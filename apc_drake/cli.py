@@ -100,7 +100,8 @@ def cmd_sweep(args) -> int:
     try:
         run_sweep(scenario, out, jobs=args.jobs, progress=not args.quiet,
                   mass_factors=args.mass_factors, damping_ratios=args.damping_ratios,
-                  scheduler=args.scheduler, recycle_after=args.recycle_after)
+                  scheduler=args.scheduler, recycle_after=args.recycle_after,
+                  field=args.field)
     except RunsInterrupted as exc:
         print(f"apc: sweep interrupted ({exc.signal_name}); the cells missing are listed in "
               f"{out / 'summary.md'}; run the same command again to resume", file=sys.stderr)
@@ -323,6 +324,11 @@ def build_parser() -> argparse.ArgumentParser:
                    metavar="F,F,...", help="apparent mass / robot mass (default 0.1,1,10)")
     p.add_argument("--damping-ratios", type=_factors, default=(0.5, 1.0, 1.5),
                    metavar="Z,Z,...", help="damping ratios (default 0.5,1,1.5)")
+    p.add_argument("--field", choices=("translational", "rotational"),
+                   default="translational",
+                   help="the impedance swept: translational (eq. 11, the paper's) or "
+                        "rotational (impedance.rotational; the mass factors are then factors "
+                        "on the scenario's rotational apparent inertia)")
     _add_dask_args(p, keep_signals=False)
     p.set_defaults(func=cmd_sweep)
 

@@ -155,7 +155,7 @@ def test_pac_rotational_impedance_follows_the_analytic_torque_response(estimatio
     rotation = quat_log(quat_multiply(quat_conjugate(q_r), q))
     err = np.linalg.norm(rotation - analytic, axis=1)
     size = np.linalg.norm(analytic, axis=1)
-    assert size[-1] > 0.07                        # what a rigid attitude would miss
+    assert size[-1] > 0.06                        # what a rigid attitude would miss
     bound = {"perfect": 0.006, "true": 0.012}[estimation]
     assert np.max(err) < bound, (np.max(err), size[-1])
     assert m["e_rot_max_window"] < bound

@@ -182,6 +182,69 @@ def plot_sweep_figures(out_dir, base, mass_factors, damping_ratios, cell_name) -
     return written
 
 
+def plot_rotational_sweep_figures(out_dir, inertia_factors, damping_ratios,
+                                  cell_name) -> list[Path]:
+    """The Fig. 4 and 5 analogues of the rotational-impedance sweep (``apc sweep --field
+    rotational``): ``fig4_rot_base.png``, the base cell's rotation about the tool x axis
+    and its rate against the ideal rotational impedance; ``fig5_e_rot.png`` and
+    ``fig5_e_w.png``, |e_rot| (rad) and |e_w| (rad/s) of every cell (see
+    :func:`apc_drake.analysis.metrics.rotational_errors`)."""
+    from apc_drake.analysis.metrics import rotational_errors
+    from apc_drake.hexarotor.rotation import quat_conjugate, quat_log, quat_multiply
+
+    out_dir = Path(out_dir)
+    written = []
+    colors = {"pac": "tab:blue", "sota": "tab:red"}
+    labels = {"pac": "PAC", "sota": "SoTA"}
+    fig, ax = subplots(2, 1, figsize=(8, 6), sharex=True)
+    for c in ("pac", "sota"):
+        sig = _load_cell(out_dir, cell_name(c, 1.0, 1.0))
+        if sig is None:
+            continue
+        st, ref, ideal = sig["state"], sig["reference"], sig["ideal_rotational_impedance"]
+        n = min(len(st.t), len(ideal.t))
+        q = np.column_stack([st.col(k)[:n] for k in ("q_w", "q_x", "q_y", "q_z")])
+        rot = quat_log(quat_multiply(quat_conjugate(ref.data[:n, REF.q]), q))
+        ax[0].plot(st.t[:n], rot[:, 0], color=colors[c], label=labels[c])
+        ax[1].plot(st.t[:n], st.col("w_x")[:n], color=colors[c], label=labels[c])
+        if c == "pac":
+            ax[0].plot(st.t[:n], ideal.col("theta_x")[:n], "k--", label="ideal impedance")
+            ax[1].plot(st.t[:n], ideal.col("theta_dot_x")[:n], "k--", label="ideal impedance")
+    ax[0].set_ylabel(r"rotation about $x_E$ (rad)")
+    ax[1].set_ylabel(r"$\omega_x$ (rad/s)")
+    ax[1].set_xlabel("t (s)")
+    if ax[0].get_legend_handles_labels()[0]:
+        ax[0].legend()
+    fig.suptitle(r"Fig. 4 (rotational): torque pulse, $\bar J$ = base, $\zeta = 1$")
+    save_figure(fig, out_dir / "fig4_rot_base.png")
+    written.append(out_dir / "fig4_rot_base.png")
+    for which, title in (("e_rot", r"$|e_{rot}|$ (rad)"), ("e_w", r"$|e_\omega|$ (rad/s)")):
+        rows, cols = len(inertia_factors), len(damping_ratios)
+        fig, axes = subplots(rows, cols, figsize=(4 * cols, 3 * rows), sharex=True,
+                             squeeze=False)
+        for i, m in enumerate(inertia_factors):
+            for j, z in enumerate(damping_ratios):
+                a = axes[i, j]
+                for c in ("pac", "sota"):
+                    sig = _load_cell(out_dir, cell_name(c, m, z))
+                    errors = None if sig is None else rotational_errors(sig)
+                    if errors is None:
+                        continue
+                    t, e_rot, e_w = errors
+                    a.plot(t, np.linalg.norm(e_rot if which == "e_rot" else e_w, axis=1),
+                           color=colors[c], label=labels[c], lw=1)
+                a.set_title(rf"$\bar J$ = {m:g} x base, $\zeta$ = {z:g}", fontsize=9)
+                if j == 0:
+                    a.set_ylabel(title)
+        if axes[0, 0].get_legend_handles_labels()[0]:
+            axes[0, 0].legend(fontsize=8)
+        fig.suptitle(f"Fig. 5 (rotational): {title} against the ideal rotational impedance")
+        path = out_dir / f"fig5_{which}.png"
+        save_figure(fig, path)
+        written.append(path)
+    return written
+
+
 def _shade_contact(ax, t, in_contact):
     """Shade the in-contact intervals."""
     edges = np.flatnonzero(np.diff(np.r_[0, in_contact.astype(int), 0]))

@@ -6,6 +6,14 @@ scenario, on Dask (local worker processes or a cluster).  Writes into the output
 (``<controller>_m<mbar factor>_z<zeta>``), ``summary.md`` and ``summary.csv`` (RMS and max
 e_p, e_v over the force window per cell and controller, and the % reduction of PAC
 against SoTA), and the figures ``fig4_base.png``, ``fig5_e_p.png``, ``fig5_e_v.png``, ``fig6_thrusts.png``.
+
+``field="rotational"`` sweeps the rotational impedance instead (``impedance.rotational``,
+see ``diagrams/torque_pulse.yaml``): apparent inertia Jbar in {0.1, 1, 10} x the base
+scenario's (the mean of its Jbar diagonal) x the same damping ratios, the same natural
+frequency, the translational impedance as the base has it.  Cells
+``<controller>_J<factor>_z<zeta>``; the errors are e_rot (rad) and e_w (rad/s) (mrad and
+mrad/s in ``summary.md``); figures ``fig4_rot_base.png``, ``fig5_e_rot.png``,
+``fig5_e_w.png``.
 """
 
 from __future__ import annotations
@@ -19,8 +27,9 @@ import numpy as np
 from pathlib import Path
 
 from apc_drake import io as aio
-from apc_drake.analysis.plots import plot_sweep_figures
-from apc_drake.config import (FEEDBACK_CONTROLLERS, ImpedanceConfig, Scenario, dump_scenario,
+from apc_drake.analysis.plots import plot_rotational_sweep_figures, plot_sweep_figures
+from apc_drake.config import (FEEDBACK_CONTROLLERS, ConfigError, ImpedanceConfig,
+                              RotationalImpedanceConfig, Scenario, dump_scenario,
                               load_scenario, validate)
 from apc_drake.scenarios.run import run_to_files, store_files, stored_metrics
 from apc_drake.studies.runner import RECYCLE_AFTER, DaskRunner, RunsInterrupted
@@ -29,8 +38,40 @@ MASS_FACTORS = (0.1, 1.0, 10.0)
 DAMPING_RATIOS = (0.5, 1.0, 1.5)
 NATURAL_FREQUENCY = 2.0
 CONTROLLERS = FEEDBACK_CONTROLLERS
-METRIC_KEYS = ("e_p_rms_window", "e_p_max_window", "e_v_rms_window", "e_v_max_window",
-               "e_p_own_rms_window", "e_v_own_rms_window")
+
+@dc.dataclass(frozen=True)
+class SweepField:
+    """What a sweep varies and reports: the impedance (``translational``, eq. 11, or
+    ``rotational``), the cell-name letter of its factor, the two errors (their metric
+    prefixes) and the label of the factor in the table."""
+
+    name: str
+    letter: str
+    errors: tuple
+    factor_label: str
+
+
+FIELDS = {"translational": SweepField("translational", "m", ("e_p", "e_v"), "mbar/m"),
+          "rotational": SweepField("rotational", "J", ("e_rot", "e_w"), "Jbar/base")}
+"""The sweeps ``apc sweep --field`` offers."""
+
+
+def metric_keys(field: SweepField) -> tuple:
+    a, b = field.errors
+    return (f"{a}_rms_window", f"{a}_max_window", f"{b}_rms_window", f"{b}_max_window",
+            f"{a}_own_rms_window", f"{b}_own_rms_window")
+
+
+METRIC_KEYS = metric_keys(FIELDS["translational"])
+
+
+def _field(field) -> SweepField:
+    if isinstance(field, SweepField):
+        return field
+    if field not in FIELDS:
+        raise ConfigError(f"field: must be one of {', '.join(FIELDS)}, got {field!r}",
+                          "field")
+    return FIELDS[field]
 
 
 @dc.dataclass(frozen=True)
@@ -38,22 +79,41 @@ class Cell:
     controller: str
     mass_factor: float
     damping_ratio: float
+    field: str = "translational"
 
     @property
     def name(self) -> str:
-        return f"{self.controller}_m{self.mass_factor:g}_z{self.damping_ratio:g}"
+        return (f"{self.controller}_{FIELDS[self.field].letter}{self.mass_factor:g}"
+                f"_z{self.damping_ratio:g}")
 
 
-def cells(mass_factors=MASS_FACTORS, damping_ratios=DAMPING_RATIOS) -> list[Cell]:
-    return [Cell(c, m, z) for m in mass_factors for z in damping_ratios for c in CONTROLLERS]
+def cells(mass_factors=MASS_FACTORS, damping_ratios=DAMPING_RATIOS,
+          field: str = "translational") -> list[Cell]:
+    return [Cell(c, m, z, field) for m in mass_factors for z in damping_ratios
+            for c in CONTROLLERS]
+
+
+def base_rotational_inertia(base: Scenario) -> float:
+    """The base scenario's rotational apparent inertia (the mean of its Jbar diagonal)."""
+    return float(np.mean(base.impedance.rotational.diagonals()[0]))
 
 
 def cell_scenario(base: Scenario, cell: Cell) -> Scenario:
     s = copy.deepcopy(base)
     s.controller = cell.controller
     s.name = f"{base.name}_{cell.name}"
-    s.impedance = ImpedanceConfig.from_design(cell.mass_factor * base.robot.mass,
-                                              NATURAL_FREQUENCY, cell.damping_ratio)
+    if cell.field == "rotational":
+        if not base.impedance.rotational.enabled:
+            raise ConfigError("impedance.rotational.enabled: the rotational sweep needs a "
+                              "scenario with the rotational impedance on (see "
+                              "diagrams/torque_pulse.yaml)", "impedance.rotational.enabled")
+        s.impedance.rotational = RotationalImpedanceConfig.from_design(
+            cell.mass_factor * base_rotational_inertia(base), NATURAL_FREQUENCY,
+            cell.damping_ratio)
+    else:
+        s.impedance = dc.replace(ImpedanceConfig.from_design(
+            cell.mass_factor * base.robot.mass, NATURAL_FREQUENCY, cell.damping_ratio),
+            rotational=copy.deepcopy(base.impedance.rotational))
     return validate(s)
 
 
@@ -68,7 +128,8 @@ def _run_cell(args):
 
 def run_sweep(base: Scenario, out_dir, jobs: int = 2, progress: bool = True,
               mass_factors=MASS_FACTORS, damping_ratios=DAMPING_RATIOS,
-              scheduler: str | None = None, recycle_after: int = RECYCLE_AFTER) -> dict:
+              scheduler: str | None = None, recycle_after: int = RECYCLE_AFTER,
+              field: str = "translational") -> dict:
     """Run every cell on Dask (:class:`apc_drake.studies.runner.DaskRunner`: ``jobs``
     local worker processes, or the cluster at ``scheduler``), write each cell's folder
     as it arrives, then the summary and figures; return ``{Cell: metrics}``.
@@ -77,20 +138,23 @@ def run_sweep(base: Scenario, out_dir, jobs: int = 2, progress: bool = True,
     not run again.  SIGINT or SIGTERM cancels the queued cells, ends the local workers
     (they also die with this process), writes a partial summary that lists the missing
     cells, and raises :class:`apc_drake.studies.runner.RunsInterrupted`.  A cell that fails is reported in the
-    summary and the other cells go on.
+    summary and the other cells go on.  ``field``: ``translational`` (the paper's sweep)
+    or ``rotational`` (see the module docstring).
     """
-    for c in cells(mass_factors, damping_ratios):
+    field = _field(field).name
+    for c in cells(mass_factors, damping_ratios, field):
         cell_scenario(base, c)                      # every cell valid before anything runs
     with aio.study_folder(out_dir, "sweep") as out_dir:
         return _run_sweep(base, out_dir, jobs, progress, mass_factors, damping_ratios,
-                          scheduler, recycle_after)
+                          scheduler, recycle_after, field)
 
 
 def _run_sweep(base, out_dir, jobs, progress, mass_factors, damping_ratios, scheduler,
-               recycle_after):
+               recycle_after, field="translational"):
     base_yaml = dump_scenario(base)
     results, failed, todo = {}, {}, []
-    for c in cells(mass_factors, damping_ratios):
+    first = FIELDS[field].errors[0]
+    for c in cells(mass_factors, damping_ratios, field):
         metrics = stored_metrics(out_dir / c.name, dump_scenario(cell_scenario(base, c)))
         if metrics is not None:
             results[c] = metrics
@@ -110,8 +174,9 @@ def _run_sweep(base, out_dir, jobs, progress, mass_factors, damping_ratios, sche
         store_files(out_dir / cell.name, files, {"scenario": base.name, "cell": cell.name})
         results[cell] = metrics
         if progress:
-            print(f"[sweep] {cell.name}: e_p_rms {_milli(metrics['e_p_rms_window'])} mm in "
-                  f"{wall:.0f} s", file=sys.stderr, flush=True)
+            unit = "mrad" if field == "rotational" else "mm"
+            print(f"[sweep] {cell.name}: {first}_rms {_milli(metrics[f'{first}_rms_window'])} "
+                  f"{unit} in {wall:.0f} s", file=sys.stderr, flush=True)
 
     def on_failure(item, message):
         cell = item[1]
@@ -127,15 +192,19 @@ def _run_sweep(base, out_dir, jobs, progress, mass_factors, damping_ratios, sche
                 runner.map(_run_cell, [(base_yaml, c) for c in todo], on_result, on_failure)
         except RunsInterrupted as exc:
             interrupted = exc.signal_name
-    all_cells = cells(mass_factors, damping_ratios)
+    all_cells = cells(mass_factors, damping_ratios, field)
     missing = [c for c in all_cells if c not in results]
     write_summary(results, out_dir, wall_time=time.perf_counter() - t0,
                   mass_factors=mass_factors, damping_ratios=damping_ratios,
-                  missing=missing, failed=failed, interrupted=interrupted)
+                  missing=missing, failed=failed, interrupted=interrupted, field=field)
     if interrupted:
         raise RunsInterrupted(interrupted)
-    plot_sweep_figures(out_dir, base, mass_factors, damping_ratios,
-                       lambda c, m, z: Cell(c, m, z).name)
+    if field == "rotational":
+        plot_rotational_sweep_figures(out_dir, mass_factors, damping_ratios,
+                                      lambda c, m, z: Cell(c, m, z, field).name)
+    else:
+        plot_sweep_figures(out_dir, base, mass_factors, damping_ratios,
+                           lambda c, m, z: Cell(c, m, z).name)
     if not missing:
         aio.write_json(out_dir / aio.COMPLETE_MARKER,
                        {"cells": [c.name for c in all_cells]})
@@ -143,22 +212,25 @@ def _run_sweep(base, out_dir, jobs, progress, mass_factors, damping_ratios, sche
 
 
 def summary_rows(results: dict, mass_factors=MASS_FACTORS,
-                 damping_ratios=DAMPING_RATIOS) -> list[dict]:
+                 damping_ratios=DAMPING_RATIOS, field: str = "translational") -> list[dict]:
     rows = []
+    f = FIELDS[field]
+    a, b = f.errors
     for m in mass_factors:
         for z in damping_ratios:
-            pac = results.get(Cell("pac", m, z))
-            sota = results.get(Cell("sota", m, z))
+            pac = results.get(Cell("pac", m, z, field))
+            sota = results.get(Cell("sota", m, z, field))
             if pac is None or sota is None:
                 continue
             # metrics read back from metrics.json have null for a metric with no samples
             pac = {k: (np.nan if v is None else v) for k, v in pac.items()}
             sota = {k: (np.nan if v is None else v) for k, v in sota.items()}
             row = {"mass_factor": m, "damping_ratio": z}
-            for key in METRIC_KEYS:
+            for key in metric_keys(f):
                 row[f"pac_{key}"] = pac[key]
                 row[f"sota_{key}"] = sota[key]
-            for key in ("e_p_rms_window", "e_v_rms_window", "e_p_max_window", "e_v_max_window"):
+            for key in (f"{a}_rms_window", f"{b}_rms_window", f"{a}_max_window",
+                        f"{b}_max_window"):
                 with np.errstate(all="ignore"):
                     row[f"reduction_{key}_pct"] = 100.0 * (1.0 - pac[key] / sota[key])
             row["pac_thrust_saturated_fraction"] = pac["thrust_saturated_fraction"]
@@ -177,7 +249,8 @@ def summary_rows(results: dict, mass_factors=MASS_FACTORS,
 
 
 def _milli(value) -> str:
-    """A length (m) or speed (m/s) in mm or mm/s, three significant digits."""
+    """A length (m), speed (m/s), angle (rad) or rate (rad/s) in thousandths, three
+    significant digits."""
     if value is None or not np.isfinite(value):
         return "n/a"
     v = 1e3 * value
@@ -186,10 +259,13 @@ def _milli(value) -> str:
 
 def write_summary(results: dict, out_dir: Path, wall_time: float,
                   mass_factors=MASS_FACTORS, damping_ratios=DAMPING_RATIOS,
-                  missing=(), failed=None, interrupted: str | None = None) -> None:
+                  missing=(), failed=None, interrupted: str | None = None,
+                  field: str = "translational") -> None:
     """``summary.csv`` and ``summary.md`` of the cells in ``results``; a partial sweep
     says which cells are missing (and which failed, and why) at the top."""
-    rows = summary_rows(results, mass_factors, damping_ratios)
+    rows = summary_rows(results, mass_factors, damping_ratios, field)
+    f = FIELDS[field]
+    a, b = f.errors
     failed = failed or {}
     header = list(rows[0].keys()) if rows else ["mass_factor", "damping_ratio"]
     csv = [",".join(header)] + [",".join(str(r[h]) for h in header) for r in rows]
@@ -204,12 +280,17 @@ def write_summary(results: dict, out_dir: Path, wall_time: float,
             status.append(f"- {c.name} failed: {reason}")
         if failed:
             status.append("")
+    if field == "rotational":
+        what = (f"Rotational impedance sweep (w_n = {NATURAL_FREQUENCY:g} rad/s, base Jbar "
+                "the scenario's); errors over the torque window in mrad and mrad/s")
+    else:
+        what = (f"Impedance sweep (w_n = {NATURAL_FREQUENCY:g} rad/s); errors over the force "
+                "window in mm and mm/s")
     md = status + [
-          f"Impedance sweep (w_n = {NATURAL_FREQUENCY:g} rad/s); errors over the force window "
-          f"in mm and mm/s (summary.csv: SI units); wall time {wall_time:.0f} s.", "",
-          "| mbar/m | zeta | e_p RMS PAC | e_p RMS SoTA | red. % | e_p max PAC | e_p max SoTA "
-          "| e_v RMS PAC | e_v RMS SoTA | red. % | e_v max PAC | e_v max SoTA "
-          "| e_p own RMS PAC / SoTA | rate-sat. PAC / SoTA | failed+inaccurate QPs PAC / SoTA "
+          f"{what} (summary.csv: SI units); wall time {wall_time:.0f} s.", "",
+          f"| {f.factor_label} | zeta | {a} RMS PAC | {a} RMS SoTA | red. % | {a} max PAC "
+          f"| {a} max SoTA | {b} RMS PAC | {b} RMS SoTA | red. % | {b} max PAC | {b} max SoTA "
+          f"| {a} own RMS PAC / SoTA | rate-sat. PAC / SoTA | failed+inaccurate QPs PAC / SoTA "
           "| crashed PAC / SoTA |",
           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
@@ -217,11 +298,11 @@ def write_summary(results: dict, out_dir: Path, wall_time: float,
             return _milli(r[f"pac_{key}"]) + " | " + _milli(r[f"sota_{key}"])
         md.append(
             f"| {r['mass_factor']:g} | {r['damping_ratio']:g} "
-            f"| {mm('e_p_rms_window')} | {r['reduction_e_p_rms_window_pct']:.0f} "
-            f"| {mm('e_p_max_window')} "
-            f"| {mm('e_v_rms_window')} | {r['reduction_e_v_rms_window_pct']:.0f} "
-            f"| {mm('e_v_max_window')} "
-            f"| {mm('e_p_own_rms_window').replace(' | ', ' / ')} "
+            f"| {mm(f'{a}_rms_window')} | {r[f'reduction_{a}_rms_window_pct']:.0f} "
+            f"| {mm(f'{a}_max_window')} "
+            f"| {mm(f'{b}_rms_window')} | {r[f'reduction_{b}_rms_window_pct']:.0f} "
+            f"| {mm(f'{b}_max_window')} "
+            f"| {mm(f'{a}_own_rms_window').replace(' | ', ' / ')} "
             f"| {r['pac_rate_saturated_fraction']:.2f} / {r['sota_rate_saturated_fraction']:.2f} "
             f"| {100 * r['pac_qp_failed_or_inaccurate_fraction']:.2f} % / "
             f"{100 * r['sota_qp_failed_or_inaccurate_fraction']:.2f} % "
