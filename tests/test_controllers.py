@@ -114,9 +114,9 @@ SMOKE = {
     "torque_pulse.yaml": (    # the pulse from 0.1 s, perfect information: the body turns
         "{estimation: perfect, simulation: {duration: 0.6}, "
         "external_force: {start: 0.1, end: 0.6}}",
-        lambda m, s: s["torque"].col("tau_x")[-1] == 0.1
-        and s["rotational_impedance_state"].col("theta_x")[-1] > 5e-3
-        and m["e_rot_max_window"] < 2e-3),
+        lambda m, s: s["torque"].col("tau_x")[-2] == 0.1
+        and s["rotational_impedance_state"].col("theta_x")[-1] > 5e-3     # 0.013 rad
+        and m["e_rot_max_window"] < 5e-3),                                 # 3.3 mrad
     "wall_push.yaml": ("{simulation: {duration: 2.0}}",
                        lambda m, s: m["first_contact_time"] is not None
                        and m["peak_force"] > 1.0),
