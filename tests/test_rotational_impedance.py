@@ -173,3 +173,35 @@ def test_pac_follows_the_rotational_impedance_better_than_sota():
         _, result = _pulse_run(controller, "perfect", duration=1.2)
         errors[controller] = result.metrics["e_rot_rms_window"]
     assert errors["pac"] < 0.5 * errors["sota"], errors
+
+
+def test_pac_rotational_chi_0_is_the_held_torque_response():
+    """eq. 6e with the torque: the chi_0 of PAC's k-th step is the previous one propagated
+    with [f, tau] held, so from rest under a constant torque it is the closed-form
+    response at (k - 1) periods; the output port's value between updates too."""
+    from apc_drake.control.blocks import hold_torque, initial_memory
+    from apc_drake.hexarotor.allocation import RobotModel
+    from apc_drake.nmpc.ocp import OcpModel
+    from apc_drake.nmpc.rti import NmpcController
+
+    s = load_scenario(TORQUE_PULSE)
+    ocp = OcpModel(s.robot, s.nmpc, s.impedance, use_impedance=True)
+    ctl = NmpcController(ocp, 1.0 / s.nmpc.rate)
+    m = initial_memory(ctl)
+    assert m.chi.shape == (12,)
+    x = np.zeros(25)
+    x[0:3], x[6], x[13:19] = [0.4, 0.0, 1.0], 1.0, RobotModel.from_config(s.robot).hover_thrust
+    tau = np.array([0.1, -0.05, 0.2])
+    x[22:25] = tau
+    refs = hover_reference(x[0:3], ocp.N + 1)
+    J, _, K = s.impedance.rotational.diagonals()
+    for k in range(1, 5):
+        _, m, _ = ctl.control(m, x, refs)
+        m = hold_torque(ocp, m, x)
+        theta, theta_dot = _critically_damped(tau, J, K, (k - 1) * ctl.period)
+        np.testing.assert_allclose(m.chi[6:9], theta, atol=1e-12)
+        np.testing.assert_allclose(m.chi[9:12], theta_dot, atol=1e-12)
+        np.testing.assert_allclose(m.chi[0:6], 0.0, atol=1e-15)     # no force
+    later = ctl.impedance_at(m, 3 * ctl.period + 0.001, 0.0)
+    theta, _ = _critically_damped(tau, J, K, 3 * ctl.period + 0.001)
+    np.testing.assert_allclose(later[6:9], theta, atol=1e-12)

@@ -86,6 +86,29 @@ total (ms), and ``step_ms``, the whole control step, which the deadline
 PREDICTION_WIDTH = X.size + CHI.size
 
 
+def initial_memory(controller: NmpcController) -> NmpcMemory:
+    """The memory of ``controller`` before its first step (with the rotational impedance
+    in PAC's model, chi has its 12 entries)."""
+    m = controller.initial_memory()
+    ocp = controller.ocp
+    if ocp.use_impedance and ocp.chi_size != m.chi.size:
+        m = dc.replace(m, chi=np.zeros(ocp.chi_size))
+    return m
+
+
+def hold_torque(ocp: OcpModel, memory: NmpcMemory, x_robot) -> NmpcMemory:
+    """The memory after a step of PAC with the rotational impedance, with the held input
+    of eq. 6e completed.  The RTI records the force it held, for the next step's chi_0;
+    the rotational chi is driven by the torque too, so the held input is [f, tau]
+    (``ocp.held``; the torque zero, as the RTI's force, after an invalid input).  Any
+    other controller's memory is returned as it is."""
+    if not (ocp.rotational and ocp.use_impedance) or memory.chi_force is None:
+        return memory
+    chi, f = memory.chi_force
+    tau = np.zeros(3) if memory.status == STATUS_INVALID_INPUT else np.asarray(x_robot)[TAU]
+    return dc.replace(memory, chi_force=(chi, np.r_[f[:3], tau]))
+
+
 class NmpcSystem(LeafSystem):
     """The RTI NMPC as a periodic block (PAC with ``use_impedance``, else tracking).
 
@@ -131,12 +154,8 @@ class NmpcSystem(LeafSystem):
         self._timings = []
 
     def initial_memory(self) -> NmpcMemory:
-        """The controller's memory before its first update (with the rotational
-        impedance in PAC's model, chi has its 12 entries)."""
-        m = self.controller.initial_memory()
-        if self.ocp.use_impedance and self.ocp.chi_size != m.chi.size:
-            m = dc.replace(m, chi=np.zeros(self.ocp.chi_size))
-        return m
+        """The controller's memory before its first update (:func:`initial_memory`)."""
+        return initial_memory(self.controller)
 
     def memory(self, context) -> NmpcMemory:
         """The controller's memory in this system's ``context``."""
@@ -160,13 +179,7 @@ class NmpcSystem(LeafSystem):
             x[TAU] = self._ports[4].Eval(context)
         refs = self._ports[3].Eval(context).reshape(self.ocp.N + 1, REF.size)
         _, new, info = self.controller.control(m, x, refs)
-        if ocp.rotational and ocp.use_impedance and new.chi_force is not None:
-            # The RTI records the force it held (eq. 6e) for the next chi_0; the
-            # rotational chi is driven by the torque too, so the held input is [f, tau]
-            # (ocp.held; zero, as the RTI's force, after an invalid input).
-            chi, f = new.chi_force
-            tau = np.zeros(3) if new.status == STATUS_INVALID_INPUT else x[TAU]
-            new = dc.replace(new, chi_force=(chi, np.r_[f[:3], tau]))
+        new = hold_torque(ocp, new, x)
         state.get_mutable_abstract_state(self._mem).set_value(new)
         self._timings.append((context.get_time(), 1e3 * info.t_linearize,
                               1e3 * info.t_condense, 1e3 * info.t_solve, 1e3 * info.t_total,
