@@ -205,3 +205,29 @@ def test_pac_rotational_chi_0_is_the_held_torque_response():
     later = ctl.impedance_at(m, 3 * ctl.period + 0.001, 0.0)
     theta, _ = _critically_damped(tau, J, K, 3 * ctl.period + 0.001)
     np.testing.assert_allclose(later[6:9], theta, atol=1e-12)
+
+
+def test_sweep_field_choice():
+    """``apc sweep --field rotational`` varies impedance.rotational (factors on the base's
+    Jbar, eq. 11's form), keeps the translational impedance; the translational sweep keeps
+    the rotational one; a base without the rotational impedance is refused."""
+    from apc_drake.studies import sweep
+
+    base = load_scenario(TORQUE_PULSE)
+    cell = sweep.Cell("sota", 10.0, 0.5, "rotational")
+    assert cell.name == "sota_J10_z0.5"
+    s = sweep.cell_scenario(base, cell)
+    J, D, K = s.impedance.rotational.diagonals()
+    np.testing.assert_allclose(J, 5.0)
+    np.testing.assert_allclose(K, 5.0 * sweep.NATURAL_FREQUENCY ** 2)
+    np.testing.assert_allclose(D, 2 * 0.5 * np.sqrt(K * J))
+    assert s.impedance.rotational.enabled and s.impedance.mass == base.impedance.mass
+    t = sweep.cell_scenario(base, sweep.Cell("pac", 0.1, 1.0))
+    assert t.impedance.apparent_mass == pytest.approx(0.28)
+    assert t.impedance.rotational == base.impedance.rotational
+    assert [c.name for c in sweep.cells((1.0,), (1.0,), "rotational")] == ["pac_J1_z1",
+                                                                           "sota_J1_z1"]
+    with pytest.raises(ConfigError, match="impedance.rotational.enabled"):
+        sweep.cell_scenario(load_scenario(), cell)
+    with pytest.raises(ConfigError, match="field"):
+        sweep.run_sweep(base, "/nonexistent", field="yaw")
