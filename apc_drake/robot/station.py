@@ -93,7 +93,7 @@ def make_robot_station(scenario: Scenario, meshcat=None):
     from pydrake.visualization import ApplyVisualizationConfig
 
     builder = DiagramBuilder()
-    hx, true_state, true_force = add_station_plant(builder, scenario)
+    hx, true_state, true_force, _ = add_station_plant(builder, scenario)
     plant = hx.plant
     se = scenario.sensors
     imu = builder.AddNamedSystem("imu", make_imu(se.imu, hx.body,
