@@ -133,7 +133,7 @@ def _pulse_run(controller, estimation, duration=1.6, start=0.2):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("estimation", ["perfect", "true"])
+@pytest.mark.parametrize("estimation", ["perfect", "ukf"])
 def test_pac_rotational_impedance_follows_the_analytic_torque_response(estimation):
     """PAC on the torque pulse (0.1 N m about each tool axis from 0.2 s): the ideal
     rotational impedance (the logged LinearSystem) is the closed-form critically damped
@@ -156,7 +156,7 @@ def test_pac_rotational_impedance_follows_the_analytic_torque_response(estimatio
     err = np.linalg.norm(rotation - analytic, axis=1)
     size = np.linalg.norm(analytic, axis=1)
     assert size[-1] > 0.06                        # what a rigid attitude would miss
-    bound = {"perfect": 0.006, "true": 0.012}[estimation]
+    bound = {"perfect": 0.006, "ukf": 0.012}[estimation]
     assert np.max(err) < bound, (np.max(err), size[-1])
     assert m["e_rot_max_window"] < bound
     assert abs(m["e_rot_rms_window"] - np.sqrt(np.mean(err[t >= 0.2] ** 2))) < 2e-3
