@@ -218,6 +218,35 @@ class NmpcConfig:
     fed back as its control delay: the plant keeps the previous command until then.
     ``false`` (default): the command acts from the instant of the update (runs stay
     deterministic)."""
+    force_model: str = "constant"
+    """How the prediction carries the contact force over the horizon
+    (:mod:`apc_drake.nmpc.models.force`), in both controllers' prediction models (PAC's
+    and the baseline's tracking NMPC; the baseline's admittance filter only ever sees
+    the measured force): ``constant`` (the paper's: the measured force held),
+    ``decaying`` (the measured force relaxing to zero with ``force_time_constant``) or
+    ``environment`` (the force of the Kelvin-Voigt surface estimated by the
+    ``surface_estimator`` at the predicted tool state; the estimator is then part of
+    the loop whatever ``surface_estimator.enabled`` says)."""
+    force_time_constant: float = ranged(0.1, 1e-3, 1e3, "s")
+    """``decaying``: the time constant tau of ``f(t) = f_0 exp(-t / tau)`` (s).  The
+    default is one shooting interval of the shipped NMPC (1.5 s / 15): the fastest
+    decay the shooting grid represents (one RK4 step per interval is accurate to 2 % at
+    h / tau = 1), i.e. a measured force is trusted for about one interval.  Must be at
+    least ``nmpc.interval / 2.5`` (beyond h / tau = 2.785 one RK4 step amplifies)."""
+    contact_omega_h: float = ranged(1.0, 0.05, 2.5, "-")
+    """``environment``: the largest ``h sqrt(k / m)`` of the predicted contact (``h`` the
+    shooting interval, ``m`` the robot mass): the stiffness the prediction uses is the
+    estimated one capped at ``m (contact_omega_h / h)^2`` and its damping scaled with it
+    (the estimated relaxation time ``d / k`` kept), because one RK4 step per interval
+    diverges on a contact oscillation with ``h omega`` beyond 2.83.  At 1 (default) RK4's
+    amplitude and phase errors on the contact oscillation are below 1 % per interval:
+    280 N/m for the shipped robot and horizon, where the tool tip is 2e4 N/m."""
+    contact_smoothing: float = ranged(0.3, 1e-4, 100.0, "N")
+    """``environment``: the largest departure of the predicted (smooth) contact force from
+    the exact Kelvin-Voigt force, ``k eps ln 2`` (N), which sets the smoothing width
+    ``eps`` of the softplus (:mod:`apc_drake.nmpc.models.force`).  Default: the
+    surface estimator's force noise (``surface_estimator.force_noise``), a difference the
+    force sensor does not resolve; 1.5 mm of width at 280 N/m."""
 
     @property
     def interval(self) -> float:
@@ -589,6 +618,8 @@ study compares, in this order."""
 CONTROLLERS = ("none",) + FEEDBACK_CONTROLLERS
 """What ``controller`` may be: a controller block, or ``none`` (rotors held at hover)."""
 ESTIMATION = ("perfect", "true")
+FORCE_MODELS = ("constant", "decaying", "environment")
+"""The values of ``nmpc.force_model`` (:data:`apc_drake.nmpc.models.force.FORCE_MODELS`)."""
 
 
 def uses_estimation(s: "Scenario") -> bool:
@@ -814,6 +845,12 @@ def validate(s: Scenario) -> Scenario:
     _at_least("nmpc.max_consecutive_failures", n.max_consecutive_failures, 1)
     if n.step_budget is not None:
         _positive("nmpc.step_budget", n.step_budget)
+    _one_of("nmpc.force_model", n.force_model, FORCE_MODELS)
+    if n.force_model == "decaying" and n.interval / n.force_time_constant > 2.5:
+        raise ConfigError(f"nmpc.force_time_constant: must be at least nmpc.interval / 2.5 = "
+                          f"{n.interval / 2.5:g} s with force_model decaying (one RK4 step "
+                          f"per interval amplifies beyond h / tau = 2.785), got "
+                          f"{n.force_time_constant:g}", "nmpc.force_time_constant")
 
     if s.controller not in CONTROLLERS:
         raise ConfigError(f"controller: must be one of {CONTROLLERS}, got {s.controller!r}",

@@ -12,6 +12,8 @@ Two variants share this code:
 Shooting: ``N`` intervals of ``h = horizon / N``, one fixed-step RK4 step each, input
 held over the interval.  The quaternion is renormalized after every RK4 step (its
 Jacobian includes the normalization), so node quaternions have unit norm.
+The contact force the prediction carries over the horizon is ``nmpc.force_model``
+(:mod:`apc_drake.nmpc.models.force`), for both variants.
 Everything is vectorized over the nodes.  The two variants are two prediction models,
 each written once as equations (:mod:`apc_drake.nmpc.models.pac`,
 :mod:`apc_drake.nmpc.models.tracking`), whose RK4 sensitivities and residual Jacobians
@@ -56,10 +58,68 @@ def hover_reference(p_WE, num_nodes: int, q_WB=(1.0, 0.0, 0.0, 0.0)) -> np.ndarr
     return ref
 
 
-def model_parameters(P: ModelParams, use_impedance: bool) -> np.ndarray:
+PREDICTION_MODELS = {"pac": pac_model, "tracking": tracking_model}
+"""The prediction models by name (:mod:`apc_drake.nmpc.models`): each module has
+``definition(force_model)`` and ``compiled(rows, force_model)``, and its parameter vector
+is the robot's, the force model's, then its own (:func:`model_parameters`)."""
+
+
+def prediction_model_name(use_impedance: bool) -> str:
+    """Which entry of :data:`PREDICTION_MODELS` a controller uses: PAC's with the
+    impedance in the prediction, else the tracking NMPC's."""
+    return "pac" if use_impedance else "tracking"
+
+
+NO_SURFACE = np.array([1.0, 0.0, 0.0, 1e3, 0.0, 0.0, 2.0e4, 80.0])
+"""``environment`` before any surface is given (:meth:`OcpModel.set_surface`): a plane
+1 km away, i.e. no contact predicted."""
+
+
+def environment_parameters(surface, mass: float, h: float, omega_h: float,
+                           smoothing: float) -> np.ndarray:
+    """The ``environment`` force model's parameters [n, point, k, d, eps] from a
+    ``surface`` (:data:`apc_drake.sensing.surface.SURFACE_FIELDS`, or its first 8
+    entries): the stiffness capped at ``mass (omega_h / h)^2`` and the damping scaled
+    with it (``nmpc.contact_omega_h``), the width ``eps = smoothing / (k ln 2)``
+    (``nmpc.contact_smoothing``).  A normal that is not finite or zero, or a stiffness
+    that is not positive, gives :data:`NO_SURFACE`."""
+    s = np.asarray(surface, float)[:8]
+    n, k, d = s[0:3], s[6], s[7]
+    norm = float(np.linalg.norm(n)) if np.all(np.isfinite(s)) else 0.0
+    if not (norm > 0.0 and k > 0.0):
+        s = NO_SURFACE
+        n, k, d, norm = s[0:3], s[6], s[7], 1.0
+    k_pred = min(k, mass * (omega_h / h) ** 2)
+    d_pred = max(d, 0.0) * k_pred / k
+    eps = smoothing / (k_pred * np.log(2.0))
+    return np.concatenate((n / norm, s[3:6], [k_pred, d_pred, eps]))
+
+
+FORCE_PARAMETERS = {
+    "constant": lambda nmpc, P, surface: np.zeros(0),
+    "decaying": lambda nmpc, P, surface: np.array([1.0 / nmpc.force_time_constant]),
+    "environment": lambda nmpc, P, surface: environment_parameters(
+        NO_SURFACE if surface is None else surface, P.mass, nmpc.interval,
+        nmpc.contact_omega_h, nmpc.contact_smoothing),
+}
+"""The parameters of each force model (:data:`apc_drake.nmpc.models.force.FORCE_MODELS`,
+in its ``parameters`` order) from the config, the model's parameters and, for
+``environment``, the surface (None: :data:`NO_SURFACE`)."""
+
+
+def force_parameters(nmpc: NmpcConfig, P: ModelParams, surface=None) -> np.ndarray:
+    """The parameters of the force model ``nmpc.force_model`` (:data:`FORCE_PARAMETERS`)."""
+    if nmpc.force_model not in FORCE_PARAMETERS:
+        raise ValueError(f"nmpc.force_model: no force model {nmpc.force_model!r}; choose one "
+                         f"of {sorted(FORCE_PARAMETERS)}")
+    return FORCE_PARAMETERS[nmpc.force_model](nmpc, P, surface)
+
+
+def model_parameters(P: ModelParams, use_impedance: bool, force=()) -> np.ndarray:
     """The parameter vector of the PAC (``use_impedance``) or tracking prediction model
-    (:mod:`apc_drake.nmpc.models`) from the model's parameters."""
-    p = hexarotor_model.parameter_vector(P)
+    (:mod:`apc_drake.nmpc.models`) from the model's parameters and the force model's
+    (:func:`force_parameters`; none for ``constant``)."""
+    p = np.concatenate((hexarotor_model.parameter_vector(P), np.asarray(force, float)))
     if use_impedance:
         p = np.concatenate((p, P.K / P.M, P.D / P.M, 1.0 / P.M))
     return np.ascontiguousarray(p)
@@ -96,9 +156,42 @@ class OcpModel:
         self.Phi = I6 + hA + hA @ hA / 2 + hA @ hA @ hA / 6 + hA @ hA @ hA @ hA / 24
         self.Gamma = self.h * (I6 + hA / 2 + hA @ hA / 6 + hA @ hA @ hA / 24) @ B
         # the prediction model, its derivatives generated (apc_drake.nmpc.models)
-        self.model = (pac_model if self.use_impedance else tracking_model).compiled(
-            tuple(self.active_rows))
-        self.params = model_parameters(self.P, self.use_impedance)
+        self.force_model = nmpc.force_model
+        self.model = PREDICTION_MODELS[prediction_model_name(self.use_impedance)].compiled(
+            tuple(self.active_rows), self.force_model)
+        force = force_parameters(nmpc, self.P)
+        self.params = model_parameters(self.P, self.use_impedance, force)
+        start = hexarotor_model.parameter_vector(self.P).size
+        self._force = slice(start, start + force.size)
+
+    @property
+    def uses_surface(self) -> bool:
+        """Whether the prediction needs the estimated surface (:meth:`set_surface`)."""
+        return self.force_model == "environment"
+
+    def set_surface(self, surface) -> None:
+        """Give the ``environment`` force model the estimated surface (the
+        :class:`apc_drake.sensing.surface.SurfaceEstimator`'s ``surface`` output):
+        its parameters are written into :attr:`params` in place (see
+        :func:`environment_parameters`)."""
+        if not self.uses_surface:
+            raise ValueError(f"set_surface: nmpc.force_model is {self.force_model!r}, "
+                             "not environment")
+        self.params[self._force] = force_parameters(self.nmpc, self.P, surface)
+
+    def predicted_force(self, Xs: np.ndarray) -> np.ndarray:
+        """The contact force the prediction applies at each state (n, nx) -> (n, 3):
+        the force state, or with ``environment`` the Kelvin-Voigt force of the surface
+        (:mod:`apc_drake.nmpc.models.force`)."""
+        Xs = np.atleast_2d(np.asarray(Xs, float))
+        if not self.uses_surface:
+            return np.array(Xs[:, X.f])
+        n, c, k, d, eps = np.split(self.params[self._force], [3, 6, 7, 8])
+        delta = (Xs[:, X.p] - c) @ n
+        z = (k * delta + d * (Xs[:, X.v] @ n)) / (k * eps)
+        phi = k * eps * np.logaddexp(0.0, z)
+        gate = 0.5 * (1.0 + np.tanh(delta / eps / 2.0))
+        return -np.outer(phi * gate, n)
 
     # ------------------------------------------------------------------ dynamics
     def step(self, Xs: np.ndarray, Us: np.ndarray, h: float | None = None) -> np.ndarray:
