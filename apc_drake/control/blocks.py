@@ -21,6 +21,10 @@ Both present, from the outside:
 * ``contact_force`` (3, N): f_c, the force on the end effector, in W.
 * ``reference`` ((N+1) x 19, row-major): the motion reference at the shooting nodes,
   rows [p_r, v_r, a_r, q_r, w_r, w_dot_r] (see :class:`apc_drake.nmpc.ocp.REF`).
+* ``surface`` (only with ``nmpc.force_model: environment``): the estimated contact
+  surface (:data:`apc_drake.sensing.surface.SURFACE_FIELDS`, the
+  :class:`apc_drake.sensing.surface.SurfaceEstimator`'s output), read at every update
+  into the prediction model's parameters (:meth:`apc_drake.nmpc.ocp.OcpModel.set_surface`).
 * ``thrust_rate_command`` (6, N/s), held between the 250 Hz updates (with
   ``nmpc.solve_time_as_delay``, the previous command until the step's measured solve
   time has passed).
@@ -36,7 +40,9 @@ PAC (:class:`NmpcSystem` with the impedance model) is one LeafSystem.  SoTA
 (:func:`make_controller` with ``"sota"``) is a Diagram: the admittance filter (a Drake
 discrete ``LinearSystem`` from force to [delta, delta_dot, delta_ddot]), a
 ``MatrixGain`` + ``Adder`` that add the offsets to every node of the reference (held
-constant over the horizon), and :class:`NmpcSystem` in tracking mode.
+constant over the horizon), and :class:`NmpcSystem` in tracking mode.  The force model
+(``nmpc.force_model``) is that of both NMPCs' predictions; the admittance filter only ever
+sees the measured force (``contact_force``), whatever the force model.
 """
 
 from __future__ import annotations
@@ -99,6 +105,11 @@ class NmpcSystem(LeafSystem):
                        self.DeclareVectorInputPort("thrust", 6),
                        self.DeclareVectorInputPort("contact_force", 3),
                        self.DeclareVectorInputPort("reference", self._ref_size))
+        self._surface = None
+        if self.ocp.uses_surface:
+            from apc_drake.sensing.surface import SURFACE_FIELDS
+
+            self._surface = self.DeclareVectorInputPort("surface", len(SURFACE_FIELDS))
         self._mem = self.DeclareAbstractState(AbstractValue.Make(
             self.controller.initial_memory()))
         self.DeclarePeriodicUnrestrictedUpdateEvent(self.period, self.offset, self._update)
@@ -133,6 +144,10 @@ class NmpcSystem(LeafSystem):
         x[X.gamma] = self._ports[1].Eval(context)
         x[X.f] = self._ports[2].Eval(context)
         refs = self._ports[3].Eval(context).reshape(self.ocp.N + 1, REF.size)
+        if self._surface is not None:
+            # the parameters are a function of this input alone, so the Context still
+            # determines the step
+            self.ocp.set_surface(self._surface.Eval(context))
         _, new, info = self.controller.control(m, x, refs)
         state.get_mutable_abstract_state(self._mem).set_value(new)
         self._timings.append((context.get_time(), 1e3 * info.t_linearize,
@@ -245,6 +260,8 @@ def make_sota_controller(robot: RobotConfig, nmpc: NmpcConfig, impedance: Impeda
     force_in = builder.ExportInput(admittance.get_input_port(), "contact_force")
     builder.ConnectInput(force_in, tracker.GetInputPort("contact_force"))
     builder.ExportInput(adder.get_input_port(0), "reference")
+    if tracker.ocp.uses_surface:
+        builder.ExportInput(tracker.GetInputPort("surface"), "surface")
     builder.Connect(admittance.get_output_port(), to_ref.get_input_port())
     builder.Connect(to_ref.get_output_port(), adder.get_input_port(1))
     builder.Connect(adder.get_output_port(), tracker.GetInputPort("reference"))

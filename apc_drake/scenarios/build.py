@@ -10,7 +10,9 @@
 
 The station (:mod:`apc_drake.scenarios.station`) holds the plant, the sensors, the
 estimator and the force path; the controller block reads its ``estimated_state`` and
-``measured_force`` (the truth with ``estimation: perfect``).
+``measured_force`` (the truth with ``estimation: perfect``), and with
+``nmpc.force_model: environment`` the surface estimator's ``surface``
+(:func:`uses_surface_estimator`).
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ LOG_SIGNALS = ("state", "thrust", "force", "reference", "ideal_impedance",
                # with estimation: true
                "estimated_state", "body_estimate", "covariance", "estimate_time",
                "estimator_status", "plant_state", "imu_bias", "measured_force",
-               # with surface_estimator.enabled
+               # with surface_estimator.enabled or nmpc.force_model: environment
                "surface_estimate")
 
 
@@ -48,6 +50,16 @@ class ClosedLoop:
     controller: object | None
     reference: ReferenceSource
     loggers: dict
+
+
+def uses_surface_estimator(scenario: Scenario) -> bool:
+    """Whether the loop has the :class:`apc_drake.sensing.surface.SurfaceEstimator`:
+    with ``surface_estimator.enabled``, and always with a controller whose prediction
+    needs the surface (``nmpc.force_model: environment``), which then reads its
+    ``surface`` output (the estimator is part of that controller's loop, so it is added
+    whatever ``enabled`` says; its output is logged as ``surface_estimate``)."""
+    return (scenario.surface_estimator.enabled
+            or (scenario.controller != "none" and scenario.nmpc.force_model == "environment"))
 
 
 def reference_source(scenario: Scenario) -> ReferenceSource:
@@ -120,7 +132,7 @@ def add_closed_loop(builder: DiagramBuilder, scenario: Scenario,
         log("solver_status", controller.GetOutputPort("solver_status"), period)
         log("prediction", controller.GetOutputPort("prediction"), prediction_log_period)
 
-    if scenario.surface_estimator.enabled:
+    if uses_surface_estimator(scenario):
         from apc_drake.sensing.surface import make_surface_estimator
 
         surface = builder.AddNamedSystem("surface_estimator", make_surface_estimator(scenario))
@@ -129,6 +141,8 @@ def add_closed_loop(builder: DiagramBuilder, scenario: Scenario,
         builder.Connect(station.GetOutputPort("measured_force"),
                         surface.GetInputPort("contact_force"))
         log("surface_estimate", surface.GetOutputPort("surface"), log_period)
+        if controller is not None and controller.HasInputPort("surface"):
+            builder.Connect(surface.GetOutputPort("surface"), controller.GetInputPort("surface"))
 
     log("state", station.GetOutputPort("true_state"), log_period)
     log("thrust", station.GetOutputPort("thrust"), log_period)
