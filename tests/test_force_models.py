@@ -265,9 +265,9 @@ def test_decaying_on_the_wall_push_predicts_a_decaying_force():
 @pytest.mark.slow
 @pytest.mark.parametrize("controller", ["pac", "sota"])
 def test_environment_on_the_wall_push_reads_the_estimated_surface(controller):
-    """A short wall push with ``environment``: the estimator is in the loop although
-    ``surface_estimator.enabled`` is false, the contact is made and found, no QP
-    fails, and the controller's prediction parameters are those of the estimate it
+    """A short wall push with ``environment`` and the estimator's prior 2 cm short of
+    the wall: the estimator is in the loop although ``surface_estimator.enabled`` is
+    false, the contact is made and the wall found, no QP fails, and the controller's prediction parameters are those of the estimate it
     read at its last update."""
     from pydrake.systems.analysis import Simulator
 
@@ -275,12 +275,13 @@ def test_environment_on_the_wall_push_reads_the_estimated_surface(controller):
     from apc_drake.scenarios.build import build_closed_loop
 
     s = load_scenario(ROOT / "diagrams" / "wall_push.yaml", overrides=[
-        f"{{controller: {controller}, nmpc: {{force_model: environment}}}}"])
+        f"{{controller: {controller}, nmpc: {{force_model: environment}}, "
+        "surface_estimator: {point: [0.43, 0.0, 1.0]}}"])     # the prior 2 cm short
     assert not s.surface_estimator.enabled
     loop = build_closed_loop(s)
     sim = Simulator(loop.diagram)
     sim.Initialize()
-    sim.AdvanceTo(3.0)
+    sim.AdvanceTo(5.0)
     ctx = sim.get_context()
     estimator = loop.diagram.GetSubsystemByName("surface_estimator")
     surface = estimator.GetOutputPort("surface").Eval(
@@ -292,7 +293,7 @@ def test_environment_on_the_wall_push_reads_the_estimated_surface(controller):
     status = loop.loggers["solver_status"].FindLog(ctx).data()[:, -1]
     assert status[SOLVER_STATUS_FIELDS.index("failures")] == 0
     ocp = nmpc_systems(loop.controller)[0].ocp
-    # read at its last update (2.996 s), one estimator update before the one evaluated
+    # read at its last update (4.996 s), one estimator update before the one evaluated
     # here, over which a steady contact moves the estimate by far less than these
     expected = environment_parameters(surface, s.robot.mass, ocp.h, s.nmpc.contact_omega_h,
                                       s.nmpc.contact_smoothing)
