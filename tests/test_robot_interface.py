@@ -619,3 +619,20 @@ def test_controller_behind_jumps_to_the_newest_control_instant():
     assert process.context.get_time() == pytest.approx(0.040 + 1e-6)
     # one NMPC update only, at 40 ms
     assert process.nmpc.timing_log()[:, 0].tolist() == pytest.approx([0.040])
+
+
+@pytest.mark.parametrize("snippet, field", [
+    ("{impedance: {rotational: {enabled: true}}}", "impedance.rotational.enabled"),
+    ("{nmpc: {force_model: environment}}", "nmpc.force_model")])
+def test_the_interface_refuses_models_whose_signals_it_does_not_carry(snippet, field):
+    """apc station / controller / live carry no tool torque and run no surface
+    estimator: a scenario that needs them is a configuration error naming the field."""
+    from apc_drake.config import ConfigError, load_scenario
+    from apc_drake.robot.live import _check_live
+    from apc_drake.robot.station import check_station_scenario
+
+    s = load_scenario(ROOT / "diagrams" / "free_flight_pulse.yaml", overrides=[snippet])
+    for check in (check_station_scenario, _check_live):
+        with pytest.raises(ConfigError) as exc:
+            check(s)
+        assert exc.value.path == field

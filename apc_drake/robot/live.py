@@ -144,6 +144,9 @@ def _check_live(scenario: Scenario) -> Scenario:
     if not imp.mass:
         raise ConfigError("impedance.mass: apc live needs the impedance as mass, damping, "
                           "stiffness (its sliders set those)", "impedance.mass")
+    from apc_drake.robot.station import check_interface_models
+
+    check_interface_models(scenario, "apc live")
     return scenario
 
 

@@ -76,7 +76,21 @@ def check_station_scenario(scenario: Scenario) -> Scenario:
     if scenario.controller == "none":
         raise ConfigError("controller: apc station and apc controller need a controller "
                           "(pac or sota), got 'none'", "controller")
+    check_interface_models(scenario, "apc station and apc controller")
     return scenario
+
+
+def check_interface_models(scenario: Scenario, who: str) -> None:
+    """The robot interface and ``apc live`` carry the paper's signals (no tool torque, no
+    surface estimate): refuse a scenario whose controller would need them."""
+    if scenario.impedance.rotational.enabled:
+        raise ConfigError(f"impedance.rotational.enabled: {who} do not carry the tool torque "
+                          "yet; run the rotational impedance with apc run",
+                          "impedance.rotational.enabled")
+    if scenario.nmpc.force_model == "environment":
+        raise ConfigError(f"nmpc.force_model: {who} do not run the surface estimator the "
+                          "environment force model reads; use constant or decaying, or apc run",
+                          "nmpc.force_model")
 
 
 def make_robot_station(scenario: Scenario, meshcat=None):
