@@ -193,10 +193,10 @@ class NmpcConfig:
     """Back-end for the steps where a bound is active: "osqp" (Drake's OsqpSolver) or
     "clarabel" (Drake's ClarabelSolver).  Steps with no active bound are solved exactly
     by a Cholesky factorization either way (see apc_drake.nmpc.qp)."""
-    qp_max_iter: int = 25
-    """Iteration cap of OSQP on constrained steps.  OSQP's iterate is the starting point
-    of the exact polish (apc_drake.nmpc.qp), which decides whether the step is accurate;
-    hitting the cap is not by itself a failure."""
+    qp_max_iter: int = 500
+    """Iteration cap of the QP's active-set method (apc_drake.nmpc.qp; each iteration adds
+    or drops one bound).  A step that reaches it applies its last iterate, which
+    satisfies every bound, and is counted as inaccurate."""
     qp_eps_abs: float = 1e-4
     """OSQP absolute tolerance on constrained steps."""
     qp_eps_rel: float = 1e-4

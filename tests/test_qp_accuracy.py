@@ -24,7 +24,7 @@ import scipy.optimize
 from apc_drake.config import load_scenario
 from apc_drake.control.blocks import nmpc_systems
 from apc_drake.nmpc import qp as qp_module
-from apc_drake.nmpc.qp import CondensedQpSolver, QpStatus
+from apc_drake.nmpc.qp import QpStatus
 from apc_drake.scenarios import build
 from apc_drake.scenarios.run import run
 from conftest import ROOT

@@ -1,19 +1,42 @@
-"""Compiled exact refinement of the condensed QP: a primal active-set method.
+"""The QP of one RTI step in its multiple-shooting form, solved exactly: a primal
+active-set method whose subproblems are solved by a Riccati recursion (compiled).
 
-Solves ``min 1/2 x' H x + g' x`` subject to ``lo <= A x <= hi`` with ``A = [A_t; I]``
-(the thrust rows of eq. 6f and the rate box of eq. 6g, see :mod:`apc_drake.nmpc.qp`),
-given the upper Cholesky factor ``R`` of ``H``, from a feasible point and an initial
-working set (Nocedal & Wright, *Numerical Optimization*, 2nd ed., Alg. 16.3).
+The QP (see :mod:`apc_drake.nmpc.qp`) has the state deviations ``dx_k`` and the input
+deviations ``du_k`` as variables and the linearized dynamics as equality constraints:
 
-The equality-constrained subproblems are solved in the variables ``z = R x``, where the
-Hessian is the identity: with the working rows mapped to ``w_i = R^-T a_i`` and the
-factorization ``[w_1 .. w_m] = J[:, :m] T`` (``J`` orthogonal, ``T`` upper triangular),
-adding or removing a row is a sequence of Givens rotations (O(n^2)), so an iteration
-costs O(n^2) instead of a new factorization.
+    minimize    sum_k 1/2 dx_k' Q_k dx_k + q_k' dx_k + 1/2 rho || U_k + du_k ||^2
+    subject to  dx_0 = e0,   dx_{k+1} = A_k dx_k + B_k du_k + g_k
+                lo_t <= h sum_{j<=k} du_j <= hi_t      (thrust at node k+1, eq. 6f)
+                lo_u <= du <= hi_u                      (thrust rates, eq. 6g)
 
-Row indices: ``0 .. m_t-1`` are the thrust rows ``A_t``, ``m_t .. m_t+n-1`` the rate
-bounds on each variable.  ``A_t`` has the structure ``h * kron(tril(ones(N, N)), I_nu)``,
-so products with it are cumulative sums (see :func:`_a_times`).
+The thrusts are states, integrated exactly from the inputs (eq. 3, ``gamma+ = gamma +
+h u`` per rotor), so the thrust bounds are cumulative sums of the inputs: the bounds are
+written, as rows of ``[A_t; I]`` on the stacked inputs ``du`` (rows ``0 .. n-1`` the
+thrust of rotor ``i`` at node ``k+1``, index ``k nu + i``; rows ``n .. 2n-1`` the rates),
+exactly as for the condensed QP, but the cost is never condensed.
+
+**Why not condensed.**  At a wall the force held over the horizon makes the predicted
+pitch an inverted pendulum; the condensed least-squares matrix then holds sensitivities
+grown about 1e7-fold and its condition number reaches 1e10-1e12 (the Hessian's is its
+square), so double precision cannot decide the signs of the multipliers.  The Riccati
+recursion never forms those sensitivities: it propagates the cost-to-go ``P_k``
+backward, which the optimal feedback keeps bounded, and factorizes only the stage
+Hessians ``R_k = rho I + B_k' P_{k+1} B_k`` (6 x 6).  The gradient with respect to the
+inputs comes from the adjoint recursion of the dynamics, so the multipliers are computed
+without the cancellation of ``H du + g`` that the condensed form suffers.
+
+**Working sets as stage feedback.**  With a working set of bounds held as equalities,
+every input component of a stage is either free, fixed by its rate bound
+(``du_{k,i} = b``), or fixed by the thrust bound of the next node, which is the state
+feedback ``du_{k,i} = (b + c_{k,i} - dx_k[gamma_i]) / h`` (``c`` the free response of the
+thrusts).  A rate and a thrust bound of the same stage and rotor are the rate bound and
+the thrust bound of the node before (the thrust row minus ``h`` times the rate row), so
+such pairs are moved one stage back; a working set that is still not one equation per
+input component is linearly dependent and rejected.  The recursion then solves the
+equality-constrained QP exactly; its multipliers follow by back substitution along each
+rotor.  The active-set method itself is Nocedal & Wright's Alg. 16.3 (primal, feasible
+iterates), with the safeguard of Thm. 16.5 against rounding-size multipliers: a drop
+whose step would cross the dropped bound is taken back and that bound kept.
 """
 
 from __future__ import annotations
@@ -24,12 +47,21 @@ from numba import njit
 STATUS_CONVERGED = 0
 STATUS_ITERATION_LIMIT = 1
 STATUS_DEPENDENT = 2
-"""The initial working set was not independent (rows were dropped) - informational."""
+"""A working set that is linearly dependent (never produced by the method itself from an
+independent start; reported if a hot start is)."""
+STATUS_NOT_CONVEX = 3
+"""A stage Hessian that is not numerically positive definite."""
+STATUS_INFEASIBLE = 4
+STATUS_CYCLING = 5
+"""The method met no progress within its iteration cap after taking a drop back."""
+
+FREE, RATE, THRUST = 0, 1, 2
 
 
+# ---------------------------------------------------------------------------- helpers
 @njit(cache=True, error_model="numpy")
-def _a_times(x, N, nu, h, out):
-    """out = A x for A = [h kron(tril(ones(N,N)), I_nu); I]: cumulative thrust, then x."""
+def a_times(x, N, nu, h, out):
+    """out = [A_t; I] x: the thrust rows (cumulative sums per rotor), then x."""
     n = N * nu
     for i in range(nu):
         acc = 0.0
@@ -38,244 +70,6 @@ def _a_times(x, N, nu, h, out):
             out[k * nu + i] = acc
     for j in range(n):
         out[n + j] = x[j]
-
-
-@njit(cache=True, error_model="numpy")
-def _row(r, N, nu, h, out):
-    """Row r of A as a dense vector."""
-    n = N * nu
-    out[:] = 0.0
-    if r < n:
-        k, i = r // nu, r % nu
-        for j in range(k + 1):
-            out[j * nu + i] = h
-    else:
-        out[r - n] = 1.0
-
-
-@njit(cache=True, error_model="numpy")
-def _solve_upper_t(R, b, out):
-    """Solve R' y = b for upper-triangular R (forward substitution)."""
-    n = R.shape[0]
-    for i in range(n):
-        acc = b[i]
-        for k in range(i):
-            acc -= R[k, i] * out[k]
-        out[i] = acc / R[i, i]
-
-
-@njit(cache=True, error_model="numpy")
-def _solve_upper(R, b, out):
-    """Solve R y = b for upper-triangular R (back substitution)."""
-    n = R.shape[0]
-    for i in range(n - 1, -1, -1):
-        acc = b[i]
-        for k in range(i + 1, n):
-            acc -= R[i, k] * out[k]
-        out[i] = acc / R[i, i]
-
-
-@njit(cache=True, error_model="numpy")
-def _givens(a, b):
-    if b == 0.0:
-        return 1.0, 0.0
-    r = np.hypot(a, b)
-    return a / r, b / r
-
-
-@njit(cache=True, error_model="numpy")
-def _add_row(J, T, m, w, tol):
-    """Append z-space row w to the factorization (J, T[:m, :m]).  Returns False (and
-    leaves the factorization unchanged) if w is dependent on the current rows."""
-    n = J.shape[0]
-    d = J.T @ w
-    # zero d[m+1:] from the bottom with rotations of (d[j-1], d[j]), applied to J's columns
-    for j in range(n - 1, m, -1):
-        c, s = _givens(d[j - 1], d[j])
-        if s == 0.0:
-            continue
-        d[j - 1] = c * d[j - 1] + s * d[j]
-        d[j] = 0.0
-        for r in range(n):
-            a, b = J[r, j - 1], J[r, j]
-            J[r, j - 1] = c * a + s * b
-            J[r, j] = -s * a + c * b
-    scale = 0.0
-    for i in range(n):
-        scale = max(scale, abs(w[i]))
-    if abs(d[m]) <= tol * max(scale, 1e-300):
-        return False
-    for i in range(m + 1):
-        T[i, m] = d[i]
-    return True
-
-
-@njit(cache=True, error_model="numpy")
-def _remove_row(J, T, m, k):
-    """Remove working row k (0 <= k < m) from the factorization (J, T[:m, :m])."""
-    n = J.shape[0]
-    for col in range(k, m - 1):
-        for i in range(m):
-            T[i, col] = T[i, col + 1]
-    for i in range(m):
-        T[i, m - 1] = 0.0
-    # T is now upper Hessenberg in columns k..m-2: rotate rows (j, j+1)
-    for j in range(k, m - 1):
-        c, s = _givens(T[j, j], T[j + 1, j])
-        if s == 0.0:
-            continue
-        for col in range(j, m - 1):
-            a, b = T[j, col], T[j + 1, col]
-            T[j, col] = c * a + s * b
-            T[j + 1, col] = -s * a + c * b
-        T[j + 1, j] = 0.0
-        for r in range(n):
-            a, b = J[r, j], J[r, j + 1]
-            J[r, j] = c * a + s * b
-            J[r, j + 1] = -s * a + c * b
-
-
-@njit(cache=True, error_model="numpy")
-def primal_active_set(R, g, lo, hi, N, nu, h, x0, rows0, sides0, max_iter, tol_p, tol_d):
-    """Primal active-set method; see the module docstring.
-
-    ``x0`` must satisfy every bound; ``rows0``/``sides0`` (+1 upper, -1 lower) are
-    working rows tight at ``x0``.  Returns (x, rows, sides, lam, iterations, status)
-    where ``lam`` are the multipliers of the final working rows (stationarity
-    ``H x + g + A_W' lam = 0``; ``lam * side >= 0`` at the optimum)."""
-    n = N * nu
-    mt = 2 * n
-    J = np.eye(n)
-    T = np.zeros((n, n))
-    rows = np.empty(n, np.int64)
-    sides = np.empty(n, np.int64)
-    inw = np.zeros(mt, np.bool_)
-    m = 0
-    a = np.empty(n)
-    w = np.empty(n)
-    status = STATUS_CONVERGED
-    for q in range(rows0.size):
-        if m >= n:
-            break
-        r = rows0[q]
-        if inw[r]:
-            continue
-        _row(r, N, nu, h, a)
-        _solve_upper_t(R, a, w)
-        if _add_row(J, T, m, w, 1e-10):
-            rows[m] = r
-            sides[m] = sides0[q]
-            inw[r] = True
-            m += 1
-        else:
-            status = STATUS_DEPENDENT
-    gt = np.empty(n)
-    _solve_upper_t(R, g, gt)
-    x = x0.copy()
-    Ax = np.empty(mt)
-    Ap = np.empty(mt)
-    z = np.empty(n)
-    xe = np.empty(n)
-    lam = np.zeros(n)
-    leaving = -1
-    leaving_side = 0
-    it = 0
-    while it < max_iter:
-        it += 1
-        # equality-constrained minimizer: z = -gt + J1 s, s = T'^-1 b + J1' gt
-        s = np.zeros(m)
-        for i in range(m):
-            r = rows[i]
-            b = hi[r] if sides[i] > 0 else lo[r]
-            acc = b
-            for k in range(i):
-                acc -= T[k, i] * s[k]
-            s[i] = acc / T[i, i]
-        for i in range(m):
-            acc = 0.0
-            for j in range(n):
-                acc += J[j, i] * gt[j]
-            s[i] += acc
-        for j in range(n):
-            acc = -gt[j]
-            for i in range(m):
-                acc += J[j, i] * s[i]
-            z[j] = acc
-        _solve_upper(R, z, xe)
-        # multipliers: T lam = -s
-        for i in range(m - 1, -1, -1):
-            acc = -s[i]
-            for k in range(i + 1, m):
-                acc -= T[i, k] * lam[k]
-            lam[i] = acc / T[i, i]
-        pmax = 0.0
-        xmax = 1.0
-        for j in range(n):
-            pmax = max(pmax, abs(xe[j] - x[j]))
-            xmax = max(xmax, abs(x[j]))
-        if pmax <= 1e-11 * xmax:
-            for j in range(n):
-                x[j] = xe[j]
-            worst, kworst = 0.0, -1
-            lmax = 1.0
-            for i in range(m):
-                lmax = max(lmax, abs(lam[i]))
-            for i in range(m):
-                v = lam[i] * sides[i]
-                if v < worst:
-                    worst, kworst = v, i
-            if kworst < 0 or worst >= -tol_d * lmax:
-                return x, rows[:m].copy(), sides[:m].copy(), lam[:m].copy(), it, status
-            _remove_row(J, T, m, kworst)
-            inw[rows[kworst]] = False
-            leaving = rows[kworst]
-            leaving_side = sides[kworst]
-            for i in range(kworst, m - 1):
-                rows[i] = rows[i + 1]
-                sides[i] = sides[i + 1]
-            m -= 1
-            continue
-        # step towards xe until the first blocking bound
-        p = xe - x
-        _a_times(x, N, nu, h, Ax)
-        _a_times(p, N, nu, h, Ap)
-        alpha = 1.0
-        block = -1
-        # a row the step moves by rounding only cannot block it (a row dependent on the
-        # working rows has a.p = 0 in exact arithmetic; _add_row would refuse it and the
-        # iteration would stall at alpha = 0)
-        pmax = 1.0
-        for j in range(n):
-            if abs(p[j]) > pmax:
-                pmax = abs(p[j])
-        small = 1e-12 * pmax
-        for r in range(mt):
-            if inw[r]:
-                continue
-            # the bound just dropped cannot block the first step away from it; the
-            # row's other bound can
-            if Ap[r] > small and np.isfinite(hi[r]) and not (r == leaving and leaving_side > 0):
-                t = (hi[r] - Ax[r]) / Ap[r]
-            elif Ap[r] < -small and np.isfinite(lo[r]) and not (r == leaving
-                                                                 and leaving_side < 0):
-                t = (lo[r] - Ax[r]) / Ap[r]
-            else:
-                continue
-            if t < alpha:
-                alpha = max(t, 0.0)
-                block = r
-        leaving = -1
-        for j in range(n):
-            x[j] += alpha * p[j]
-        if block >= 0 and m < n:
-            _row(block, N, nu, h, a)
-            _solve_upper_t(R, a, w)
-            if _add_row(J, T, m, w, 1e-12):
-                rows[m] = block
-                sides[m] = 1 if Ap[block] > 0 else -1
-                inw[block] = True
-                m += 1
-    return x, rows[:m].copy(), sides[:m].copy(), lam[:m].copy(), it, STATUS_ITERATION_LIMIT
 
 
 @njit(cache=True, error_model="numpy")
@@ -301,14 +95,710 @@ def feasible_point(x, lo, hi, N, nu, h):
     return out, True
 
 
+@njit(cache=True, error_model="numpy")
+def stage_costs(Cw, rw, Q, q):
+    """Q_k = Cw_k' Cw_k and q_k = Cw_k' rw_k for the weighted residual rows ``Cw``
+    (N+1, m, nx) and residuals ``rw`` (N+1, m); the zeros of Cw are skipped."""
+    n1, m, nx = Cw.shape
+    idx = np.empty(nx, np.int64)
+    for k in range(n1):
+        for a in range(nx):
+            q[k, a] = 0.0
+            for b in range(nx):
+                Q[k, a, b] = 0.0
+        for r in range(m):
+            cnt = 0
+            for a in range(nx):
+                if Cw[k, r, a] != 0.0:
+                    idx[cnt] = a
+                    cnt += 1
+            w = rw[k, r]
+            for s in range(cnt):
+                a = idx[s]
+                ca = Cw[k, r, a]
+                q[k, a] += ca * w
+                for t in range(cnt):
+                    b = idx[t]
+                    Q[k, a, b] += ca * Cw[k, r, b]
+
+
+@njit(cache=True, error_model="numpy")
+def free_thrust(A, gap, e0, g0, nu, cg):
+    """The free response (du = 0) of the thrusts, cg (N+1, nu): columns g0 .. g0+nu-1
+    of the state deviations."""
+    N, nx = A.shape[0], A.shape[1]
+    c = e0.copy()
+    cn = np.empty(nx)
+    for i in range(nu):
+        cg[0, i] = c[g0 + i]
+    for k in range(N):
+        for a in range(nx):
+            acc = gap[k, a]
+            for b in range(nx):
+                v = A[k, a, b]
+                if v != 0.0:
+                    acc += v * c[b]
+            cn[a] = acc
+        c[:] = cn
+        for i in range(nu):
+            cg[k + 1, i] = c[g0 + i]
+
+
+# ---------------------------------------------------------------------- working sets
+@njit(cache=True, error_model="numpy")
+def stage_equations(wside, lo, hi, N, nu, h, kind, val, origin, final):
+    """The working set ``wside`` (2n: 0 out, +1 upper, -1 lower bound held) as one
+    equation per input component: ``kind`` (N, nu) FREE / RATE / THRUST, ``val`` its
+    right-hand side (the rate, or the value of ``h sum_{j<=k} du_j``).  A thrust row met
+    together with a rate row of its stage moves one stage back (see the module
+    docstring); ``origin[k, i]`` is then the stage of the thrust row that passed the
+    rate row (k, i) (-1: none) and ``final[k, i]`` the stage where the thrust row of
+    stage k ended (-1: not in the working set).  Returns False for a dependent set."""
+    n = N * nu
+    for i in range(nu):
+        pend = False
+        pend_b = 0.0
+        pend_o = -1
+        for k in range(N - 1, -1, -1):
+            r_t = k * nu + i
+            r_u = n + r_t
+            origin[k, i] = -1
+            final[k, i] = -1
+            has_t = wside[r_t] != 0
+            has_r = wside[r_u] != 0
+            if has_t and pend:
+                return False
+            T = False
+            tb = 0.0
+            to = -1
+            if has_t:
+                T = True
+                tb = hi[r_t] if wside[r_t] > 0 else lo[r_t]
+                to = k
+            elif pend:
+                T = True
+                tb = pend_b
+                to = pend_o
+            pend = False
+            if has_r:
+                rb = hi[r_u] if wside[r_u] > 0 else lo[r_u]
+                kind[k, i] = RATE
+                val[k, i] = rb
+                if T:
+                    if k == 0:
+                        return False
+                    origin[k, i] = to
+                    pend = True
+                    pend_b = tb - h * rb
+                    pend_o = to
+            elif T:
+                kind[k, i] = THRUST
+                val[k, i] = tb
+                final[to, i] = k
+            else:
+                kind[k, i] = FREE
+                val[k, i] = 0.0
+    return True
+
+
+# ---------------------------------------------------------------------------- Riccati
+@njit(cache=True, error_model="numpy")
+def _cholesky(S, n, L):
+    """Lower Cholesky factor of the leading n x n block of S into L; False if not PD."""
+    for j in range(n):
+        s = S[j, j]
+        for p in range(j):
+            s -= L[j, p] * L[j, p]
+        if not s > 0.0:
+            return False
+        L[j, j] = np.sqrt(s)
+        for i in range(j + 1, n):
+            s = S[i, j]
+            for p in range(j):
+                s -= L[i, p] * L[j, p]
+            L[i, j] = s / L[j, j]
+        for i in range(j):
+            L[i, j] = 0.0
+    return True
+
+
+@njit(cache=True, error_model="numpy")
+def _chol_solve(L, n, b):
+    """Solve (L L') y = b in place (first n entries of b)."""
+    for i in range(n):
+        s = b[i]
+        for p in range(i):
+            s -= L[i, p] * b[p]
+        b[i] = s / L[i, i]
+    for i in range(n - 1, -1, -1):
+        s = b[i]
+        for p in range(i + 1, n):
+            s -= L[p, i] * b[p]
+        b[i] = s / L[i, i]
+
+
+@njit(cache=True, error_model="numpy")
+def _cond1(S, L, n, tmp):
+    """The 1-norm condition number of the leading n x n block of the SPD ``S`` from its
+    Cholesky factor ``L`` (the inverse formed column by column; within a factor n of
+    the 2-norm one)."""
+    norm = 0.0
+    for j in range(n):
+        col = 0.0
+        for i in range(n):
+            col += abs(S[i, j])
+        norm = max(norm, col)
+    inv = 0.0
+    for j in range(n):
+        for i in range(n):
+            tmp[i] = 1.0 if i == j else 0.0
+        _chol_solve(L, n, tmp)
+        col = 0.0
+        for i in range(n):
+            col += abs(tmp[i])
+        inv = max(inv, col)
+    return norm * inv
+
+
+@njit(cache=True, error_model="numpy")
+def eqp(A, B, gap, e0, Q, q, U, rho, h, g0, cg, kind, val, K, kff, dx, du, gu, ws,
+        Pall, pall, condk, kstart):
+    """The equality-constrained QP of the stage equations (``kind``, ``val``) by a
+    Riccati recursion: writes the input deviations ``du`` (N, nu), the state
+    deviations ``dx`` (N+1, nx) and the gradient of the cost with respect to the inputs
+    ``gu`` (N, nu, through the adjoint of the dynamics); ``K``, ``kff`` (the stage
+    feedback), ``ws`` workspace; ``Pall``, ``pall`` (N+1, ...) the cost-to-go and
+    ``condk`` (N) the 1-norm condition number of each stage Hessian.  Only the stages
+    ``kstart`` down to 0 are recomputed: the later ones (their equations unchanged)
+    keep their cost-to-go, feedback and condition number from the previous call.
+    Returns (ok, the largest condition number of a stage Hessian); not ok: a stage
+    Hessian is not numerically positive definite."""
+    N, nx, nu = B.shape[0], B.shape[1], B.shape[2]
+    P = np.empty((nx, nx))
+    p = np.empty(nx)
+    if kstart >= N - 1:
+        kstart = N - 1
+        Pall[N] = Q[N]
+        pall[N] = q[N]
+    P[:, :] = Pall[kstart + 1]
+    p[:] = pall[kstart + 1]
+    At = np.empty((nx, nx))
+    PA = np.empty((nx, nx))
+    PB = np.empty((nx, nu))
+    gt = np.empty(nx)
+    Pg = np.empty(nx)
+    Ruu = np.empty((nu, nu))
+    Rux = np.empty((nu, nx))
+    ru = np.empty(nu)
+    L = np.empty((nu, nu))
+    free = np.empty(nu, np.int64)
+    tmp = np.empty(nu)
+    for k in range(kstart, -1, -1):
+        Ak, Bk = A[k], B[k]
+        # the stage with its fixed components substituted
+        At[:, :] = Ak
+        for a in range(nx):
+            gt[a] = gap[k, a]
+        nf = 0
+        for i in range(nu):
+            if kind[k, i] == FREE:
+                free[nf] = i
+                nf += 1
+                K[k, i, :] = 0.0
+                kff[k, i] = 0.0
+            elif kind[k, i] == RATE:
+                d = val[k, i]
+                for a in range(nx):
+                    gt[a] += Bk[a, i] * d
+                K[k, i, :] = 0.0
+                kff[k, i] = d
+            else:
+                d = (val[k, i] + cg[k, i]) / h
+                for a in range(nx):
+                    gt[a] += Bk[a, i] * d
+                    At[a, g0 + i] -= Bk[a, i] / h
+                K[k, i, :] = 0.0
+                K[k, i, g0 + i] = -1.0 / h
+                kff[k, i] = d
+        # PA = P At, Pg = P gt + p (At's zeros skipped)
+        for a in range(nx):
+            Pg[a] = p[a]
+            for b in range(nx):
+                PA[a, b] = 0.0
+        for l in range(nx):
+            for b in range(nx):
+                v = At[l, b]
+                if v != 0.0:
+                    for a in range(nx):
+                        PA[a, b] += P[a, l] * v
+            gl = gt[l]
+            if gl != 0.0:
+                for a in range(nx):
+                    Pg[a] += P[a, l] * gl
+        for s in range(nf):
+            i = free[s]
+            for a in range(nx):
+                acc = 0.0
+                for l in range(nx):
+                    v = Bk[l, i]
+                    if v != 0.0:
+                        acc += P[a, l] * v
+                PB[a, s] = acc
+        for s in range(nf):
+            i = free[s]
+            for t in range(nf):
+                acc = 0.0
+                for l in range(nx):
+                    v = Bk[l, i]
+                    if v != 0.0:
+                        acc += v * PB[l, t]
+                Ruu[s, t] = acc
+            Ruu[s, s] += rho
+            acc = rho * U[k, i]
+            for l in range(nx):
+                v = Bk[l, i]
+                if v != 0.0:
+                    acc += v * Pg[l]
+            ru[s] = acc
+            for b in range(nx):
+                acc = 0.0
+                for l in range(nx):
+                    v = Bk[l, i]
+                    if v != 0.0:
+                        acc += v * PA[l, b]
+                Rux[s, b] = acc
+        condk[k] = 1.0
+        if nf > 0:
+            if not _cholesky(Ruu, nf, L):
+                return False, np.inf
+            condk[k] = _cond1(Ruu, L, nf, tmp)
+        # P <- Qt + At' PA - Rux' Ruu^-1 Rux, p <- qt + At' Pg - Rux' Ruu^-1 ru
+        Pn = ws
+        for a in range(nx):
+            for b in range(nx):
+                Pn[a, b] = Q[k, a, b]
+            p[a] = q[k, a]
+        for i in range(nu):
+            if kind[k, i] == THRUST:
+                gi = g0 + i
+                Pn[gi, gi] += rho / (h * h)
+                p[gi] -= rho / h * (U[k, i] + kff[k, i])
+        for l in range(nx):
+            for a in range(nx):
+                v = At[l, a]
+                if v != 0.0:
+                    for b in range(nx):
+                        Pn[a, b] += v * PA[l, b]
+                    p[a] += v * Pg[l]
+        # the feedback of the free components: K = -Ruu^-1 Rux, kff = -Ruu^-1 ru
+        for b in range(nx):
+            for s in range(nf):
+                tmp[s] = Rux[s, b]
+            _chol_solve(L, nf, tmp)
+            for s in range(nf):
+                K[k, free[s], b] = -tmp[s]
+        for s in range(nf):
+            tmp[s] = ru[s]
+        _chol_solve(L, nf, tmp)
+        for s in range(nf):
+            kff[k, free[s]] = -tmp[s]
+        for s in range(nf):
+            i = free[s]
+            for a in range(nx):
+                ra = Rux[s, a]
+                if ra != 0.0:
+                    for b in range(nx):
+                        Pn[a, b] += ra * K[k, i, b]
+                    p[a] += ra * kff[k, i]
+        for a in range(nx):
+            for b in range(a + 1, nx):
+                v = 0.5 * (Pn[a, b] + Pn[b, a])
+                P[a, b] = v
+                P[b, a] = v
+            P[a, a] = Pn[a, a]
+        Pall[k] = P
+        pall[k] = p
+    # forward: the original dynamics with the stage feedback
+    for a in range(nx):
+        dx[0, a] = e0[a]
+    for k in range(N):
+        for i in range(nu):
+            acc = kff[k, i]
+            for a in range(nx):
+                v = K[k, i, a]
+                if v != 0.0:
+                    acc += v * dx[k, a]
+            if kind[k, i] == RATE:
+                acc = val[k, i]
+            du[k, i] = acc
+        for a in range(nx):
+            acc = gap[k, a]
+            for b in range(nx):
+                v = A[k, a, b]
+                if v != 0.0:
+                    acc += v * dx[k, b]
+            for i in range(nu):
+                acc += B[k, a, i] * du[k, i]
+            dx[k + 1, a] = acc
+    # adjoint: lam_N = Q_N dx_N + q_N, gu_k = rho (U_k + du_k) + B_k' lam_{k+1},
+    # lam_k = Q_k dx_k + q_k + A_k' lam_{k+1}
+    lam = np.empty(nx)
+    lam_n = np.empty(nx)
+    for a in range(nx):
+        acc = q[N, a]
+        for b in range(nx):
+            acc += Q[N, a, b] * dx[N, b]
+        lam[a] = acc
+    for k in range(N - 1, -1, -1):
+        for i in range(nu):
+            acc = rho * (U[k, i] + du[k, i])
+            for a in range(nx):
+                acc += B[k, a, i] * lam[a]
+            gu[k, i] = acc
+        if k == 0:
+            break
+        for a in range(nx):
+            acc = q[k, a]
+            for b in range(nx):
+                acc += Q[k, a, b] * dx[k, b]
+            lam_n[a] = acc
+        for b in range(nx):
+            lb = lam[b]
+            if lb != 0.0:
+                for a in range(nx):
+                    v = A[k, b, a]
+                    if v != 0.0:
+                        lam_n[a] += v * lb
+        lam[:] = lam_n
+    cond = 1.0
+    for k in range(N):
+        cond = max(cond, condk[k])
+    return True, cond
+
+
+@njit(cache=True, error_model="numpy")
+def multipliers(gu, kind, origin, final, wside, N, nu, h, nu_out):
+    """The multipliers of the working rows (``nu_out`` (2n), zero off the working set)
+    from the stationarity conditions ``gu + [A_t; I]' nu = 0``, by back substitution
+    along each rotor in the stage equations of :func:`stage_equations`, mapped back to
+    the working rows.  Returns the largest stationarity residual of the free components
+    and the scale it is relative to (the largest |gu|, or 1)."""
+    n = N * nu
+    conv = np.zeros((N, nu))
+    worst = 0.0
+    scale = 1.0
+    for k in range(N):
+        for i in range(nu):
+            a = abs(gu[k, i])
+            if a > scale:
+                scale = a
+    for i in range(nu):
+        S = 0.0
+        for k in range(N - 1, -1, -1):
+            g = gu[k, i]
+            if kind[k, i] == FREE:
+                res = abs(g + h * S)
+                if res > worst:
+                    worst = res
+            elif kind[k, i] == RATE:
+                conv[k, i] = -(g + h * S)
+            else:
+                v = -g / h - S
+                conv[k, i] = v
+                S += v
+    for j in range(2 * n):
+        nu_out[j] = 0.0
+    for k in range(N):
+        for i in range(nu):
+            r_t = k * nu + i
+            if wside[r_t] != 0:
+                nu_out[r_t] = conv[final[k, i], i]
+    for k in range(N):
+        for i in range(nu):
+            r_u = n + k * nu + i
+            if wside[r_u] != 0:
+                v = conv[k, i]
+                o = origin[k, i]
+                if o >= 0:
+                    v -= h * nu_out[o * nu + i]
+                nu_out[r_u] = v
+    return worst, scale
+
+
+# ------------------------------------------------------------------------- the method
+@njit(cache=True)
+def _workspace(N, nx, nu):
+    """(kind, val, origin, final, K, kff, dx, du, gu, ws, Pall, pall, condk, prev_kind,
+    prev_val): the arrays of :func:`stage_equations` and :func:`eqp`, and the stage
+    equations of the last subproblem solved (to recompute only the stages that
+    changed)."""
+    return (np.zeros((N, nu), np.int64), np.zeros((N, nu)), np.zeros((N, nu), np.int64),
+            np.zeros((N, nu), np.int64), np.zeros((N, nu, nx)), np.zeros((N, nu)),
+            np.zeros((N + 1, nx)), np.zeros((N, nu)), np.zeros((N, nu)), np.zeros((nx, nx)),
+            np.zeros((N + 1, nx, nx)), np.zeros((N + 1, nx)), np.ones(N),
+            np.full((N, nu), -1, np.int64), np.zeros((N, nu)))
+
+
+@njit(cache=True, error_model="numpy")
+def _subproblem(A, B, gap, e0, Q, q, U, rho, h, g0, cg, wk):
+    """:func:`eqp` for the stage equations in the workspace ``wk``, recomputing the
+    backward recursion only from the last stage whose equation changed since the
+    previous call."""
+    (kind, val, origin, final, K, kff, dx, du, gu, ws, Pall, pall, condk, prev_kind,
+     prev_val) = wk
+    N, nu = kind.shape
+    kstart = -1
+    for k in range(N - 1, -1, -1):
+        for i in range(nu):
+            if kind[k, i] != prev_kind[k, i] or val[k, i] != prev_val[k, i]:
+                kstart = k
+                break
+        if kstart >= 0:
+            break
+    ok, cond = eqp(A, B, gap, e0, Q, q, U, rho, h, g0, cg, kind, val, K, kff, dx, du, gu,
+                   ws, Pall, pall, condk, kstart)
+    if ok:
+        prev_kind[:, :] = kind
+        prev_val[:, :] = val
+    else:
+        prev_kind[:, :] = -1
+    return ok, cond
+
+
+@njit(cache=True, error_model="numpy")
+def solve(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, x0, wside, max_iter, tol_p,
+          tol_d, tol_s, du_out, wk):
+    """Primal active-set method (see the module docstring) from the feasible point
+    ``x0`` (n) and the working set ``wside`` (2n, tight at x0, changed in place);
+    ``wk`` from :func:`_workspace`.  Writes the solution to ``du_out`` (n).  Returns
+    (status, iterations, largest condition number of a stage Hessian of the final
+    subproblem, stationarity residual relative)."""
+    N, nx, nu = B.shape[0], B.shape[1], B.shape[2]
+    n = N * nu
+    kind, val, origin, final = wk[0], wk[1], wk[2], wk[3]
+    du, gu = wk[7], wk[8]
+    lam = np.zeros(2 * n)
+    x = x0.copy()
+    p = np.empty(n)
+    Ax = np.empty(2 * n)
+    Ap = np.empty(2 * n)
+    weak = np.zeros(2 * n, np.bool_)
+    dropped = np.zeros(2 * n, np.int64)     # the side of each bound just dropped
+    ndropped = 0
+    cond = np.nan
+    for it in range(1, max_iter + 1):
+        if not stage_equations(wside, lo, hi, N, nu, h, kind, val, origin, final):
+            du_out[:] = x
+            return STATUS_DEPENDENT, it, cond, np.nan
+        ok, cond = _subproblem(A, B, gap, e0, Q, q, U, rho, h, g0, cg, wk)
+        if not ok:
+            du_out[:] = x
+            return STATUS_NOT_CONVEX, it, np.inf, np.nan
+        pmax = 0.0
+        xmax = 1.0
+        for j in range(n):
+            p[j] = du[j // nu, j % nu] - x[j]
+            pmax = max(pmax, abs(p[j]))
+            xmax = max(xmax, abs(x[j]))
+        a_times(p, N, nu, h, Ap)
+        if ndropped > 0:
+            # a step that would cross a bound just dropped: with one bound dropped, its
+            # multiplier was zero within the rounding, so the bound is kept and never
+            # dropped again; with several, the crossed ones are kept for now
+            crossed = 0
+            for r in range(2 * n):
+                if dropped[r] != 0 and dropped[r] * Ap[r] > tol_p * max(1.0, pmax):
+                    wside[r] = dropped[r]
+                    if ndropped == 1:
+                        weak[r] = True
+                    dropped[r] = 0
+                    crossed += 1
+            if crossed > 0:
+                ndropped -= crossed
+                if ndropped == 0:
+                    continue
+                # the bounds still dropped: solve again without the crossed ones
+                continue
+        full = True
+        if pmax > 1e-11 * xmax:
+            a_times(x, N, nu, h, Ax)
+            small = 1e-12 * max(1.0, pmax)
+            best = np.inf
+            block = -1
+            for r in range(2 * n):
+                if wside[r] != 0:
+                    continue
+                side_r = dropped[r]
+                if side_r != 0:
+                    # a bound just dropped cannot block the step away from it; its
+                    # other bound (a box crossed from side to side) can
+                    if side_r > 0 and Ap[r] < -small and np.isfinite(lo[r]):
+                        ratio = (lo[r] - Ax[r]) / Ap[r]
+                    elif side_r < 0 and Ap[r] > small and np.isfinite(hi[r]):
+                        ratio = (hi[r] - Ax[r]) / Ap[r]
+                    else:
+                        continue
+                elif Ap[r] > small and np.isfinite(hi[r]):
+                    ratio = (hi[r] - Ax[r]) / Ap[r]
+                elif Ap[r] < -small and np.isfinite(lo[r]):
+                    ratio = (lo[r] - Ax[r]) / Ap[r]
+                else:
+                    continue
+                if ratio < best:
+                    best = ratio
+                    block = r
+            if block >= 0 and best < 1.0:
+                alpha = max(0.0, best)
+                for j in range(n):
+                    x[j] += alpha * p[j]
+                wside[block] = 1 if Ap[block] > 0 else -1
+                full = False
+        if ndropped > 0:
+            dropped[:] = 0
+            ndropped = 0
+        if not full:
+            continue
+        for j in range(n):
+            x[j] = du[j // nu, j % nu]
+        worst_res, scale = multipliers(gu, kind, origin, final, wside, N, nu, h, lam)
+        largest = 1.0
+        for r in range(2 * n):
+            if wside[r] != 0 and abs(lam[r]) > largest:
+                largest = abs(lam[r])
+        # drop every bound whose multiplier has the wrong sign (beyond tolerance)
+        for r in range(2 * n):
+            if wside[r] != 0 and not weak[r] and lam[r] * wside[r] < -tol_d * largest:
+                dropped[r] = wside[r]
+                ndropped += 1
+        if ndropped == 0:
+            # every multiplier of the right sign (the weak rows included, to tolerance)
+            verified = worst_res <= tol_s * scale
+            for r in range(2 * n):
+                if wside[r] != 0 and lam[r] * wside[r] < -tol_d * largest:
+                    verified = False
+            du_out[:] = x
+            return (STATUS_CONVERGED if verified else STATUS_CYCLING), it, cond, \
+                worst_res / scale
+        for r in range(2 * n):
+            if dropped[r] != 0:
+                wside[r] = 0
+    du_out[:] = x
+    return STATUS_ITERATION_LIMIT, max_iter, cond, np.nan
+
+
+PATH_UNCONSTRAINED, PATH_HOT_START, PATH_ACTIVE_SET = 0, 1, 2
+
+
+@njit(cache=True, error_model="numpy")
+def _feasible(v, lo, hi, N, nu, h, tol, Av):
+    a_times(v, N, nu, h, Av)
+    for r in range(Av.size):
+        t = tol * max(1.0, max(abs(lo[r]) if np.isfinite(lo[r]) else 0.0,
+                               abs(hi[r]) if np.isfinite(hi[r]) else 0.0))
+        if not (Av[r] >= lo[r] - t and Av[r] <= hi[r] + t):
+            return False
+    return True
+
+
+@njit(cache=True, error_model="numpy")
+def solve_step(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, hot, max_iter, tol_p,
+               tol_d, tol_s, du_out, wside):
+    """The QP of one RTI step: (1) the unconstrained minimizer (empty working set); if it
+    satisfies every bound it is the solution; (2) else the hot start ``hot`` (2n, the
+    previous step's working set), accepted if its subproblem's solution is feasible and
+    its multipliers have the right signs; (3) else the active-set method of
+    :func:`solve` from the hot start's (or the unconstrained) solution made feasible,
+    with the bounds that are tight there (hot-start rows first) as its working set.
+    ``cg`` is the free response of the thrusts (:func:`free_thrust`).  Writes
+    ``du_out`` (n) and the final working set ``wside`` (2n).  Returns (status, path,
+    iterations, condition number, stationarity residual relative)."""
+    N, nx, nu = B.shape[0], B.shape[1], B.shape[2]
+    n = N * nu
+    wk = _workspace(N, nx, nu)
+    kind, val, origin, final = wk[0], wk[1], wk[2], wk[3]
+    du, gu = wk[7], wk[8]
+    Av = np.empty(2 * n)
+    lam = np.empty(2 * n)
+    wside[:] = 0
+    kind[:, :] = FREE
+    ok, cond = _subproblem(A, B, gap, e0, Q, q, U, rho, h, g0, cg, wk)
+    if not ok:
+        return STATUS_NOT_CONVEX, PATH_UNCONSTRAINED, 0, np.inf, np.nan
+    start = du.reshape(n).copy()
+    if _feasible(start, lo, hi, N, nu, h, tol_p, Av):
+        du_out[:] = start
+        return STATUS_CONVERGED, PATH_UNCONSTRAINED, 0, cond, 0.0
+    nhot = 0
+    for r in range(2 * n):
+        if hot[r] != 0:
+            nhot += 1
+    if nhot > 0 and stage_equations(hot, lo, hi, N, nu, h, kind, val, origin, final):
+        ok, c2 = _subproblem(A, B, gap, e0, Q, q, U, rho, h, g0, cg, wk)
+        if ok:
+            cand = du.reshape(n).copy()
+            if _feasible(cand, lo, hi, N, nu, h, tol_p, Av):
+                worst_res, scale = multipliers(gu, kind, origin, final, hot, N, nu, h, lam)
+                largest = 1.0
+                for r in range(2 * n):
+                    if hot[r] != 0 and abs(lam[r]) > largest:
+                        largest = abs(lam[r])
+                right = worst_res <= tol_s * scale
+                for r in range(2 * n):
+                    if hot[r] != 0 and lam[r] * hot[r] < -tol_d * largest:
+                        right = False
+                if right:
+                    du_out[:] = cand
+                    wside[:] = hot
+                    return STATUS_CONVERGED, PATH_HOT_START, 0, c2, worst_res / scale
+            start = cand
+    x0, feasible = feasible_point(start, lo, hi, N, nu, h)
+    if not feasible:
+        du_out[:] = start
+        return STATUS_INFEASIBLE, PATH_ACTIVE_SET, 0, cond, np.nan
+    # the working set: the bounds tight at x0, hot-start rows first, kept independent
+    a_times(x0, N, nu, h, Av)
+    for sweep in range(2):
+        for r in range(2 * n):
+            if wside[r] != 0 or (sweep == 0 and hot[r] == 0):
+                continue
+            t = tol_p * max(1.0, max(abs(lo[r]) if np.isfinite(lo[r]) else 0.0,
+                                     abs(hi[r]) if np.isfinite(hi[r]) else 0.0))
+            side = 0
+            if abs(Av[r] - hi[r]) <= t:
+                side = 1
+            elif abs(Av[r] - lo[r]) <= t:
+                side = -1
+            if side == 0:
+                continue
+            wside[r] = side
+            if not stage_equations(wside, lo, hi, N, nu, h, kind, val, origin, final):
+                wside[r] = 0
+    status, its, cond, res = solve(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, x0,
+                                   wside, max_iter, tol_p, tol_d, tol_s, du_out, wk)
+    return status, PATH_ACTIVE_SET, its, cond, res
+
+
 def warm_up() -> None:
     """Compile the kernels (or load them from numba's cache)."""
-    N, nu, h = 2, 2, 0.1
+    N, nx, nu, h = 2, 4, 2, 0.1
     n = N * nu
-    R = np.eye(n)
-    g = np.ones(n)
-    lo = np.full(2 * n, -1.0)
-    hi = np.full(2 * n, 1.0)
-    x0, _ = feasible_point(np.zeros(n), lo, hi, N, nu, h)
-    primal_active_set(R, g, lo, hi, N, nu, h, x0, np.zeros(0, np.int64), np.zeros(0, np.int64),
-                      50, 1e-8, 1e-9)
+    A = np.zeros((N, nx, nx))
+    B = np.zeros((N, nx, nu))
+    for k in range(N):
+        A[k] = np.eye(nx)
+        B[k, 2:, :] = h * np.eye(nu)
+        B[k, 0, 0] = B[k, 1, 1] = 0.01
+    gap = np.zeros((N, nx))
+    e0 = np.zeros(nx)
+    Cw = np.zeros((N + 1, 2, nx))
+    Cw[:, 0, 0] = Cw[:, 1, 1] = 1.0
+    rw = np.ones((N + 1, 2))
+    Q, q = np.zeros((N + 1, nx, nx)), np.zeros((N + 1, nx))
+    stage_costs(Cw, rw, Q, q)
+    cg = np.zeros((N + 1, nu))
+    free_thrust(A, gap, e0, 2, nu, cg)
+    lo, hi = np.full(2 * n, -1.0), np.full(2 * n, 1.0)
+    lo[0] = 0.5 * lo[0]
+    solve_step(A, B, gap, e0, Q, q, np.zeros((N, nu)), 1e-6, h, 2, cg, lo, hi,
+               np.zeros(2 * n, np.int64), 50, 1e-8, 1e-9, 1e-8, np.zeros(n),
+               np.zeros(2 * n, np.int64))

@@ -41,7 +41,7 @@ import numpy as np
 from apc_drake.nmpc import condensing
 from apc_drake.hexarotor.model import X
 from apc_drake.nmpc.ocp import OcpModel
-from apc_drake.nmpc.qp import CondensedQpSolver, QpStatus
+from apc_drake.nmpc.qp import MultipleShootingQpSolver, QpStatus
 
 DIVERGED = 1e6
 """A warm start with any entry beyond this magnitude is discarded (cold start)."""
@@ -77,65 +77,71 @@ class QpResult:
 
 
 class RtiSolver:
-    """The condensed QP of one Gauss-Newton RTI step, and the step itself."""
+    """The multiple-shooting QP of one Gauss-Newton RTI step, and the step itself."""
 
     def __init__(self, ocp: OcpModel):
         self.ocp = ocp
         cfg = ocp.nmpc
-        N, nu, h = ocp.N, ocp.nu, ocp.h
+        N, nu = ocp.N, ocp.nu
         self.nU = N * nu
-        if cfg.qp_solver == "osqp":
-            settings = {"max_iter": int(cfg.qp_max_iter), "eps_abs": float(cfg.qp_eps_abs),
-                        "eps_rel": float(cfg.qp_eps_rel)}
-        else:
-            settings = {"max_iter": int(cfg.qp_max_iter)}
-        self.qp = CondensedQpSolver(N, nu, h, cfg.qp_solver, settings)
+        self.qp = MultipleShootingQpSolver(N, ocp.nx, nu, ocp.h, X.gamma.start,
+                                           cfg.input_weight, cfg.qp_max_iter)
         self.input_weight = float(cfg.input_weight)
-        self._sqrt_input_weight = np.sqrt(self.input_weight)
         self._buffers = ocp.jacobian_buffers()
         self._C = ocp.residual_buffer(N + 1)
         rows = ocp.active_rows
         self._rows = np.ascontiguousarray(rows, dtype=np.int64)
         self._sw = np.ascontiguousarray(np.sqrt(ocp.weights[rows]))
-        m = rows.size
-        n_res = (N + 1) * m
-        # the QP data, rewritten in place every step: M's zero blocks (row block k of
-        # the residuals is zero beyond its first k nu columns) and its input-cost rows
-        # s I are written once here
-        self._M = np.zeros((n_res + self.nU, self.nU))
-        self._M[n_res:] = self._sqrt_input_weight * np.eye(self.nU)
-        self._c = np.zeros(n_res + self.nU)
-        self._n_res = n_res
-        self._S2 = np.empty((2, ocp.nx, self.nU))
-        self._cfree = np.empty((N + 1, ocp.nx))
+        self._Cw = np.zeros((N + 1, rows.size, ocp.nx))
+        self._rw = np.zeros((N + 1, rows.size))
         robot = ocp.robot
         self._constant_rates = not robot.config.rotor_acceleration_limits
         if self._constant_rates:
             lo, hi = ocp.rate_bounds(np.zeros((N, nu)))
             self._rate_lo, self._rate_hi = lo.reshape(-1), hi.reshape(-1)
         self.qp_observer = None
-        """When set, a callable that receives every QP of this solver as a dict (``M``,
-        ``c``, the bounds, the solution ``du`` and its ``status``; copies) - for tests
-        and studies of the QP path; None in normal runs."""
+        """When set, a callable that receives every QP of this solver as a dict: its
+        condensed form ``M``, ``c`` (objective ``||M du + c||^2``, the state deviations
+        eliminated: :func:`apc_drake.nmpc.condensing.condense_into`, computed only for
+        the observer), the bounds, the solution ``du`` and its ``status``, the guess's
+        inputs ``U`` (copies) - for tests and studies of the QP path; None in normal
+        runs."""
 
-    def _condense(self, x0, Xg, Ug, Fx, A, B, C, r):
-        """The QP data of the step: (M, c, thrust bounds lo_t, hi_t, rate bounds lo_u,
-        hi_u).  ``M`` and ``c`` are this solver's buffers, valid until the next step."""
+    def _qp_data(self, x0, Xg, Ug, Fx, A, r, C):
+        """The QP data of the step besides the dynamics: (gaps, e0, Cw, rw, thrusts'
+        free response, bounds lo_t, hi_t, lo_u, hi_u).  Buffers of this solver, valid
+        until the next step."""
         ocp = self.ocp
-        M, c_ls, cfree = self._M, self._c, self._cfree
-        condensing.condense_into(A, B, Fx, Xg, x0 - Xg[0], C, r, self._rows, self._sw, ocp.nu,
-                              self._S2, cfree, M, c_ls)
-        # objective || M du + c ||^2: the weighted residuals and the input cost
-        c_ls[self._n_res:] = Ug.reshape(-1)
-        c_ls[self._n_res:] *= self._sqrt_input_weight
+        gap = Fx - Xg[1:]
+        e0 = x0 - Xg[0]
+        rows = self._rows
+        np.multiply(C[:, rows, :], self._sw[None, :, None], out=self._Cw)
+        np.multiply(r[:, rows], self._sw[None, :], out=self._rw)
+        cg = self.qp.free_thrust(A, gap, e0)
         tmin, tmax = ocp.thrust_bounds()
-        gam = (Xg[1:, X.gamma] + cfree[1:, X.gamma]).reshape(-1)
+        gam = (Xg[1:, X.gamma] + cg[1:]).reshape(-1)
         if self._constant_rates:
             lo, hi = self._rate_lo, self._rate_hi
         else:
             lo, hi = (b.reshape(-1) for b in ocp.rate_bounds(Xg[:-1, X.gamma]))
         u = Ug.reshape(-1)
-        return M, c_ls, tmin - gam, tmax - gam, lo - u, hi - u
+        return gap, e0, self._Cw, self._rw, cg, tmin - gam, tmax - gam, lo - u, hi - u
+
+    def condensed(self, x0, Xg, Ug, Fx, A, B, C, r):
+        """The step's QP in condensed form, (M, c) with objective ``||M du + c||^2``
+        (twice the QP's): for the observer and for studies, not used to solve."""
+        ocp = self.ocp
+        N, nu = ocp.N, ocp.nu
+        m = self._rows.size
+        n_res = (N + 1) * m
+        M = np.zeros((n_res + self.nU, self.nU))
+        M[n_res:] = np.sqrt(self.input_weight) * np.eye(self.nU)
+        c = np.zeros(n_res + self.nU)
+        condensing.condense_into(A, B, Fx, Xg, x0 - Xg[0], C, r, self._rows, self._sw, nu,
+                                 np.empty((2, ocp.nx, self.nU)), np.empty((N + 1, ocp.nx)),
+                                 M, c)
+        c[n_res:] = np.sqrt(self.input_weight) * Ug.reshape(-1)
+        return M, c
 
     def step(self, x0: np.ndarray, refs: np.ndarray, Xg: np.ndarray, Ug: np.ndarray,
              working: tuple = ()) -> QpResult:
@@ -148,23 +154,28 @@ class RtiSolver:
         Fx, A, B = ocp.step_and_jacobians(Xg[:-1], Ug, out=self._buffers)
         r, C = ocp.residuals(Xg, refs, jacobian=True, C_out=self._C)
         t1 = time.perf_counter()
-        # --- condensing (compiled kernel): the weighted residuals as l + L du
-        M, c_ls, lo_t, hi_t, lo_u, hi_u = self._condense(x0, Xg, Ug, Fx, A, B, C, r)
+        # --- the QP's data: gaps, weighted residual rows, bounds
+        gap, e0, Cw, rw, cg, lo_t, hi_t, lo_u, hi_u = self._qp_data(x0, Xg, Ug, Fx, A, r, C)
         t2 = time.perf_counter()
         # --- QP
-        sol = self.qp.solve(M, c_ls, lo_t, hi_t, lo_u, hi_u, working,
-                            identity_tail=self._sqrt_input_weight)
+        sol = self.qp.solve(A, B, gap, e0, Cw, rw, Ug, lo_t, hi_t, lo_u, hi_u, working, cg)
         t3 = time.perf_counter()
         if self.qp_observer is not None:
-            self.qp_observer(dict(M=M.copy(), c=c_ls.copy(), lo_t=lo_t, hi_t=hi_t, lo_u=lo_u,
-                                  hi_u=hi_u, du=None if sol.du is None else sol.du.copy(),
-                                  status=int(sol.status), U=Ug.copy()))
+            M, c_ls = self.condensed(x0, Xg, Ug, Fx, A, B, C, r)
+            self.qp_observer(dict(M=M, c=c_ls, lo_t=lo_t.copy(), hi_t=hi_t.copy(),
+                                  lo_u=lo_u.copy(), hi_u=hi_u.copy(),
+                                  du=None if sol.du is None else sol.du.copy(),
+                                  status=int(sol.status), U=Ug.copy(), path=sol.path,
+                                  iterations=sol.iterations, cond=sol.cond,
+                                  A=A.copy(), B=B.copy(), gap=gap.copy(), e0=e0.copy(),
+                                  Cw=Cw.copy(), rw=rw.copy(), cg=cg.copy(),
+                                  working=tuple(working), t_solve=t3 - t2))
         du = sol.du
         if du is not None and (sol.status.ok or sol.status == QpStatus.INACCURATE) \
                 and np.isfinite(du).all():
             Xn = np.empty_like(Xg)
             Un = np.empty_like(Ug)
-            condensing.forward_update(A, B, Fx, Xg, Ug, x0 - Xg[0], du, X.q.start, Xn, Un)
+            condensing.forward_update(A, B, Fx, Xg, Ug, e0, du, X.q.start, Xn, Un)
         else:
             Xn, Un = Xg, Ug
         t4 = time.perf_counter()

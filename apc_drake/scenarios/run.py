@@ -37,7 +37,7 @@ from apc_drake.config import (ConfigError, ImpedanceConfig, ImuConfig, MocapConf
 from apc_drake.control.blocks import SOLVER_STATUS_FIELDS, TIMING_FIELDS, nmpc_systems
 from apc_drake.hexarotor.allocation import RobotModel
 from apc_drake.hexarotor.plant import check_robot_model
-from apc_drake.nmpc import active_set, condensing
+from apc_drake.nmpc import condensing, qp as qp_module
 from apc_drake.nmpc.ocp import OcpModel, hover_reference
 from apc_drake.nmpc.rti import NmpcController, feasible_shift
 from apc_drake.scenarios.build import add_closed_loop
@@ -162,7 +162,7 @@ def warm_up(nmpc: NmpcConfig | None = None, controllers=("pac", "sota")) -> None
     unconstrained and constrained QPs) and of the UKF through the same code paths as a
     run (``tests/test_compile.py`` checks that a run compiles nothing after this)."""
     condensing.warm_up()
-    active_set.warm_up()
+    qp_module.warm_up()
     ukf_kernels.warm_up()
     robot = RobotConfig()
     model = RobotModel.from_config(robot)
