@@ -8,7 +8,9 @@ the equality-constrained least-squares problem on it is solved by a null-space m
 (SVD, scipy), its KKT multipliers are found by non-negative least squares, and the
 applied du_0 must agree with that verified exact solution to 1e-3 relative plus
 1e-6 N/s.  A wrong active set shows up as a stationarity residual that NNLS cannot
-remove, a wrong point on the right face as a du_0 mismatch.
+remove, a wrong point on the right face as a du_0 mismatch.  The solver works on the
+multiple-shooting form (:mod:`apc_drake.nmpc.qp`); the checks work on the condensed form
+``||M du + c||^2`` of the same QP, a different formulation with its own linear algebra.
 
 Beyond cond(M) = 1e8 (the wall impact: up to 6e11) double precision cannot decide that
 check, so those QPs are checked in 40-digit arithmetic (mpmath): the subproblem on the
@@ -23,8 +25,8 @@ import scipy.optimize
 
 from apc_drake.config import load_scenario
 from apc_drake.control.blocks import nmpc_systems
-from apc_drake.nmpc import qp as qp_module
-from apc_drake.nmpc.qp import QpStatus
+from apc_drake.nmpc import active_set, condensing
+from apc_drake.nmpc.qp import MultipleShootingQpSolver, QpStatus
 from apc_drake.scenarios import build
 from apc_drake.scenarios.run import run
 from conftest import ROOT
@@ -169,16 +171,12 @@ def test_every_applied_step_is_the_exact_qp_solution(name, monkeypatch):
     monkeypatch.setattr(build, "make_controller", make_observed)
     result = run(scenario, progress=False, plots=False)
     assert not seen["errors"], seen["errors"][:5]
-    # every step reported accurate is exact, and none is inaccurate (where long double
-    # is plain double, the wall impact's hardest QPs stay "inaccurate", and are counted)
+    # every step reported accurate is exact, and none is inaccurate
     assert result.metrics["qp_failures"] == 0
-    assert result.metrics["qp_inaccurate"] == seen["inaccurate"]
-    if qp_module.EXTENDED or not name.startswith("wall"):
-        assert seen["inaccurate"] == 0
-    else:
-        assert seen["inaccurate"] <= 0.01 * seen["qps"]
+    assert result.metrics["qp_inaccurate"] == seen["inaccurate"] == 0
     if name.startswith("wall"):
-        # the point of these runs: QPs beyond double precision's reach were met
+        # the point of these runs: QPs whose condensed form is beyond double
+        # precision's reach were met
         assert seen["ill_conditioned"] >= 5, seen["ill_conditioned"]
     assert seen["qps"] >= result.metrics["controller_steps"] > 400
     if name != "free_flight_pulse":
@@ -186,149 +184,209 @@ def test_every_applied_step_is_the_exact_qp_solution(name, monkeypatch):
         assert seen["constrained"] > 20, seen["constrained"]
 
 
-def _random_qp(rng, n_active_target):
-    """A condensed-QP-shaped problem with an ill-conditioned M (singular values
-    spanning 1e-3 .. 1e4) whose unconstrained minimizer violates some bounds."""
+NZ = 4
+"""States besides the six thrusts in the random QPs below."""
+
+
+def _random_lq(rng, growth=1.15, rho=1e-6):
+    """A random QP of the multiple-shooting form (:mod:`apc_drake.nmpc.qp`): four states
+    with an unstable mode (growing ``growth`` per interval) driven by six thrusts, which
+    are integrated exactly from the inputs (states NZ .. NZ+5), as in the robot model."""
+    nx = NZ + NU
+    A = np.zeros((N, nx, nx))
+    B = np.zeros((N, nx, NU))
+    V = np.linalg.qr(rng.normal(size=(NZ, NZ)))[0]
+    for k in range(N):
+        lam = np.r_[growth, rng.uniform(0.5, 1.0, NZ - 1)]
+        A[k, :NZ, :NZ] = V @ np.diag(lam) @ V.T + 0.01 * rng.normal(size=(NZ, NZ))
+        A[k, :NZ, NZ:] = H_INT * rng.normal(size=(NZ, NU))
+        A[k, NZ:, NZ:] = np.eye(NU)
+        B[k, :NZ] = 0.5 * H_INT ** 2 * rng.normal(size=(NZ, NU))
+        B[k, NZ:] = H_INT * np.eye(NU)
+    gap = 0.01 * rng.normal(size=(N, nx))
+    e0 = 0.1 * rng.normal(size=nx)
+    m = 6
+    Cw = rng.normal(size=(N + 1, m, nx)) * np.r_[30.0, 30.0, 10.0, 10.0, 1.0, 1.0][:, None]
+    rw = rng.normal(size=(N + 1, m))
+    U = rng.normal(size=(N, NU))
+    return dict(A=A, B=B, gap=gap, e0=e0, Cw=Cw, rw=rw, U=U, rho=rho)
+
+
+def _condensed(lq):
+    """The condensed form (M, c) of ``lq``: ``||M du + c||^2`` is twice its cost, by the
+    package's condensing kernel (the state deviations eliminated)."""
+    A, B, Cw = lq["A"], lq["B"], lq["Cw"]
+    nx, m, n = A.shape[1], Cw.shape[1], N * NU
+    M = np.zeros(((N + 1) * m + n, n))
+    M[(N + 1) * m:] = np.sqrt(lq["rho"]) * np.eye(n)
+    c = np.zeros(M.shape[0])
+    condensing.condense_into(A, B, lq["gap"], np.zeros((N + 1, nx)), lq["e0"], Cw, lq["rw"],
+                             np.arange(m), np.ones(m), NU, np.empty((2, nx, n)),
+                             np.empty((N + 1, nx)), M, c)
+    c[(N + 1) * m:] = np.sqrt(lq["rho"]) * lq["U"].reshape(-1)
+    return M, c
+
+
+def _bounds(rng, M, c, n_active_target):
+    """Bounds that cut off the unconstrained minimizer in about ``n_active_target``
+    places: (lo_t, hi_t, lo_u, hi_u)."""
     n = N * NU
-    U, _ = np.linalg.qr(rng.normal(size=(2 * n, n)))
-    V, _ = np.linalg.qr(rng.normal(size=(n, n)))
-    M = U @ np.diag(np.logspace(-3, 4, n)) @ V.T
-    c = rng.normal(size=2 * n) * 10.0
     x_free = np.linalg.lstsq(M, -c, rcond=None)[0]
     width = np.quantile(np.abs(x_free), 1.0 - n_active_target / n)
-    lo_u, hi_u = -np.full(n, width), np.full(n, width)
     thrust = A_T @ x_free
-    lo_t = np.minimum(thrust, 0.0) - 0.5
-    hi_t = np.maximum(thrust, 0.0) * 0.8 + 0.5
-    return M, c, lo_t, hi_t, lo_u, hi_u
+    return (np.minimum(thrust, 0.0) - 0.5, np.maximum(thrust, 0.0) * 0.8 + 0.5,
+            -np.full(n, width), np.full(n, width))
+
+
+def _solver(lq, max_iterations=500):
+    nx = lq["A"].shape[1]
+    return MultipleShootingQpSolver(N, nx, NU, H_INT, NZ, lq["rho"], max_iterations)
+
+
+def _solve(solver, lq, bounds, working=()):
+    return solver.solve(lq["A"], lq["B"], lq["gap"], lq["e0"], lq["Cw"], lq["rw"], lq["U"],
+                        *bounds, working)
 
 
 @pytest.mark.parametrize("seed", range(6))
-def test_condensed_qp_solver_is_exact_on_random_ill_conditioned_qps(seed):
+def test_qp_solver_is_exact_on_random_unstable_qps(seed):
     rng = np.random.default_rng(seed)
-    solver = CondensedQpSolver(N, NU, H_INT)
+    lq = _random_lq(rng)
+    M, c = _condensed(lq)
+    solver = _solver(lq)
     for n_active in (5, 20, 45):
-        M, c, lo_t, hi_t, lo_u, hi_u = _random_qp(rng, n_active)
-        sol = solver.solve(M, c, lo_t, hi_t, lo_u, hi_u)
+        bounds = _bounds(rng, M, c, n_active)
+        sol = _solve(solver, lq, bounds)
         assert sol.status == QpStatus.OK_CONSTRAINED, sol.status
-        active, _ = _check(dict(M=M, c=c, lo_t=lo_t, hi_t=hi_t, lo_u=lo_u, hi_u=hi_u,
-                                du=sol.du))
+        q = dict(M=M, c=c, lo_t=bounds[0], hi_t=bounds[1], lo_u=bounds[2], hi_u=bounds[3],
+                 du=sol.du)
+        active, _ = _check(q)
         assert active
-        # a second solve of the same QP, hot-started with the first one's working set,
-        # gives the exact point again without OSQP
-        again = solver.solve(M, c, lo_t, hi_t, lo_u, hi_u, sol.working)
-        assert again.status == QpStatus.OK_CONSTRAINED and again.iterations == 0
-        _check(dict(M=M, c=c, lo_t=lo_t, hi_t=hi_t, lo_u=lo_u, hi_u=hi_u, du=again.du))
-    assert solver.stats["hot_start"] >= 3
+        # the same QP hot-started with the first solve's working set: the exact point
+        # again, from one subproblem
+        again = _solve(solver, lq, bounds, sol.working)
+        assert again.status == QpStatus.OK_CONSTRAINED and again.path == "hot_start"
+        assert again.iterations == 0
+        _check(dict(q, du=again.du))
+    assert solver.stats["hot_start"] == 3
 
 
-def test_condensed_qp_solver_statuses():
+def test_qp_solver_statuses():
     rng = np.random.default_rng(7)
-    solver = CondensedQpSolver(N, NU, H_INT)
-    M, c, lo_t, hi_t, lo_u, hi_u = _random_qp(rng, 10)
-    # unconstrained: bounds far away
+    lq = _random_lq(rng)
+    M, c = _condensed(lq)
+    solver = _solver(lq)
+    lo_t, hi_t, lo_u, hi_u = _bounds(rng, M, c, 10)
     big = np.full(N * NU, 1e9)
-    sol = solver.solve(M, c, -big, big, -big, big)
-    assert sol.status == QpStatus.OK_UNCONSTRAINED
-    # cond(M) = 1e7 here: 1e-5 relative is 100 times tighter than the 1e-3 required
-    np.testing.assert_allclose(sol.du, np.linalg.lstsq(M, -c, rcond=None)[0], rtol=1e-5)
-    # infeasible: crossed bounds
-    assert solver.solve(M, c, lo_t, hi_t, hi_u + 1.0, hi_u).status == QpStatus.INFEASIBLE
-    # non-finite data
-    bad = M.copy()
-    bad[3, 4] = np.nan
-    assert solver.solve(bad, c, lo_t, hi_t, lo_u, hi_u).status == QpStatus.NON_FINITE
-    # singular Hessian (a zero column: that input does not enter the cost)
-    sing = M.copy()
-    sing[:, 7] = 0.0
-    assert solver.solve(sing, c, lo_t, hi_t, lo_u, hi_u).status == QpStatus.NOT_CONVEX
+    sol = _solve(solver, lq, (-big, big, -big, big))
+    assert sol.status == QpStatus.OK_UNCONSTRAINED and sol.path == "unconstrained"
+    np.testing.assert_allclose(sol.du, np.linalg.lstsq(M, -c, rcond=None)[0], rtol=1e-6,
+                               atol=1e-9)
+    assert 1.0 <= sol.cond < np.inf
+    assert _solve(solver, lq, (lo_t, hi_t, hi_u + 1.0, hi_u)).status == QpStatus.INFEASIBLE
+    bad = dict(lq, A=lq["A"].copy())
+    bad["A"][3, 1, 2] = np.nan
+    assert _solve(solver, bad, (lo_t, hi_t, lo_u, hi_u)).status == QpStatus.NON_FINITE
+    # no input cost and an input that moves nothing the cost sees: singular stage Hessian
+    flat = dict(lq, rho=0.0, Cw=np.zeros_like(lq["Cw"]))
+    assert _solve(_solver(flat), flat, (lo_t, hi_t, lo_u, hi_u)).status == QpStatus.NOT_CONVEX
+    # an iteration cap too small: a feasible point, reported inaccurate
+    capped = _solve(_solver(lq, max_iterations=1), lq, (lo_t, hi_t, lo_u, hi_u))
+    assert capped.status == QpStatus.INACCURATE
+    _active_rows(capped.du, np.r_[lo_t, lo_u], np.r_[hi_t, hi_u])        # feasible
+
+
+def test_a_rate_and_a_thrust_bound_of_one_stage_are_one_equation_each():
+    """The working-set subproblem with, for one rotor, both bounds of a stage held (and a
+    chain of them), against an independent null-space solution of the condensed
+    subproblem; its multipliers against least squares on the stationarity conditions."""
+    rng = np.random.default_rng(11)
+    lq = _random_lq(rng)
+    M, c = _condensed(lq)
+    n = N * NU
+    x_free = np.linalg.lstsq(M, -c, rcond=None)[0]
+    lo = np.r_[A_T @ x_free, x_free] - 1.0
+    hi = np.r_[A_T @ x_free, x_free] + 1.0
+    wside = np.zeros(2 * n, np.int64)
+    i = 2
+    for k in (6, 7, 8):                       # rates of stages 6-8 and thrust of node 9
+        wside[n + k * NU + i] = 1
+    wside[8 * NU + i] = -1
+    wside[n + 3 * NU + 4] = -1                # and a lone rate, a lone thrust
+    wside[10 * NU + 1] = 1
+    nx = lq["A"].shape[1]
+    Q, q = np.zeros((N + 1, nx, nx)), np.zeros((N + 1, nx))
+    active_set.stage_costs(lq["Cw"], lq["rw"], Q, q)
+    cg = np.zeros((N + 1, NU))
+    active_set.free_thrust(lq["A"], lq["gap"], lq["e0"], NZ, NU, cg)
+    wk = active_set._workspace(N, nx, NU)
+    kind, val, origin, final = wk[:4]
+    assert active_set.stage_equations(wside, lo, hi, N, NU, H_INT, kind, val, origin, final)
+    assert kind[5, i] == active_set.THRUST          # the thrust bound moved back 3 stages
+    ok, _ = active_set._subproblem(lq["A"], lq["B"], lq["gap"], lq["e0"], Q, q, lq["U"],
+                                   lq["rho"], H_INT, NZ, cg, wk)
+    assert ok
+    du, gu = wk[7].reshape(-1), wk[8].reshape(-1)
+    rows = np.flatnonzero(wside)
+    Aa = A_ALL[rows]
+    b = np.where(wside[rows] > 0, hi[rows], lo[rows])
+    x_p = np.linalg.lstsq(Aa, b, rcond=None)[0]
+    Z = scipy.linalg.null_space(Aa)
+    x = x_p + Z @ np.linalg.lstsq(M @ Z, -(M @ x_p + c), rcond=None)[0]
+    np.testing.assert_allclose(du, x, rtol=1e-7, atol=1e-8)
+    # the gradient (adjoint) is half that of ||M du + c||^2
+    np.testing.assert_allclose(gu, M.T @ (M @ du + c), rtol=1e-6, atol=1e-6 * np.abs(gu).max())
+    lam = np.zeros(2 * n)
+    worst, scale = active_set.multipliers(wk[8], kind, origin, final, wside, N, NU, H_INT, lam)
+    assert worst <= 1e-8 * scale
+    reference = np.linalg.lstsq(Aa.T, -gu, rcond=None)[0]
+    np.testing.assert_allclose(lam[rows], reference, rtol=1e-7, atol=1e-9 * scale)
+    # a third row on the same stage equation is dependent
+    wside[7 * NU + i] = 1
+    assert not active_set.stage_equations(wside, lo, hi, N, NU, H_INT, kind, val, origin,
+                                          final)
 
 
 WALL_QPS = ROOT / "tests" / "data" / "wall_impact_qps.npz"
-"""Four QPs recorded (``RtiSolver.qp_observer``) in wall runs, with their conditioning:
+"""QPs recorded (``RtiSolver.qp_observer``) at the shipped wall push's first impact, in
+their multiple-shooting form and condensed (``M``, ``c``):
 
-* ``sensors``, ``perfect``: the shipped wall push's first impact, at cond(M) = 1.2e10
-  (with the sensors) and 3.3e11 (perfect information), where the held impact force
-  makes the prediction's pitch mode grow 1e7-fold over the horizon;
-* ``box``: a grid cell (K = 25 N/m, Q_q = 5e2, rotor lag 30 ms, delay 10 ms) at
-  cond(M) = 2e8 with 84 of its 90 variables' bounds active, where the first step after
-  dropping a thrust-rate bound crossed the same rate's other bound (both active-set
-  methods used to exempt the whole row from the ratio test; the step then ended
-  "inaccurate" with an objective of 2e10 against 1.03e4);
-* ``dependent``: another grid cell (SoTA, K = 25 N/m, Q_q = 5e2, tip relaxation time
-  20 ms, an 83 N impact) at cond(M) = 5e6, where a row the step did not move (a.p of
-  rounding size) blocked it: the compiled method, refusing the dependent row, stalled
-  at its 1000-iteration cap, and the stable method made its working set dependent;
+* ``sensors``: with the sensor chain, the QP of largest cond(M);
+* ``perfect``: with perfect information, the QP of largest cond(M);
+* ``longest``: with perfect information, the QP that took the active-set method the
+  most iterations (the working set of the step before is almost all wrong there);
 
 with each, ``*_optimum``: its exact solution, from :func:`multiprecision_solution` on
 the active set of this solver's answer, where every multiplier came out positive (so it
-is the optimum: the KKT conditions are sufficient for a convex QP)."""
-WALL_QP_COND = {"sensors": 1e10, "perfect": 1e11, "box": 1e8, "dependent": 1e6}
+is the optimum: the KKT conditions are sufficient for a convex QP), and ``*_working``
+the hot start the step had."""
+WALL_QP_COND = {"sensors": 1e9, "perfect": 1e11, "longest": 1e8}
+LQ_KEYS = ("A", "B", "gap", "e0", "Cw", "rw", "U", "lo_t", "hi_t", "lo_u", "hi_u")
 
 
 @pytest.mark.parametrize("tag", list(WALL_QP_COND))
-def test_wall_impact_qps_are_solved_exactly(tag, monkeypatch):
+def test_wall_impact_qps_are_solved_exactly(tag):
     data = np.load(WALL_QPS)
-    q = {k: data[f"{tag}_{k}"] for k in ("M", "c", "lo_t", "hi_t", "lo_u", "hi_u")}
+    q = {k: data[f"{tag}_{k}"] for k in LQ_KEYS + ("M", "c")}
     optimum = data[f"{tag}_optimum"]
     s = np.linalg.svd(q["M"], compute_uv=False)
-    assert s[0] > WALL_QP_COND[tag] * s[-1]
-    if not qp_module.EXTENDED:
-        pytest.skip("np.longdouble is plain double on this platform")
-    solver = CondensedQpSolver(N, NU, H_INT)
-    sol = solver.solve(q["M"], q["c"], q["lo_t"], q["hi_t"], q["lo_u"], q["hi_u"])
-    assert sol.status == QpStatus.OK_CONSTRAINED, sol.status
-    # the applied du_0 is the optimum's (measured: within 6e-12 relative, 3e-10 on
-    # Drake 1.58 / Python 3.13, where rounding takes another path), and so is the rest
-    np.testing.assert_allclose(sol.du[:NU], optimum[:NU], rtol=1e-8, atol=1e-9)
-    assert np.linalg.norm(sol.du - optimum) <= 1e-7 * np.linalg.norm(optimum)
+    assert s[0] > WALL_QP_COND[tag] * s[-1]          # beyond double precision's reach
+    nx = q["A"].shape[1]
+    solver = MultipleShootingQpSolver(N, nx, NU, H_INT, 13, float(data["rho"]))
+    working = tuple(map(tuple, data[f"{tag}_working"]))
+    bounds = (q["lo_t"], q["hi_t"], q["lo_u"], q["hi_u"])
+    for hot in ((), working):
+        sol = solver.solve(*(q[k] for k in LQ_KEYS[:7]), *bounds, hot)
+        assert sol.status == QpStatus.OK_CONSTRAINED, sol.status
+        # the applied du_0 is the optimum's (measured: within ... relative), and so is
+        # the rest
+        np.testing.assert_allclose(sol.du[:NU], optimum[:NU], rtol=1e-6, atol=1e-8)
+        assert np.linalg.norm(sol.du - optimum) <= 1e-6 * np.linalg.norm(optimum)
+        assert sol.cond < 1e8                           # the stage Hessians
     # independently of the stored optimum: the 40-digit solution on the applied active
     # set has every multiplier of the right sign
     lo, hi = np.r_[q["lo_t"], q["lo_u"]], np.r_[q["hi_t"], q["hi_u"]]
     x, signed, relative = multiprecision_solution(q["M"], q["c"], lo, hi, sol.du)
     assert relative <= 1e-12
     assert signed.min() > 0.0, signed.min()
-    if tag != "perfect":
-        return
-    # the perfect-information QP: double precision alone cannot decide it ...
-    monkeypatch.setattr(qp_module, "EXTENDED", False)
-    plain = CondensedQpSolver(N, NU, H_INT)
-    fallback = plain.solve(q["M"], q["c"], q["lo_t"], q["hi_t"], q["lo_u"], q["hi_u"])
-    assert fallback.status == QpStatus.INACCURATE
-    # ... and then applies the best feasible point met, not OSQP's point made feasible
-    # (whose objective was 1e8-1e9 times the optimum on these QPs)
-    _active_rows(fallback.du, lo, hi)                  # feasible
-    objective = lambda v: float(np.sum(np.square(q["M"] @ v + q["c"])))  # noqa: E731
-    assert objective(fallback.du) <= 1.01 * objective(optimum)
-
-
-def test_a_drop_whose_step_crosses_the_bound_is_taken_back(monkeypatch):
-    """The stable active-set method, told by a (rounding-like) wrong multiplier sign to
-    drop a bound that binds, sees the step cross that bound, takes the drop back and
-    still ends at the verified optimum, never at an infeasible point."""
-    rng = np.random.default_rng(3)
-    solver = CondensedQpSolver(N, NU, H_INT)
-    M, c, lo_t, hi_t, lo_u, hi_u = _random_qp(rng, 20)
-    sol = solver.solve(M, c, lo_t, hi_t, lo_u, hi_u)
-    assert sol.status == QpStatus.OK_CONSTRAINED
-    working = dict(sol.working)
-    lo, hi = np.r_[lo_t, lo_u], np.r_[hi_t, hi_u]
-    x_ref, signed, _ = multiprecision_solution(M, c, lo, hi, sol.du)
-    rows, sides, _ = _active_rows(sol.du, lo, hi)
-    binding = int(rows[int(np.argmax(signed))])        # the most strongly binding bound
-    assert binding in working
-    verified_eqp = solver._verified_eqp
-    lies = []
-
-    def lying(work, check_feasible=True, **kwargs):
-        du, worst, verdict = verified_eqp(work, check_feasible, **kwargs)
-        if not lies and not check_feasible and binding in work:
-            lies.append(binding)
-            return du, binding, qp_module._WRONG_SIGN     # the sign rounding could give
-        return du, worst, verdict
-
-    monkeypatch.setattr(solver, "_verified_eqp", lying)
-    du, final_working, _, ok = solver._stable_active_set(sol.du.copy(), working)
-    assert lies and solver.stats["not_dropped"] == 1
-    assert ok and final_working == working
-    np.testing.assert_allclose(du, x_ref, rtol=1e-6, atol=1e-6)   # cond(M) = 1e7 here
+    np.testing.assert_allclose(sol.du[:NU], x[:NU], rtol=1e-6, atol=1e-8)

@@ -74,19 +74,38 @@ def a_times(x, N, nu, h, out):
 
 @njit(cache=True, error_model="numpy")
 def feasible_point(x, lo, hi, N, nu, h):
-    """A point satisfying every bound, close to ``x``: node by node, each rate is clipped
-    to its bounds and to what keeps the next node's thrust inside its bounds (the thrust
-    rows are per rotor and cumulative, so the sweep is exact).  Returns (point, ok)."""
+    """The point nearest ``x`` node by node that satisfies every bound: per rotor, the
+    thrusts from which the later bounds can still be met are intervals, found by a
+    backward sweep; the forward sweep clips each rate to its bounds and to what keeps
+    the next thrust in its interval.  Returns (point, ok); not ok: no point satisfies
+    the bounds."""
     n = N * nu
     out = x.copy()
+    ilo = np.empty(N + 1)
+    ihi = np.empty(N + 1)
     for i in range(nu):
+        # ilo[k], ihi[k]: the thrust h sum_{j<k} du_j from which nodes k.. stay feasible
+        ilo[N] = lo[(N - 1) * nu + i]
+        ihi[N] = hi[(N - 1) * nu + i]
+        for k in range(N - 1, -1, -1):
+            j = k * nu + i
+            a = ilo[k + 1] - h * hi[n + j]
+            b = ihi[k + 1] - h * lo[n + j]
+            if k > 0:
+                a = max(a, lo[j - nu])
+                b = min(b, hi[j - nu])
+            if not a <= b:
+                return out, False
+            ilo[k], ihi[k] = a, b
+        if not (ilo[0] <= 0.0 <= ihi[0]):
+            return out, False
         acc = 0.0
         for k in range(N):
             j = k * nu + i
-            lower = max(lo[n + j], (lo[j] - acc) / h)
-            upper = min(hi[n + j], (hi[j] - acc) / h)
-            if lower > upper:
-                return out, False
+            lower = max(lo[n + j], (ilo[k + 1] - acc) / h)
+            upper = min(hi[n + j], (ihi[k + 1] - acc) / h)
+            if lower > upper:           # only by rounding: the intervals say otherwise
+                upper = lower
             v = out[j]
             if not np.isfinite(v):
                 v = 0.0
