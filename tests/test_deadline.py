@@ -228,31 +228,43 @@ def test_solve_time_as_delay_is_what_the_plant_sees(controller_kind):
     np.testing.assert_allclose(thrust_delayed, thrust_fixed, rtol=0, atol=1e-9)
 
 
-def test_qp_cond_is_the_conditioning_of_the_least_squares_matrix():
-    """``qp_cond`` against numpy's 2-norm cond(M) (an SVD) on the recorded wall QPs and a
-    free-flight QP: a 1-norm estimate, within a factor n of it."""
+def _stage_hessian_cond(q, rho):
+    """The largest 1-norm condition number of the stage Hessians rho I + B' P B of the
+    unconstrained QP ``q`` (an observer record), by a Riccati recursion in NumPy."""
+    A, B, Cw = q["A"], q["B"], q["Cw"]
+    P = Cw[-1].T @ Cw[-1]
+    worst = 1.0
+    for k in range(A.shape[0] - 1, -1, -1):
+        R = rho * np.eye(B.shape[2]) + B[k].T @ P @ B[k]
+        S = B[k].T @ P @ A[k]
+        P = Cw[k].T @ Cw[k] + A[k].T @ P @ A[k] - S.T @ np.linalg.solve(R, S)
+        P = 0.5 * (P + P.T)
+        worst = max(worst, np.linalg.cond(R, 1))
+    return worst
+
+
+def test_qp_cond_is_the_conditioning_of_the_stage_hessians():
+    """``qp_cond`` against NumPy's 1-norm condition numbers of the stage Hessians of a
+    free-flight step (unconstrained), and on the recorded wall-impact QPs, whose
+    condensed least-squares matrix is conditioned beyond 1e10: the QP actually solved
+    stays well conditioned."""
     from pathlib import Path
 
-    from apc_drake.nmpc.qp import CondensedQpSolver
+    from apc_drake.nmpc.qp import MultipleShootingQpSolver
 
-    data = np.load(Path(__file__).parent / "data" / "wall_impact_qps.npz")
-    ocp = controller().ocp
-    solver = CondensedQpSolver(ocp.N, ocp.nu, ocp.h)
-    n = ocp.N * ocp.nu
-    seen = []
-    for name in ("sensors", "perfect", "box", "dependent"):
-        M, c = data[f"{name}_M"], data[f"{name}_c"]
-        sol = solver.solve(M, c, *(data[f"{name}_{b}"] for b in ("lo_t", "hi_t", "lo_u",
-                                                                  "hi_u")))
-        exact = np.linalg.cond(M)
-        assert exact / n <= sol.cond <= n * exact, (name, sol.cond, exact)
-        seen.append(exact)
-    assert max(seen) > 1e11                              # the wall impact
-    # a free-flight step: well conditioned (the fast Cholesky path)
     ctl = controller()
     captured = {}
     ctl.solver.qp_observer = lambda qp: captured.update(qp)
     _, m, _ = ctl.control(ctl.initial_memory(), hover_state((0.02, 0.0, 0.0)),
                           hover_reference(P_HOVER, ctl.ocp.N + 1))
-    exact = np.linalg.cond(captured["M"])
-    assert exact / n <= m.qp_cond <= n * exact and exact < 1e8
+    assert captured["path"] == "unconstrained"
+    exact = _stage_hessian_cond(captured, ctl.ocp.nmpc.input_weight)
+    assert m.qp_cond == pytest.approx(exact, rel=1e-6)
+    data = np.load(Path(__file__).parent / "data" / "wall_impact_qps.npz")
+    ocp = ctl.ocp
+    solver = MultipleShootingQpSolver(ocp.N, ocp.nx, ocp.nu, ocp.h, 13, float(data["rho"]))
+    keys = ("A", "B", "gap", "e0", "Cw", "rw", "U", "lo_t", "hi_t", "lo_u", "hi_u")
+    for name in ("sensors", "perfect"):
+        sol = solver.solve(*(data[f"{name}_{k}"] for k in keys))
+        assert np.linalg.cond(data[f"{name}_M"]) > 1e10
+        assert 1.0 <= sol.cond < 1e7, (name, sol.cond)
