@@ -186,21 +186,13 @@ class NmpcConfig:
     input_weight: float = 1.0e-6
     """R_u: an input cost R_u ||u_k||^2 on the thrust rates at every shooting node
     ((N/s)^-2).  A small, explicit deviation from eq. 7 (which has no input cost): it
-    keeps the condensed Hessian positive definite.  0 is allowed (the Hessian is then
-    positive definite only through the dynamics; the solver reports a step whose
-    Hessian is not)."""
-    qp_solver: str = "osqp"
-    """Back-end for the steps where a bound is active: "osqp" (Drake's OsqpSolver) or
-    "clarabel" (Drake's ClarabelSolver).  Steps with no active bound are solved exactly
-    by a Cholesky factorization either way (see apc_drake.nmpc.qp)."""
+    keeps the QP's stage Hessians rho I + B' P B positive definite.  0 is allowed (they
+    are then positive definite only through the dynamics; the solver reports a step
+    where one is not)."""
     qp_max_iter: int = 500
     """Iteration cap of the QP's active-set method (apc_drake.nmpc.qp; each iteration adds
     or drops one bound).  A step that reaches it applies its last iterate, which
     satisfies every bound, and is counted as inaccurate."""
-    qp_eps_abs: float = 1e-4
-    """OSQP absolute tolerance on constrained steps."""
-    qp_eps_rel: float = 1e-4
-    """OSQP relative tolerance on constrained steps."""
     max_consecutive_failures: int = 5
     """After this many failed QPs in a row the warm start is reset."""
     step_budget: typing.Optional[float] = None
@@ -801,13 +793,6 @@ def validate(s: Scenario) -> Scenario:
     if not (np.isfinite(n.input_weight) and n.input_weight >= 0):
         raise ConfigError(f"nmpc.input_weight: must be finite and >= 0, got {n.input_weight}",
                           "nmpc.input_weight")
-    for name in ("qp_eps_abs", "qp_eps_rel"):
-        v = getattr(n, name)
-        if not (np.isfinite(v) and v > 0):
-            raise ConfigError(f"nmpc.{name}: must be finite and > 0, got {v}", f"nmpc.{name}")
-    if n.qp_solver not in ("osqp", "clarabel"):
-        raise ConfigError(f"nmpc.qp_solver: must be osqp or clarabel, got {n.qp_solver!r}",
-                          "nmpc.qp_solver")
     if not 1 <= n.qp_max_iter <= 100000:
         raise ConfigError(f"nmpc.qp_max_iter: must be in [1, 100000], got {n.qp_max_iter}",
                           "nmpc.qp_max_iter")

@@ -4,13 +4,14 @@ Hover, then the free-flight experiment's 4 N pulse along -x (from 1 s to 4 s her
 the plant integrated in NumPy (the prediction model, RK4 at 1 ms, thrust limits clamped).
 Both controllers are measured side by side in the same run, in lockstep (alternating
 steps), so machine noise affects both alike.  Prints, per controller, the
-median / p90 / p99 / max of (a) linearization, (b) condensing and QP update, (c) the QP
-solve, (d) the total RTI step, in ms, and OSQP iteration counts, then the PAC/tracking
-ratios, and the solve times of four QPs recorded in wall runs.  Runs as ``apc``
-runs: one thread per process (set before NumPy starts) and the same warm-up (:func:`apc_drake.scenarios.run.warm_up`, which also loads the compiled
-active-set kernels that only constrained steps use).
+median / p90 / p99 / max of (a) linearization, (b) the QP's data (weighted residual
+rows, free thrust response, bounds), (c) the QP solve, (d) the total RTI step, in ms,
+and the QP path counts, then the PAC/tracking ratios, and the solve times of the QPs
+recorded at a wall impact (with ``--osqp``: what an OSQP seed adds to them).  Runs as ``apc``
+runs: one thread per process (set before NumPy starts) and the same warm-up
+(:func:`apc_drake.scenarios.run.warm_up`).
 
-    python benchmarks/bench_rti.py [--seconds 6] [--solver osqp]
+    python benchmarks/bench_rti.py [--seconds 6] [--osqp]
 """
 
 from apc_drake import threads
@@ -24,14 +25,14 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from apc_drake.config import NmpcConfig, Scenario  # noqa: E402
-from apc_drake.hexarotor.allocation import RobotModel, hover_thrusts  # noqa: E402
+from apc_drake.hexarotor.allocation import RobotModel  # noqa: E402
 from apc_drake.hexarotor.model import X  # noqa: E402
 from apc_drake.nmpc.ocp import OcpModel, hover_reference  # noqa: E402
 from apc_drake.nmpc.rti import NmpcController  # noqa: E402
 from apc_drake.scenarios.run import warm_up  # noqa: E402
 
 FIELDS = ("t_linearize", "t_condense", "t_solve", "t_total")
-LABELS = {"t_linearize": "(a) linearize", "t_condense": "(b) condense+update",
+LABELS = {"t_linearize": "(a) linearize", "t_condense": "(b) QP data",
           "t_solve": "(c) QP solve", "t_total": "(d) total RTI step"}
 
 
@@ -81,123 +82,124 @@ def side_by_side(scenario: Scenario, seconds: float) -> dict:
             for name, l in loops.items()}
 
 
-def sparse_qp_times(scenario: Scenario, samples: int = 40):
-    """Solve the same RTI QPs in the sparse multiple-shooting form (states and inputs
-    as variables, dynamics as equality constraints) through MathematicalProgram + OSQP,
-    rebuilding the program's data each step as an RTI would; returns ms per solve."""
+WALL_QPS = Path(__file__).resolve().parents[1] / "tests" / "data" / "wall_impact_qps.npz"
+LQ_KEYS = ("A", "B", "gap", "e0", "Cw", "rw", "U", "lo_t", "hi_t", "lo_u", "hi_u")
+
+
+def recorded_qps() -> list:
+    """The QPs recorded at the shipped wall push's first impact (``tests/data``), as dicts
+    of the multiple-shooting data, with ``working`` (the step's hot start) and ``tag``."""
+    data = np.load(WALL_QPS)
+    qps = []
+    for tag in ("sensors", "perfect", "longest"):
+        q = {k: data[f"{tag}_{k}"] for k in LQ_KEYS}
+        q["working"] = tuple(map(tuple, data[f"{tag}_working"]))
+        q["tag"] = tag
+        qps.append(q)
+    return qps
+
+
+def osqp_seed(q, settings: dict):
+    """OSQP on the QP ``q`` in its sparse multiple-shooting form (states and inputs as
+    variables, the dynamics as equality constraints, the thrust bounds on the thrust
+    states), through Drake's ``MathematicalProgram`` and ``OsqpSolver``: returns (the
+    working set OSQP's point and multipliers suggest, as (row, side) pairs, OSQP's solve
+    time in ms, its iterations, its du)."""
     from pydrake.solvers import MathematicalProgram, OsqpSolver, SolverOptions
 
-    from apc_drake.nmpc.rti import shift
-
-    ocp = OcpModel(scenario.robot, scenario.nmpc, scenario.impedance, True)
-    robot = RobotModel.from_config(scenario.robot)
-    N, nx, nu = ocp.N, ocp.nx, ocp.nu
-    ctl = NmpcController(ocp, 1.0 / scenario.nmpc.rate)
-    memory = ctl.initial_memory()
-    x = np.zeros(X.size)
-    x[X.p] = [0.45, 0.0, 1.0]
-    x[X.q] = [1.0, 0.0, 0.0, 0.0]
-    x[X.gamma] = hover_thrusts(scenario.robot)
-    x[X.f] = [-4.0, 0.0, 0.0]
-    refs = hover_reference([0.4, 0.0, 1.0], N + 1)
+    A, B, gap, e0, Cw, rw, U = (q[k] for k in LQ_KEYS[:7])
+    N, nx, nu = B.shape
+    h = 0.1
+    g0 = X.gamma.start
+    rho = 1e-6
     prog = MathematicalProgram()
-    dX = prog.NewContinuousVariables((N + 1) * nx, "dX")
-    dU = prog.NewContinuousVariables(N * nu, "dU")
-    z = np.r_[dX, dU]
-    nz = z.size
-    cost = prog.AddQuadraticCost(np.eye(nz), np.zeros(nz), z, is_convex=True)
-    nE = (N + 1) * nx
-    eq = prog.AddLinearEqualityConstraint(np.zeros((nE, nz)), np.zeros(nE), z)
-    box = prog.AddBoundingBoxConstraint(-np.inf, np.inf, z)
+    dx = [prog.NewContinuousVariables(nx, f"dx{k}") for k in range(N + 1)]
+    du = [prog.NewContinuousVariables(nu, f"du{k}") for k in range(N)]
+    for k in range(N + 1):
+        prog.AddQuadraticCost(Cw[k].T @ Cw[k], Cw[k].T @ rw[k], dx[k], is_convex=True)
+    for k in range(N):
+        prog.AddQuadraticCost(rho * np.eye(nu), rho * U[k], du[k], is_convex=True)
+    prog.AddLinearEqualityConstraint(np.eye(nx), e0, dx[0])
+    cg = np.zeros((N + 1, nu))
+    from apc_drake.nmpc import active_set
+    active_set.free_thrust(A, gap, e0, g0, nu, cg)
+    thrust, rate = [], []
+    for k in range(N):
+        prog.AddLinearEqualityConstraint(np.hstack([np.eye(nx), -A[k], -B[k]]), gap[k],
+                                         np.r_[dx[k + 1], dx[k], du[k]])
+        sl = slice(k * nu, (k + 1) * nu)
+        thrust.append(prog.AddBoundingBoxConstraint(q["lo_t"][sl] + cg[k + 1],
+                                                    q["hi_t"][sl] + cg[k + 1],
+                                                    dx[k + 1][g0:g0 + nu]))
+        rate.append(prog.AddBoundingBoxConstraint(q["lo_u"][sl], q["hi_u"][sl], du[k]))
     options = SolverOptions()
-    for k, v in (("eps_abs", 1e-3), ("eps_rel", 1e-3), ("max_iter", 4000), ("polishing", 0)):
-        options.SetOption(OsqpSolver.id(), k, v)
+    for key, value in settings.items():
+        options.SetOption(OsqpSolver.id(), key, value)
     solver = OsqpSolver()
-    times = []
-    for i in range(samples):
-        _, memory, _ = ctl.control(memory, x, refs)     # move the warm start along
-        Xg, Ug = shift(ocp, memory.X, memory.U, ctl.period)
-        x0 = np.r_[x, memory.chi]
-        Fx, A, B = ocp.step_and_jacobians(Xg[:-1], Ug)
-        r, C = ocp.residuals(Xg, refs, jacobian=True)
-        rows = ocp.active_rows
-        sw = np.sqrt(ocp.weights[rows])
-        r, C = r[:, rows] * sw, C[:, rows, :] * sw[:, None]
-        t0 = time.perf_counter()
-        H = np.zeros((nz, nz))
-        g = np.zeros(nz)
-        for k in range(N + 1):
-            sl = slice(k * nx, (k + 1) * nx)
-            H[sl, sl] += C[k].T @ C[k]
-            g[sl] += C[k].T @ r[k]
-        H[nE:, nE:] += scenario.nmpc.input_weight * np.eye(N * nu)
-        g[nE:] += scenario.nmpc.input_weight * Ug.ravel()
-        Aeq = np.zeros((nE, nz))
-        beq = np.zeros(nE)
-        Aeq[:nx, :nx] = np.eye(nx)
-        beq[:nx] = x0 - Xg[0]
-        for k in range(N):
-            r0 = (k + 1) * nx
-            Aeq[r0:r0 + nx, k * nx:(k + 1) * nx] = -A[k]
-            Aeq[r0:r0 + nx, (k + 1) * nx:(k + 2) * nx] = np.eye(nx)
-            Aeq[r0:r0 + nx, nE + k * nu:nE + (k + 1) * nu] = -B[k]
-            beq[r0:r0 + nx] = Fx[k] - Xg[k + 1]
-        lo = np.full(nz, -np.inf)
-        hi = np.full(nz, np.inf)
-        for k in range(1, N + 1):
-            sl = slice(k * nx + X.gamma.start, k * nx + X.gamma.stop)
-            lo[sl] = robot.thrust_min - Xg[k, X.gamma]
-            hi[sl] = robot.thrust_max - Xg[k, X.gamma]
-        rlo, rhi = robot.thrust_rate_bounds(Xg[:-1, X.gamma])
-        lo[nE:] = (rlo - Ug).ravel()
-        hi[nE:] = (rhi - Ug).ravel()
-        cost.evaluator().UpdateCoefficients(H, g, 0.0, is_convex=True)
-        eq.evaluator().UpdateCoefficients(Aeq, beq)
-        box.evaluator().set_bounds(lo, hi)
-        result = solver.Solve(prog, None, options)
-        times.append(1e3 * (time.perf_counter() - t0))
-        assert result.is_success(), result.get_solution_result()
-    return np.array(times)
+    t0 = time.perf_counter()
+    result = solver.Solve(prog, None, options)
+    ms = 1e3 * (time.perf_counter() - t0)
+    x = np.concatenate([result.GetSolution(v) for v in du])
+    # OSQP's multipliers (Drake's sign: positive at an active lower bound)
+    y = -np.concatenate([result.GetDualSolution(c) for c in thrust + rate])
+    n = N * nu
+    lo = np.r_[q["lo_t"], q["lo_u"]]
+    hi = np.r_[q["hi_t"], q["hi_u"]]
+    Ax = np.empty(2 * n)
+    active_set.a_times(x, N, nu, h, Ax)
+    scale = max(1.0, float(np.max(np.abs(y))))
+    pairs = {}
+    for r in range(2 * n):
+        if abs(y[r]) > 1e-6 * scale:
+            pairs[r] = 1 if y[r] > 0 else -1
+        elif Ax[r] >= hi[r] - 1e-6 * max(1.0, abs(hi[r])):
+            pairs[r] = 1
+        elif Ax[r] <= lo[r] + 1e-6 * max(1.0, abs(lo[r])):
+            pairs[r] = -1
+    details = result.get_solver_details()
+    return tuple(sorted(pairs.items())), ms, int(details.iter), x
 
 
-WALL_QPS = Path(__file__).resolve().parents[1] / "tests" / "data" / "wall_impact_qps.npz"
+def osqp_contribution(qps, repeats: int = 3) -> list:
+    """What OSQP adds to the exact solve of each QP: the active-set method started from
+    the step's hot start alone, against started from OSQP's suggested working set (OSQP
+    at the old settings: 25 iterations, eps 1e-4, and run to eps 1e-6 with polishing).
+    Rows (tag, seed, iterations, status, solve ms, OSQP ms, OSQP iterations)."""
+    from apc_drake.nmpc.qp import MultipleShootingQpSolver
 
-
-def wall_impact_qp_times(repeats: int = 10) -> list:
-    """Solve times (ms) of the QPs recorded in wall runs (``tests/data``: the shipped wall
-    push's first impact at cond(M) 1.2e10 and 3.3e11, and two grid cells with 76-84
-    active bounds), with the extended-precision step and without it: rows (tag, extended,
-    status, median, max)."""
-    from apc_drake.nmpc import qp as qp_module
-    data = np.load(WALL_QPS)
     rows = []
-    extended = qp_module.EXTENDED
-    for tag in ("sensors", "perfect", "box", "dependent"):
-        q = [data[f"{tag}_{k}"] for k in ("M", "c", "lo_t", "hi_t", "lo_u", "hi_u")]
-        for use in ([True, False] if extended else [False]):
-            qp_module.EXTENDED = use
-            try:
-                solver = qp_module.CondensedQpSolver(15, 6, 0.1)
-                times = []
-                for _ in range(repeats):
-                    t0 = time.perf_counter()
-                    sol = solver.solve(*q)
-                    times.append(1e3 * (time.perf_counter() - t0))
-            finally:
-                qp_module.EXTENDED = extended
-            rows.append((tag, use, sol.status.name, float(np.median(times)), max(times)))
+    for q in qps:
+        N, nx, nu = q["B"].shape
+        solver = MultipleShootingQpSolver(N, nx, nu, 0.1, X.gamma.start, 1e-6)
+        data = [q[k] for k in LQ_KEYS]
+        seeds = [("hot start", q["working"], 0.0, 0)]
+        for label, settings in (
+                ("OSQP 25 it", {"max_iter": 25, "eps_abs": 1e-4, "eps_rel": 1e-4,
+                                "polishing": 0}),
+                ("OSQP 1e-6+polish", {"max_iter": 4000, "eps_abs": 1e-6, "eps_rel": 1e-6,
+                                      "polishing": 1})):
+            times = [osqp_seed(q, settings) for _ in range(repeats)]
+            pairs, _, its, _ = times[-1]
+            seeds.append((label, pairs, float(np.median([t[1] for t in times])), its))
+        for label, working, osqp_ms, osqp_its in seeds:
+            times = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                sol = solver.solve(*data, working)
+                times.append(1e3 * (time.perf_counter() - t0))
+            rows.append((q.get("tag", "?"), label, sol.iterations, sol.status.name,
+                         float(np.median(times)), osqp_ms, osqp_its))
     return rows
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=6.0)
-    parser.add_argument("--solver", default="osqp", help="back-end of the constrained steps (osqp, clarabel)")
-    parser.add_argument("--sparse", action="store_true",
-                        help="also time the sparse (uncondensed) QP form for comparison")
+    parser.add_argument("--osqp", action="store_true",
+                        help="also measure what an OSQP seed adds on the recorded QPs")
     args = parser.parse_args()
     scenario = Scenario()
-    scenario.nmpc = NmpcConfig(qp_solver=args.solver)
+    scenario.nmpc = NmpcConfig()
     warm_up()
     side_by_side(scenario, 0.1)   # and a few steps of this loop
     with threads.limited():
@@ -215,18 +217,26 @@ def main():
               f"{np.max(shift):8.3f}")
         print(f"{name:10s} {'QP path counts':22s} {paths}; failed {failures}, "
               f"inaccurate {inaccurate}")
-    if args.sparse:
-        sp = sparse_qp_times(scenario)
-        cond = results["PAC"][0]
-        print(f"sparse multiple-shooting QP (PAC, {len(sp)} steps, build + OSQP): median "
-              f"{np.median(sp):.3f} ms, p90 {np.percentile(sp, 90):.3f}, max {np.max(sp):.3f}; "
-              f"condensed (b)+(c) median {np.median(cond[:, 1] + cond[:, 2]):.3f} ms")
+    qps = recorded_qps()
     with threads.limited():
-        hard = wall_impact_qp_times()
-    print("QPs recorded in wall runs (tests/data/wall_impact_qps.npz), ms:")
-    for tag, use, status, med, mx in hard:
-        print(f"  {tag:8s} extended precision {'on ' if use else 'off'}: {status:15s} "
-              f"median {med:7.2f}  max {mx:7.2f}")
+        print("QPs recorded at the wall push's first impact (tests/data/wall_impact_qps.npz), "
+              "from the step's hot start, ms:")
+        for q in qps:
+            N, nx, nu = q["B"].shape
+            from apc_drake.nmpc.qp import MultipleShootingQpSolver
+            solver = MultipleShootingQpSolver(N, nx, nu, 0.1, X.gamma.start, 1e-6)
+            times = []
+            for _ in range(10):
+                t0 = time.perf_counter()
+                sol = solver.solve(*(q[k] for k in LQ_KEYS), q["working"])
+                times.append(1e3 * (time.perf_counter() - t0))
+            print(f"  {q['tag']:8s} {sol.status.name:15s} {sol.iterations:4d} iterations, "
+                  f"median {np.median(times):7.2f}  max {max(times):7.2f}  cond {sol.cond:.3g}")
+        if args.osqp:
+            print("with an OSQP seed (sparse form, Drake MathematicalProgram + OsqpSolver), ms:")
+            for tag, label, its, status, ms, osqp_ms, osqp_its in osqp_contribution(qps):
+                print(f"  {tag:8s} {label:17s} active set {its:4d} it {ms:7.2f} ms ({status}); "
+                      f"OSQP {osqp_ms:7.2f} ms, {osqp_its} it")
     pac, trk = results["PAC"][0], results["tracking"][0]
     print("ratio PAC / tracking of the median: " + ", ".join(
         f"{LABELS[f]} {np.median(pac[:, j]) / np.median(trk[:, j]):.2f}"

@@ -57,8 +57,9 @@ STATIONARITY_TOL = 1e-6
 """Allowed stationarity residual of an accepted solution, relative to the largest
 gradient entry (or 1)."""
 MAX_ITERATIONS = 500
-"""Iteration cap of the active-set method (each iteration adds or drops one bound; the
-hardest wall-impact QPs recorded take ... )."""
+"""Default iteration cap of the active-set method (``nmpc.qp_max_iter``; each iteration
+adds or drops bounds; the recorded wall-impact QPs take up to 120 from their hot
+start)."""
 
 
 class QpStatus(enum.IntEnum):
@@ -69,8 +70,12 @@ class QpStatus(enum.IntEnum):
     OK_CONSTRAINED = 1
     """Bounds active: the exact solution of the QP, its KKT conditions verified."""
     INACCURATE = 2
-    """A feasible point came back but the KKT conditions were not verified."""
+    """A feasible point came back but the KKT conditions were not verified (the
+    active-set method's iteration cap ``nmpc.qp_max_iter`` among them: its iterates
+    satisfy every bound, so a capped step is applied and counted, never failed)."""
     ITERATION_LIMIT = 3
+    """Not produced by this solver (see ``INACCURATE``); the value stays reserved on the
+    ``solver_status`` port."""
     INFEASIBLE = 4
     NOT_CONVEX = 5
     """A stage Hessian is not numerically positive definite (only possible with
@@ -91,9 +96,10 @@ class QpSolution:
     working: tuple = ()
     """The verified working set, pairs ``(row, side)``: the next step's hot start."""
     cond: float = float("nan")
-    """The largest 2-norm condition number of the stage Hessians ``rho I + B_k' P_{k+1}
+    """The largest 1-norm condition number of the stage Hessians ``rho I + B_k' P_{k+1}
     B_k`` the Riccati recursion factorized for the solution (the only matrices the
-    solve factorizes); inf when one is not positive definite, nan without a solve."""
+    solve factorizes; within a factor nu of the 2-norm one); inf when one is not
+    positive definite, nan without a solve."""
     path: str = ""
     """``unconstrained``, ``hot_start`` or ``active_set``."""
 

@@ -1,19 +1,18 @@
-"""Real-time-iteration SQP for the NMPC of eq. 6-8, with the QP on Drake's MathematicalProgram.
+"""Real-time-iteration SQP for the NMPC of eq. 6-8.
 
 One Gauss-Newton QP per control step (RTI), warm-started from the previous solution
 shifted by the control period.  Formulation (chosen by measurement, see
-``benchmarks/bench_rti.py``): multiple shooting linearized at the warm start, then
-*condensed*: the state deviations are eliminated through the linearized dynamics,
-leaving the ``N * 6`` thrust-rate deviations ``du`` as the only QP variables.  The QP
+:mod:`apc_drake.nmpc.qp` and ``benchmarks/bench_rti.py``): multiple shooting linearized
+at the warm start, the state deviations kept as variables with the linearized dynamics
+as equality constraints,
 
-    minimize    || l + L du ||^2 + R_u || U + du ||^2
-    subject to  gamma_min <= gamma_k + c_k + h sum_{j<k} du_j <= gamma_max   (eq. 6f)
+    minimize    sum_k || W^1/2 (r_k + C_k dx_k) ||^2 + R_u || U_k + du_k ||^2
+    subject to  dx_0 = x0 - X_0,  dx_{k+1} = A_k dx_k + B_k du_k + (F(X_k, U_k) - X_{k+1})
+                gamma_min <= gamma_{k+1} + dgamma_{k+1} <= gamma_max           (eq. 6f)
                 u_min(gamma_k) <= u_k + du_k <= u_max(gamma_k)                 (eq. 6g)
 
-is solved by :class:`apc_drake.nmpc.qp.CondensedQpSolver`: exactly (dense Cholesky)
-when no bound is active, otherwise by OSQP on a persistent ``MathematicalProgram``
-preconditioned by the Cholesky factor, with the result verified (and if needed
-corrected) by the exact KKT conditions of its active set.  ``R_u``
+solved exactly by :class:`apc_drake.nmpc.qp.MultipleShootingQpSolver` (a Riccati
+recursion, and a primal active-set method when a bound is active).  ``R_u``
 (``nmpc.input_weight``) is an explicit input cost, a small documented deviation from
 eq. 7.  There is no damping of the SQP *step*: RTI takes one QP per control step and
 never converges within a step, so a step penalty would lag every applied input.
@@ -22,8 +21,9 @@ Failure handling: a QP that fails (iteration limit, infeasible, a Hessian that i
 numerically positive definite, non-finite values) or has a non-finite linearization is
 rejected; :class:`NmpcController` then applies the shifted previous solution, counts the
 failure and, after ``max_consecutive_failures`` in a row, resets the warm start to a
-hover-like guess.  A constrained step whose result fails the KKT verification is
-*inaccurate*: its result is applied (it is the best available) but counted separately.
+hover-like guess.  A constrained step whose result is not verified by the KKT conditions
+is *inaccurate*: its result (a point satisfying every bound) is applied but counted
+separately.
 A warm start that has diverged (non-finite, or beyond :data:`DIVERGED`) is replaced by
 the cold-start guess at once.  Non-finite (or beyond :data:`DIVERGED`) state, force or
 reference inputs are treated like a failed QP (status ``invalid_input``), and a
@@ -69,7 +69,7 @@ class QpResult:
     t_solve: float
     t_total: float
     working: tuple = ()        # the QP's verified working set (hot start of the next step)
-    qp_cond: float = float("nan")  # condition number of the QP's least-squares matrix M
+    qp_cond: float = float("nan")  # largest condition number of the QP's stage Hessians
 
     @property
     def ok(self) -> bool:
@@ -238,8 +238,8 @@ class NmpcMemory:
     the last thrust-rate command; the last step's ``status``, ``qp_status``,
     ``qp_iterations``; running counts of ``failures`` (failed steps: QP failures and
     invalid inputs) and ``inaccurate`` QP solutions; ``consecutive_failures``; ``steps``;
-    ``qp_cond``: the condition number of the last QP's least-squares matrix (a property
-    of the data, see :class:`apc_drake.nmpc.qp.QpSolution`); ``deadline_fallbacks``: the
+    ``qp_cond``: the largest condition number of the last QP's stage Hessians (see
+    :class:`apc_drake.nmpc.qp.QpSolution`); ``deadline_fallbacks``: the
     running count of steps whose late result was replaced by the deadline fallback
     (``nmpc.deadline_fallback``); ``previous_command`` and ``delay``: with
     ``nmpc.solve_time_as_delay``, the command that stays applied for ``delay`` s after
