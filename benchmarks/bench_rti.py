@@ -205,7 +205,7 @@ def main():
     with threads.limited():
         results = side_by_side(scenario, args.seconds)
     print(f"RTI step timings over {args.seconds:g} s at {scenario.nmpc.rate:g} Hz "
-          f"(N = {scenario.nmpc.num_intervals}, QP solver {args.solver}), ms")
+          f"(N = {scenario.nmpc.num_intervals}), ms")
     print(f"{'controller':10s} {'quantity':22s} {'median':>8s} {'p90':>8s} {'p99':>8s} {'max':>8s}")
     for name, (rows, iters, failures, shift, paths, inaccurate) in results.items():
         for j, f in enumerate(FIELDS):
