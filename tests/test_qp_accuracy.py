@@ -26,6 +26,7 @@ import scipy.optimize
 from apc_drake.config import load_scenario
 from apc_drake.control.blocks import nmpc_systems
 from apc_drake.nmpc import active_set, condensing
+from apc_drake.nmpc import qp as qp_module
 from apc_drake.nmpc.qp import MultipleShootingQpSolver, QpStatus
 from apc_drake.scenarios import build
 from apc_drake.scenarios.run import run
@@ -290,10 +291,28 @@ def test_qp_solver_statuses():
     # no input cost and an input that moves nothing the cost sees: singular stage Hessian
     flat = dict(lq, rho=0.0, Cw=np.zeros_like(lq["Cw"]))
     assert _solve(_solver(flat), flat, (lo_t, hi_t, lo_u, hi_u)).status == QpStatus.NOT_CONVEX
-    # an iteration cap too small: a feasible point, reported inaccurate
-    capped = _solve(_solver(lq, max_iterations=1), lq, (lo_t, hi_t, lo_u, hi_u))
-    assert capped.status == QpStatus.INACCURATE
-    _active_rows(capped.du, np.r_[lo_t, lo_u], np.r_[hi_t, hi_u])        # feasible
+
+
+def test_a_capped_active_set_method_is_finished_from_osqps_working_set():
+    """With the iteration cap at 1 the active-set method cannot finish; OSQP on the
+    sparse MathematicalProgram suggests the working set, and the result is the exact
+    solution again (checked independently); with OSQP's answer spoiled too, the step is
+    reported inaccurate and its point satisfies every bound."""
+    rng = np.random.default_rng(5)
+    lq = _random_lq(rng)
+    M, c = _condensed(lq)
+    bounds = _bounds(rng, M, c, 20)
+    capped = _solver(lq, max_iterations=1)
+    sol = _solve(capped, lq, bounds)
+    assert sol.status == QpStatus.OK_CONSTRAINED and sol.path == "osqp", (sol.status, sol.path)
+    assert capped.stats["osqp"] == 1
+    _check(dict(M=M, c=c, lo_t=bounds[0], hi_t=bounds[1], lo_u=bounds[2], hi_u=bounds[3],
+                du=sol.du))
+    capped._program = qp_module.SparseProgram(N, lq["A"].shape[1], NU, NZ, H_INT)
+    capped._program.solve = lambda *args: ()             # OSQP suggests nothing
+    spoiled = _solve(capped, lq, bounds)
+    assert spoiled.status == QpStatus.INACCURATE
+    _active_rows(spoiled.du, np.r_[bounds[0], bounds[2]], np.r_[bounds[1], bounds[3]])
 
 
 def test_a_rate_and_a_thrust_bound_of_one_stage_are_one_equation_each():

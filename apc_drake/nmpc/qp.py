@@ -23,7 +23,17 @@ How a step is solved:
    if its subproblem's solution is feasible and every multiplier has the right sign, it
    is the solution.
 3. **Active set.**  Otherwise the active-set method runs from that point made feasible,
-   adding and dropping one bound per iteration until the KKT conditions hold.
+   adding and dropping bounds until the KKT conditions hold.
+4. **OSQP, when the active-set method stops unverified** (its iteration cap
+   ``nmpc.qp_max_iter``, or a wrong sign it had already taken back): the same QP, in
+   this sparse form, is a Drake ``MathematicalProgram`` (built once, its coefficients
+   updated) solved by Drake's ``OsqpSolver``; the working set its solution and
+   multipliers suggest starts the active-set method once more.  Measured on the
+   recorded wall-impact QPs (``benchmarks/bench_rti.py --osqp``), OSQP does not earn a
+   place on every constrained step: its 25-iteration point cost 13-19 ms and left the
+   active-set method more iterations on 2 of 3 QPs than the hot start; run to 1e-6
+   with polishing it needed 0.8 s.  In the closed-loop runs this stage was never
+   reached.
 
 Why this form (measured, ``benchmarks/bench_rti.py``, ``tests/test_qp_accuracy.py``):
 the condensed form (state deviations eliminated, ``du`` the only variables) holds the
@@ -46,6 +56,7 @@ import dataclasses as dc
 import enum
 
 import numpy as np
+from pydrake.solvers import MathematicalProgram, OsqpSolver, SolutionResult, SolverOptions
 
 from apc_drake.nmpc import active_set
 
@@ -101,11 +112,93 @@ class QpSolution:
     solve factorizes; within a factor nu of the 2-norm one); inf when one is not
     positive definite, nan without a solve."""
     path: str = ""
-    """``unconstrained``, ``hot_start`` or ``active_set``."""
+    """``unconstrained``, ``hot_start``, ``active_set`` or ``osqp`` (stages 1-4 of the
+    module docstring)."""
 
 
 _PATHS = {active_set.PATH_UNCONSTRAINED: "unconstrained", active_set.PATH_HOT_START: "hot_start",
           active_set.PATH_ACTIVE_SET: "active_set"}
+
+OSQP_SETTINGS = {"eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 2000, "polishing": 1,
+                 "verbose": 0}
+"""Drake ``OsqpSolver`` options of stage 4 (module docstring): tight, with OSQP's own
+polishing, so that its active set is the optimum's as often as possible."""
+
+
+class SparseProgram:
+    """The QP of the module docstring as a Drake ``MathematicalProgram``: the state and
+    input deviations as variables, a quadratic cost per node and per input, the
+    linearized dynamics as equality constraints, the thrust bounds on the thrust states
+    and the rate bounds on the inputs.  Built once; :meth:`solve` updates every
+    coefficient and bound and solves it with Drake's ``OsqpSolver``."""
+
+    def __init__(self, N: int, nx: int, nu: int, g0: int, h: float):
+        self.N, self.nx, self.nu, self.g0, self.h = N, nx, nu, g0, float(h)
+        prog = self.prog = MathematicalProgram()
+        self.dx = [prog.NewContinuousVariables(nx, f"dx{k}") for k in range(N + 1)]
+        self.du = [prog.NewContinuousVariables(nu, f"du{k}") for k in range(N)]
+        self.state_cost = [prog.AddQuadraticCost(np.eye(nx), np.zeros(nx), v, is_convex=True)
+                           for v in self.dx]
+        self.input_cost = [prog.AddQuadraticCost(np.eye(nu), np.zeros(nu), v, is_convex=True)
+                           for v in self.du]
+        self.initial = prog.AddLinearEqualityConstraint(np.eye(nx), np.zeros(nx), self.dx[0])
+        block = np.zeros((nx, 2 * nx + nu))
+        self.dynamics = [prog.AddLinearEqualityConstraint(
+            block, np.zeros(nx), np.r_[self.dx[k + 1], self.dx[k], self.du[k]])
+            for k in range(N)]
+        inf = np.full(nu, np.inf)
+        self.thrust = [prog.AddBoundingBoxConstraint(-inf, inf, v[g0:g0 + nu])
+                       for v in self.dx[1:]]
+        self.rate = [prog.AddBoundingBoxConstraint(-inf, inf, v) for v in self.du]
+        self.solver = OsqpSolver()
+        self.options = SolverOptions()
+        for key, value in OSQP_SETTINGS.items():
+            self.options.SetOption(OsqpSolver.id(), key, value)
+
+    def solve(self, A, B, gap, e0, Q, q, U, rho, cg, lo_t, hi_t, lo_u, hi_u):
+        """Solve with OSQP; returns the working set its point and multipliers suggest, as
+        (row, side) pairs in the rows of :mod:`apc_drake.nmpc.active_set`, or None when
+        OSQP reports the QP infeasible or its numbers are not finite."""
+        N, nx, nu = self.N, self.nx, self.nu
+        eye = np.eye(nx)
+        for k in range(N + 1):
+            self.state_cost[k].evaluator().UpdateCoefficients(Q[k], q[k], 0.0, is_convex=True)
+        for k in range(N):
+            self.input_cost[k].evaluator().UpdateCoefficients(rho * np.eye(nu), rho * U[k], 0.0,
+                                                              is_convex=True)
+            self.dynamics[k].evaluator().UpdateCoefficients(np.hstack([eye, -A[k], -B[k]]),
+                                                            gap[k])
+            sl = slice(k * nu, (k + 1) * nu)
+            self.thrust[k].evaluator().set_bounds(lo_t[sl] + cg[k + 1], hi_t[sl] + cg[k + 1])
+            self.rate[k].evaluator().set_bounds(lo_u[sl], hi_u[sl])
+        self.initial.evaluator().UpdateCoefficients(eye, e0)
+        result = self.solver.Solve(self.prog, None, self.options)
+        if result.get_solution_result() in (
+                SolutionResult.kInfeasibleConstraints, SolutionResult.kUnbounded,
+                SolutionResult.kInfeasibleOrUnbounded, SolutionResult.kDualInfeasible):
+            return None
+        # solved, or stopped at its iteration cap: either way only a guess of the
+        # working set, which the active-set method verifies
+        du = np.concatenate([result.GetSolution(v) for v in self.du])
+        # OSQP's multipliers: Drake's sign is positive at an active lower bound
+        y = -np.concatenate([result.GetDualSolution(c) for c in self.thrust + self.rate])
+        if not (np.isfinite(du).all() and np.isfinite(y).all()):
+            return None
+        n = N * nu
+        lo, hi = np.r_[lo_t, lo_u], np.r_[hi_t, hi_u]
+        Ax = np.empty(2 * n)
+        active_set.a_times(du, N, nu, float(self.h), Ax)
+        scale = max(1.0, float(np.max(np.abs(y))))
+        tol = 1e-6 * np.maximum(1.0, np.maximum(np.abs(lo), np.abs(hi)))
+        pairs = []
+        for r in range(2 * n):
+            if abs(y[r]) > 1e-6 * scale:
+                pairs.append((r, 1 if y[r] > 0 else -1))
+            elif Ax[r] >= hi[r] - tol[r]:
+                pairs.append((r, 1))
+            elif Ax[r] <= lo[r] + tol[r]:
+                pairs.append((r, -1))
+        return tuple(pairs)
 
 
 class MultipleShootingQpSolver:
@@ -133,11 +226,13 @@ class MultipleShootingQpSolver:
         self._du = np.zeros(self.n)
         self._wside = np.zeros(2 * self.n, np.int64)
         self._hot = np.zeros(2 * self.n, np.int64)
-        self.stats = {"unconstrained": 0, "hot_start": 0, "active_set": 0, "failed": 0,
-                      "inaccurate": 0, "iterations": 0}
+        self._program = None          # the MathematicalProgram of stage 4, made when needed
+        self.stats = {"unconstrained": 0, "hot_start": 0, "active_set": 0, "osqp": 0,
+                      "failed": 0, "inaccurate": 0, "iterations": 0}
         """Counts of solves by path (``unconstrained``, ``hot_start``: the previous
-        working set verified, ``active_set``), of ``failed`` and ``inaccurate`` ones,
-        and the total active-set ``iterations``."""
+        working set verified, ``active_set``, ``osqp``: verified after the OSQP stage),
+        of ``failed`` and ``inaccurate`` ones, and the total active-set
+        ``iterations``."""
 
     def free_thrust(self, A, gap, e0) -> np.ndarray:
         """The thrusts' free response (du = 0) at the nodes, (N+1, nu) deviations; the
@@ -167,15 +262,24 @@ class MultipleShootingQpSolver:
         active_set.stage_costs(Cw, rw, self._Q, self._q)
         if cg is None:
             cg = self.free_thrust(A, gap, e0)
-        hot = self._hot
-        hot[:] = 0
-        for row, side in working:
-            hot[row] = side
-        status, path, its, cond, _ = active_set.solve_step(
-            A, B, gap, e0, self._Q, self._q, U, self.rho, self.h, self.g0, cg, lo, hi, hot,
-            self.max_iterations, PRIMAL_TOL, DUAL_TOL, STATIONARITY_TOL, self._du, self._wside)
-        du = self._du.copy()
+        status, path, its, cond = self._active_set(A, B, gap, e0, U, cg, lo, hi, working)
         name = _PATHS[path]
+        if status in (active_set.STATUS_ITERATION_LIMIT, active_set.STATUS_CYCLING,
+                      active_set.STATUS_DEPENDENT):
+            # stage 4: OSQP's working set starts the method once more
+            if self._program is None:
+                self._program = SparseProgram(self.N, self.nx, self.nu, self.g0, self.h)
+            first = self._du.copy()
+            guess = self._program.solve(A, B, gap, e0, self._Q, self._q, U, self.rho, cg,
+                                        lo_t, hi_t, lo_u, hi_u)
+            if guess is not None:
+                again, _, more, cond2 = self._active_set(A, B, gap, e0, U, cg, lo, hi, guess)
+                its += more
+                if again == active_set.STATUS_CONVERGED:
+                    status, name, cond = again, "osqp", cond2
+                else:
+                    self._du[:] = first
+        du = self._du.copy()
         self.stats["iterations"] += its
         if status == active_set.STATUS_NOT_CONVEX:
             self.stats["failed"] += 1
@@ -195,6 +299,19 @@ class MultipleShootingQpSolver:
         w = self._wside
         pairs = tuple((int(r), int(w[r])) for r in np.flatnonzero(w))
         return QpSolution(du, QpStatus.OK_CONSTRAINED, its, pairs, cond, name)
+
+    def _active_set(self, A, B, gap, e0, U, cg, lo, hi, working):
+        """Stages 1-3 (:func:`apc_drake.nmpc.active_set.solve_step`) from the hot start
+        ``working``: (status, path, iterations, cond); the point in ``self._du``, the
+        working set in ``self._wside``."""
+        hot = self._hot
+        hot[:] = 0
+        for row, side in working:
+            hot[row] = side
+        status, path, its, cond, _ = active_set.solve_step(
+            A, B, gap, e0, self._Q, self._q, U, self.rho, self.h, self.g0, cg, lo, hi, hot,
+            self.max_iterations, PRIMAL_TOL, DUAL_TOL, STATIONARITY_TOL, self._du, self._wside)
+        return status, path, its, cond
 
 
 def warm_up() -> None:
