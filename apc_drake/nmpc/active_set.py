@@ -35,8 +35,12 @@ such pairs are moved one stage back; a working set that is still not one equatio
 input component is linearly dependent and rejected.  The recursion then solves the
 equality-constrained QP exactly; its multipliers follow by back substitution along each
 rotor.  The active-set method itself is Nocedal & Wright's Alg. 16.3 (primal, feasible
-iterates), with the safeguard of Thm. 16.5 against rounding-size multipliers: a drop
-whose step would cross the dropped bound is taken back and that bound kept.
+iterates), except that every bound whose multiplier has the wrong sign is dropped at
+once (measured on the QPs of a wall impact: 962 iterations instead of 1544, the longest
+120 instead of 264, where the previous step's working set was mostly wrong).  The step
+after a drop must leave the dropped bounds into the feasible side; the bounds it would
+cross are put back, and when a single dropped bound is crossed its multiplier was zero
+within the rounding (Thm. 16.5), so it is kept and never dropped again.
 """
 
 from __future__ import annotations
@@ -623,7 +627,8 @@ def solve(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, x0, wside, max_iter, t
         if ndropped > 0:
             # a step that would cross a bound just dropped: with one bound dropped, its
             # multiplier was zero within the rounding, so the bound is kept and never
-            # dropped again; with several, the crossed ones are kept for now
+            # dropped again; with several, the crossed ones are put back and the
+            # subproblem solved again
             crossed = 0
             for r in range(2 * n):
                 if dropped[r] != 0 and dropped[r] * Ap[r] > tol_p * max(1.0, pmax):
@@ -634,9 +639,6 @@ def solve(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, x0, wside, max_iter, t
                     crossed += 1
             if crossed > 0:
                 ndropped -= crossed
-                if ndropped == 0:
-                    continue
-                # the bounds still dropped: solve again without the crossed ones
                 continue
         full = True
         if pmax > 1e-11 * xmax:
