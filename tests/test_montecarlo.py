@@ -88,7 +88,8 @@ def test_montecarlo_on_a_local_cluster_and_sample_rerun(tmp_path):
     assert runs == ["00000_pac", "00000_sota", "00001_pac", "00001_sota"]
     for r in runs:                        # metrics and the resolved scenario, no signals
         assert sorted(p.name for p in (out / "samples" / r).iterdir()) == [
-            aio.MANIFEST, "COMPLETE", "drawn.json", "metrics.json", "scenario.yaml"]
+            aio.MANIFEST, "COMPLETE", "drawn.json", "metrics.json", "provenance.json",
+            "scenario.yaml"]
     assert aio.foreign_content(out, "montecarlo") is None
     again = rerun_sample(base, 1, tmp_path / "rerun")
     for c in ("pac", "sota"):
