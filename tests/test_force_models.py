@@ -269,6 +269,7 @@ def test_environment_on_the_wall_push_reads_the_estimated_surface(controller):
     the wall: the estimator is in the loop although ``surface_estimator.enabled`` is
     false, the contact is made and the wall found, no QP fails, and the controller's prediction parameters are those of the estimate it
     read at its last update."""
+    from pydrake.common import RandomGenerator
     from pydrake.systems.analysis import Simulator
 
     from apc_drake.control.blocks import SOLVER_STATUS_FIELDS, nmpc_systems
@@ -280,6 +281,9 @@ def test_environment_on_the_wall_push_reads_the_estimated_surface(controller):
     assert not s.surface_estimator.enabled
     loop = build_closed_loop(s)
     sim = Simulator(loop.diagram)
+    # the scenario's noise, as run() draws it: RandomSource's default seeds come from a
+    # process-wide counter, so without this the noise depends on what ran before
+    loop.diagram.SetRandomContext(sim.get_mutable_context(), RandomGenerator(s.random_seed))
     sim.Initialize()
     sim.AdvanceTo(5.0)
     ctx = sim.get_context()
