@@ -65,11 +65,11 @@ from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import Adder, Demultiplexer, LinearSystem, MatrixGain
 
 from apc_drake.config import ImpedanceConfig, NmpcConfig, RobotConfig
-from apc_drake.hexarotor.model import CHI, X, impedance_matrices
+from apc_drake.hexarotor.model import CHI, X, impedance_matrices, mass_spring_damper
 from apc_drake.hexarotor.tool import ESTIMATED_STATE_SIZE
 from apc_drake.hexarotor.rotation import quat_exp, quat_multiply
 from apc_drake.nmpc.models.rotational import TAU
-from apc_drake.nmpc.ocp import REF, OcpModel, mass_spring_damper
+from apc_drake.nmpc.ocp import REF, OcpModel
 from apc_drake.nmpc.rti import STATUS_INVALID_INPUT, NmpcController, NmpcMemory
 
 SOLVER_STATUS_FIELDS = ("status", "qp_status", "qp_iterations", "failures", "inaccurate",

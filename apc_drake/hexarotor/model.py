@@ -93,6 +93,13 @@ def impedance_matrices(impedance) -> tuple[np.ndarray, np.ndarray]:
         M, D, K = impedance_diagonals(impedance)
     else:
         M, D, K = impedance.M, impedance.D, impedance.K
+    return mass_spring_damper(M, D, K)
+
+
+def mass_spring_damper(M, D, K):
+    """(A (6x6), B (6x3)) of ``y_ddot = M^-1 (u - D y_dot - K y)``, state [y, y_dot],
+    for diagonals ``M``, ``D``, ``K`` (eq. 5, and the rotational impedance alike)."""
+    M, D, K = (np.asarray(v, float) for v in (M, D, K))
     A = np.zeros((6, 6))
     A[0:3, 3:6] = np.eye(3)
     A[3:6, 0:3] = np.diag(-K / M)

@@ -27,7 +27,8 @@ import scipy.linalg
 
 from apc_drake.config import ImpedanceConfig, NmpcConfig, RobotConfig
 from apc_drake.hexarotor.allocation import RobotModel
-from apc_drake.hexarotor.model import CHI, NU, X, ModelParams, impedance_matrices
+from apc_drake.hexarotor.model import (CHI, NU, X, ModelParams, impedance_matrices,
+                                      mass_spring_damper)
 from apc_drake.nmpc.models import hexarotor as hexarotor_model
 from apc_drake.nmpc.models import pac as pac_model
 from apc_drake.nmpc.models import rotational as rotational_model
@@ -130,17 +131,6 @@ def model_parameters(P: ModelParams, use_impedance: bool, force=(),
             J, D, K = rotational
             p = np.concatenate((p, K / J, D / J, 1.0 / J))
     return np.ascontiguousarray(p)
-
-
-def mass_spring_damper(M, D, K):
-    """(A (6x6), B (6x3)) of ``y_ddot = M^-1 (u - D y_dot - K y)``, state [y, y_dot]."""
-    A = np.zeros((6, 6))
-    A[0:3, 3:6] = np.eye(3)
-    A[3:6, 0:3] = np.diag(-K / M)
-    A[3:6, 3:6] = np.diag(-D / M)
-    B = np.zeros((6, 3))
-    B[3:6, :] = np.diag(1.0 / M)
-    return A, B
 
 
 class OcpModel:
