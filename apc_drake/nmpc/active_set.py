@@ -167,6 +167,50 @@ def free_thrust(A, gap, e0, g0, nu, cg):
             cg[k + 1, i] = c[g0 + i]
 
 
+@njit(cache=True, error_model="numpy")
+def eliminate_exogenous(A, B, gap, e0, Q, q, ci, si, Ar, Br, gapr, e0r, Qr, qr, xs):
+    """The QP on the states ``ci`` alone, the states ``si`` eliminated: states the inputs
+    never reach (``B[:, si] = 0`` and ``A[:, si, ci] = 0``, structurally), whose
+    deviations ``xs`` (N+1, len(si)) follow from ``e0`` and the gaps alone.  Their
+    effect enters the rest as gaps, ``gapr_k = gap_k[ci] + A_k[ci, si] xs_k``, and as
+    linear costs, ``qr_k = q_k[ci] + Q_k[ci, si] xs_k`` (the constant term dropped), so
+    the reduced QP has the same input minimizer, exactly.  Writes ``Ar`` (N, nc, nc),
+    ``Br``, ``gapr``, ``e0r``, ``Qr`` (N+1, nc, nc), ``qr`` and ``xs``."""
+    N, nu = B.shape[0], B.shape[2]
+    nc, ns = ci.size, si.size
+    for s in range(ns):
+        xs[0, s] = e0[si[s]]
+    for k in range(N):
+        for s in range(ns):
+            r = si[s]
+            acc = gap[k, r]
+            for t in range(ns):
+                acc += A[k, r, si[t]] * xs[k, t]
+            xs[k + 1, s] = acc
+    for k in range(N):
+        for a in range(nc):
+            r = ci[a]
+            acc = gap[k, r]
+            for t in range(ns):
+                acc += A[k, r, si[t]] * xs[k, t]
+            gapr[k, a] = acc
+            for b in range(nc):
+                Ar[k, a, b] = A[k, r, ci[b]]
+            for j in range(nu):
+                Br[k, a, j] = B[k, r, j]
+    for k in range(N + 1):
+        for a in range(nc):
+            r = ci[a]
+            acc = q[k, r]
+            for t in range(ns):
+                acc += Q[k, r, si[t]] * xs[k, t]
+            qr[k, a] = acc
+            for b in range(nc):
+                Qr[k, a, b] = Q[k, r, ci[b]]
+    for a in range(nc):
+        e0r[a] = e0[ci[a]]
+
+
 # ---------------------------------------------------------------------- working sets
 @njit(cache=True, error_model="numpy")
 def stage_equations(wside, lo, hi, N, nu, h, kind, val, origin, final):
@@ -297,148 +341,92 @@ def eqp(A, B, gap, e0, Q, q, U, rho, h, g0, cg, kind, val, K, kff, dx, du, gu, w
     Returns (ok, the largest condition number of a stage Hessian); not ok: a stage
     Hessian is not numerically positive definite."""
     N, nx, nu = B.shape[0], B.shape[1], B.shape[2]
-    P = np.empty((nx, nx))
-    p = np.empty(nx)
     if kstart >= N - 1:
         kstart = N - 1
         Pall[N] = Q[N]
         pall[N] = q[N]
-    P[:, :] = Pall[kstart + 1]
-    p[:] = pall[kstart + 1]
+    P = Pall[kstart + 1].copy()
+    p = pall[kstart + 1].copy()
     At = np.empty((nx, nx))
-    PA = np.empty((nx, nx))
-    PB = np.empty((nx, nu))
     gt = np.empty(nx)
-    Pg = np.empty(nx)
-    Ruu = np.empty((nu, nu))
-    Rux = np.empty((nu, nx))
-    ru = np.empty(nu)
     L = np.empty((nu, nu))
     free = np.empty(nu, np.int64)
     tmp = np.empty(nu)
     for k in range(kstart, -1, -1):
-        Ak, Bk = A[k], B[k]
+        Bk = B[k]
         # the stage with its fixed components substituted
-        At[:, :] = Ak
-        for a in range(nx):
-            gt[a] = gap[k, a]
+        At[:, :] = A[k]
+        gt[:] = gap[k]
         nf = 0
         for i in range(nu):
+            K[k, i, :] = 0.0
             if kind[k, i] == FREE:
                 free[nf] = i
                 nf += 1
-                K[k, i, :] = 0.0
                 kff[k, i] = 0.0
             elif kind[k, i] == RATE:
                 d = val[k, i]
                 for a in range(nx):
                     gt[a] += Bk[a, i] * d
-                K[k, i, :] = 0.0
                 kff[k, i] = d
             else:
                 d = (val[k, i] + cg[k, i]) / h
                 for a in range(nx):
                     gt[a] += Bk[a, i] * d
                     At[a, g0 + i] -= Bk[a, i] / h
-                K[k, i, :] = 0.0
                 K[k, i, g0 + i] = -1.0 / h
                 kff[k, i] = d
-        # PA = P At, Pg = P gt + p (At's zeros skipped)
-        for a in range(nx):
-            Pg[a] = p[a]
-            for b in range(nx):
-                PA[a, b] = 0.0
-        for l in range(nx):
-            for b in range(nx):
-                v = At[l, b]
-                if v != 0.0:
-                    for a in range(nx):
-                        PA[a, b] += P[a, l] * v
-            gl = gt[l]
-            if gl != 0.0:
-                for a in range(nx):
-                    Pg[a] += P[a, l] * gl
-        for s in range(nf):
-            i = free[s]
-            for a in range(nx):
-                acc = 0.0
-                for l in range(nx):
-                    v = Bk[l, i]
-                    if v != 0.0:
-                        acc += P[a, l] * v
-                PB[a, s] = acc
-        for s in range(nf):
-            i = free[s]
-            for t in range(nf):
-                acc = 0.0
-                for l in range(nx):
-                    v = Bk[l, i]
-                    if v != 0.0:
-                        acc += v * PB[l, t]
-                Ruu[s, t] = acc
-            Ruu[s, s] += rho
-            acc = rho * U[k, i]
-            for l in range(nx):
-                v = Bk[l, i]
-                if v != 0.0:
-                    acc += v * Pg[l]
-            ru[s] = acc
-            for b in range(nx):
-                acc = 0.0
-                for l in range(nx):
-                    v = Bk[l, i]
-                    if v != 0.0:
-                        acc += v * PA[l, b]
-                Rux[s, b] = acc
-        condk[k] = 1.0
-        if nf > 0:
-            if not _cholesky(Ruu, nf, L):
-                return False, np.inf
-            condk[k] = _cond1(Ruu, L, nf, tmp)
+        # dense products (BLAS): PA = P At, Pg = P gt + p, then the new cost-to-go
         # P <- Qt + At' PA - Rux' Ruu^-1 Rux, p <- qt + At' Pg - Rux' Ruu^-1 ru
-        Pn = ws
-        for a in range(nx):
-            for b in range(nx):
-                Pn[a, b] = Q[k, a, b]
-            p[a] = q[k, a]
+        PA = P @ At
+        Pg = P @ gt + p
+        Pn = Q[k] + At.T @ PA
+        pn = q[k] + At.T @ Pg
         for i in range(nu):
             if kind[k, i] == THRUST:
                 gi = g0 + i
                 Pn[gi, gi] += rho / (h * h)
-                p[gi] -= rho / h * (U[k, i] + kff[k, i])
-        for l in range(nx):
-            for a in range(nx):
-                v = At[l, a]
-                if v != 0.0:
-                    for b in range(nx):
-                        Pn[a, b] += v * PA[l, b]
-                    p[a] += v * Pg[l]
-        # the feedback of the free components: K = -Ruu^-1 Rux, kff = -Ruu^-1 ru
-        for b in range(nx):
+                pn[gi] -= rho / h * (U[k, i] + kff[k, i])
+        condk[k] = 1.0
+        if nf > 0:
+            Bf = np.empty((nx, nf))
             for s in range(nf):
-                tmp[s] = Rux[s, b]
+                Bf[:, s] = Bk[:, free[s]]
+            PB = P @ Bf
+            Ruu = Bf.T @ PB
+            Rux = PB.T @ At
+            ru = Bf.T @ Pg
+            for s in range(nf):
+                Ruu[s, s] += rho
+                ru[s] += rho * U[k, free[s]]
+            if not _cholesky(Ruu, nf, L):
+                return False, np.inf
+            condk[k] = _cond1(Ruu, L, nf, tmp)
+            # the feedback of the free components: K = -Ruu^-1 Rux, kff = -Ruu^-1 ru
+            Kf = np.empty((nf, nx))
+            for b in range(nx):
+                for s in range(nf):
+                    tmp[s] = Rux[s, b]
+                _chol_solve(L, nf, tmp)
+                for s in range(nf):
+                    Kf[s, b] = -tmp[s]
+            for s in range(nf):
+                tmp[s] = ru[s]
             _chol_solve(L, nf, tmp)
+            kf = np.empty(nf)
             for s in range(nf):
-                K[k, free[s], b] = -tmp[s]
-        for s in range(nf):
-            tmp[s] = ru[s]
-        _chol_solve(L, nf, tmp)
-        for s in range(nf):
-            kff[k, free[s]] = -tmp[s]
-        for s in range(nf):
-            i = free[s]
-            for a in range(nx):
-                ra = Rux[s, a]
-                if ra != 0.0:
-                    for b in range(nx):
-                        Pn[a, b] += ra * K[k, i, b]
-                    p[a] += ra * kff[k, i]
+                kf[s] = -tmp[s]
+                kff[k, free[s]] = kf[s]
+                K[k, free[s], :] = Kf[s]
+            Pn += Rux.T @ Kf
+            pn += Rux.T @ kf
         for a in range(nx):
             for b in range(a + 1, nx):
                 v = 0.5 * (Pn[a, b] + Pn[b, a])
                 P[a, b] = v
                 P[b, a] = v
             P[a, a] = Pn[a, a]
+        p[:] = pn
         Pall[k] = P
         pall[k] = p
     # forward: the original dynamics with the stage feedback
@@ -820,6 +808,11 @@ def warm_up() -> None:
     free_thrust(A, gap, e0, 2, nu, cg)
     lo, hi = np.full(2 * n, -1.0), np.full(2 * n, 1.0)
     lo[0] = 0.5 * lo[0]
+    ci, si = np.arange(nx - 1), np.array([nx - 1])
+    eliminate_exogenous(A, B, gap, e0, Q, q, ci, si, np.empty((N, nx - 1, nx - 1)),
+                        np.empty((N, nx - 1, nu)), np.empty((N, nx - 1)), np.empty(nx - 1),
+                        np.empty((N + 1, nx - 1, nx - 1)), np.empty((N + 1, nx - 1)),
+                        np.empty((N + 1, 1)))
     solve_step(A, B, gap, e0, Q, q, np.zeros((N, nu)), 1e-6, h, 2, cg, lo, hi,
                np.zeros(2 * n, np.int64), 50, 1e-8, 1e-9, 1e-8, np.zeros(n),
                np.zeros(2 * n, np.int64))

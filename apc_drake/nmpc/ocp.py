@@ -197,6 +197,24 @@ class OcpModel:
         start = hexarotor_model.parameter_vector(self.P).size
         self._force = slice(start, start + force.size)
 
+    def exogenous_states(self) -> np.ndarray:
+        """The state indices the inputs never reach: no input enters their dynamics, and
+        no state that an input reaches does (from the structural nonzeros of the
+        generated Jacobians ``df/dx``, ``df/du``).  With the ``constant`` and
+        ``decaying`` force models these are the held force and torque and the impedance
+        states: the QP eliminates them exactly (their deviations follow from ``e0``
+        alone; :class:`apc_drake.nmpc.qp.MultipleShootingQpSolver`)."""
+        m = self.model
+        reached = np.zeros(self.nx, bool)
+        reached[np.asarray(m.B_ROWS)] = True
+        rows, cols = np.asarray(m.A_ROWS), np.asarray(m.A_COLS)
+        while True:
+            more = reached.copy()
+            more[rows[reached[cols]]] = True
+            if (more == reached).all():
+                return np.flatnonzero(~reached)
+            reached = more
+
     @property
     def uses_surface(self) -> bool:
         """Whether the prediction needs the estimated surface (:meth:`set_surface`)."""

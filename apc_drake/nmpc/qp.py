@@ -212,10 +212,27 @@ class MultipleShootingQpSolver:
     """
 
     def __init__(self, num_intervals: int, num_states: int, num_inputs: int, interval: float,
-                 thrust_start: int, input_weight: float, max_iterations: int = MAX_ITERATIONS):
+                 thrust_start: int, input_weight: float, max_iterations: int = MAX_ITERATIONS,
+                 exogenous=()):
         self.N, self.nx, self.nu = int(num_intervals), int(num_states), int(num_inputs)
         self.h = float(interval)
         self.g0 = int(thrust_start)
+        si = np.unique(np.asarray(exogenous, dtype=np.int64))
+        if si.size and (si[0] < 0 or si[-1] >= self.nx):
+            raise ValueError(f"exogenous: state indices must be in [0, {self.nx}), got {si}")
+        if np.isin(np.arange(self.g0, self.g0 + self.nu), si).any():
+            raise ValueError("exogenous: the thrusts are driven by the inputs")
+        self._si = si
+        self._ci = np.setdiff1d(np.arange(self.nx), si)
+        """The states the inputs never reach (``exogenous``, from the model's structure:
+        :meth:`apc_drake.nmpc.ocp.OcpModel.exogenous_states`) are eliminated before the
+        Riccati recursion (:func:`apc_drake.nmpc.active_set.eliminate_exogenous`): its
+        cost grows with the cube of the states it carries (PAC: 19 of 28)."""
+        nc, N = self._ci.size, self.N
+        self._g0r = int(np.searchsorted(self._ci, self.g0))
+        self._reduced = (np.zeros((N, nc, nc)), np.zeros((N, nc, self.nu)), np.zeros((N, nc)),
+                         np.zeros(nc), np.zeros((N + 1, nc, nc)), np.zeros((N + 1, nc)),
+                         np.zeros((N + 1, si.size)))
         self.rho = float(input_weight)
         self.max_iterations = int(max_iterations)
         self.n = self.N * self.nu
@@ -262,7 +279,14 @@ class MultipleShootingQpSolver:
         active_set.stage_costs(Cw, rw, self._Q, self._q)
         if cg is None:
             cg = self.free_thrust(A, gap, e0)
-        status, path, its, cond = self._active_set(A, B, gap, e0, U, cg, lo, hi, working)
+        if self._si.size:
+            Ar, Br, gapr, e0r, Qr, qr, xs = self._reduced
+            active_set.eliminate_exogenous(A, B, gap, e0, self._Q, self._q, self._ci,
+                                           self._si, Ar, Br, gapr, e0r, Qr, qr, xs)
+            reduced = (Ar, Br, gapr, e0r, Qr, qr, self._g0r)
+        else:
+            reduced = (A, B, gap, e0, self._Q, self._q, self.g0)
+        status, path, its, cond = self._active_set(reduced, U, cg, lo, hi, working)
         name = _PATHS[path]
         if status in (active_set.STATUS_ITERATION_LIMIT, active_set.STATUS_CYCLING,
                       active_set.STATUS_DEPENDENT):
@@ -273,7 +297,7 @@ class MultipleShootingQpSolver:
             guess = self._program.solve(A, B, gap, e0, self._Q, self._q, U, self.rho, cg,
                                         lo_t, hi_t, lo_u, hi_u)
             if guess is not None:
-                again, _, more, cond2 = self._active_set(A, B, gap, e0, U, cg, lo, hi, guess)
+                again, _, more, cond2 = self._active_set(reduced, U, cg, lo, hi, guess)
                 its += more
                 if again == active_set.STATUS_CONVERGED:
                     status, name, cond = again, "osqp", cond2
@@ -300,16 +324,18 @@ class MultipleShootingQpSolver:
         pairs = tuple((int(r), int(w[r])) for r in np.flatnonzero(w))
         return QpSolution(du, QpStatus.OK_CONSTRAINED, its, pairs, cond, name)
 
-    def _active_set(self, A, B, gap, e0, U, cg, lo, hi, working):
-        """Stages 1-3 (:func:`apc_drake.nmpc.active_set.solve_step`) from the hot start
-        ``working``: (status, path, iterations, cond); the point in ``self._du``, the
-        working set in ``self._wside``."""
+    def _active_set(self, data, U, cg, lo, hi, working):
+        """Stages 1-3 (:func:`apc_drake.nmpc.active_set.solve_step`) on ``data`` (the
+        dynamics, costs and thrust index, with the exogenous states eliminated) from the
+        hot start ``working``: (status, path, iterations, cond); the point in
+        ``self._du``, the working set in ``self._wside``."""
+        A, B, gap, e0, Q, q, g0 = data
         hot = self._hot
         hot[:] = 0
         for row, side in working:
             hot[row] = side
         status, path, its, cond, _ = active_set.solve_step(
-            A, B, gap, e0, self._Q, self._q, U, self.rho, self.h, self.g0, cg, lo, hi, hot,
+            A, B, gap, e0, Q, q, U, self.rho, self.h, g0, cg, lo, hi, hot,
             self.max_iterations, PRIMAL_TOL, DUAL_TOL, STATIONARITY_TOL, self._du, self._wside)
         return status, path, its, cond
 

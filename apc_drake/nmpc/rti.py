@@ -85,7 +85,8 @@ class RtiSolver:
         N, nu = ocp.N, ocp.nu
         self.nU = N * nu
         self.qp = MultipleShootingQpSolver(N, ocp.nx, nu, ocp.h, X.gamma.start,
-                                           cfg.input_weight, cfg.qp_max_iter)
+                                           cfg.input_weight, cfg.qp_max_iter,
+                                           exogenous=ocp.exogenous_states())
         self.input_weight = float(cfg.input_weight)
         self._buffers = ocp.jacobian_buffers()
         self._C = ocp.residual_buffer(N + 1)
