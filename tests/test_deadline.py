@@ -4,6 +4,7 @@ control delay.  Wall-clock decisions are tested with an injected clock or budget
 by timing the machine."""
 
 import dataclasses as dc
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,6 +14,8 @@ from apc_drake.config import ConfigError, NmpcConfig, RobotConfig, Scenario, loa
 from apc_drake.hexarotor.allocation import RobotModel, hover_thrusts
 from apc_drake.hexarotor.model import X
 from apc_drake.nmpc.ocp import OcpModel, hover_reference
+from apc_drake.nmpc import active_set
+from apc_drake.nmpc.qp import MultipleShootingQpSolver
 from apc_drake.nmpc.rti import (STATUS_DEADLINE_FALLBACK, STATUS_OK, NmpcController,
                                 feasible_shift, shift)
 from apc_drake.control.blocks import nmpc_systems
@@ -22,7 +25,7 @@ from apc_drake.scenarios.run import run
 ROBOT = RobotConfig()
 MODEL = RobotModel.from_config(ROBOT)
 P_HOVER = np.array([0.4, 0.0, 1.0])
-DIAGRAMS = __import__("pathlib").Path(__file__).resolve().parents[1] / "diagrams"
+DIAGRAMS = Path(__file__).resolve().parents[1] / "diagrams"
 
 
 class FakeClock:
@@ -268,3 +271,43 @@ def test_qp_cond_is_the_conditioning_of_the_stage_hessians():
         sol = solver.solve(*(data[f"{name}_{k}"] for k in keys))
         assert np.linalg.cond(data[f"{name}_M"]) > 1e10
         assert 1.0 <= sol.cond < 1e7, (name, sol.cond)
+
+
+def test_a_qp_past_its_deadline_stops_with_a_point_within_every_bound():
+    """The active-set method checks the clock (``time.monotonic``) before each
+    iteration: a deadline already past stops it at once with a feasible point, status
+    DEADLINE; without a deadline the same QP is solved exactly."""
+    import time
+    from apc_drake.nmpc.qp import QpStatus
+    data = np.load(Path(__file__).parent / "data" / "wall_impact_qps.npz")
+    keys = ("A", "B", "gap", "e0", "Cw", "rw", "U", "lo_t", "hi_t", "lo_u", "hi_u")
+    q = [data[f"longest_{k}"] for k in keys]
+    solver = MultipleShootingQpSolver(15, 28, 6, 0.1, 13, float(data["rho"]),
+                                      exogenous=range(19, 28))
+    late = solver.solve(*q, deadline=time.monotonic() - 1.0)
+    assert late.status == QpStatus.DEADLINE and late.iterations == 0
+    exact = solver.solve(*q)
+    assert exact.status == QpStatus.OK_CONSTRAINED and exact.iterations > 10
+    lo, hi = np.r_[q[7], q[9]], np.r_[q[8], q[10]]
+    for sol in (late, exact):
+        rows = np.empty(180)
+        active_set.a_times(sol.du, 15, 6, 0.1, rows)
+        assert (rows >= lo - 1e-8).all() and (rows <= hi + 1e-8).all()
+    assert np.abs(late.du - exact.du).max() > 1e-3       # stopped early: not the optimum
+    assert solver.stats["deadline"] == 1
+
+
+def test_with_the_fallback_a_step_whose_qp_is_stopped_applies_it_and_ends_in_time():
+    """A budget too short for any active-set iteration: every constrained step's QP is
+    stopped at its deadline and the step applies the deadline fallback (counted), while
+    unconstrained steps (no active-set iteration) are solved as usual."""
+    ctl = controller(deadline_fallback=True, step_budget=1e-9)
+    ctl.clock = FakeClock(1e-12)        # every step ends in time by the step's own clock
+    m = ctl.initial_memory()
+    refs = hover_reference(P_HOVER, ctl.ocp.N + 1)
+    statuses = []
+    for offset in (0.0, 0.0, 0.6, 0.6, 0.6):
+        _, m, info = ctl.control(m, hover_state((offset, 0.0, 0.0)), refs)
+        statuses.append(m.status)
+    assert statuses == [STATUS_OK] * 2 + [STATUS_DEADLINE_FALLBACK] * 3
+    assert m.deadline_fallbacks >= 3 and m.inaccurate == 0 and m.failures == 0

@@ -17,6 +17,8 @@ check, so those QPs are checked in 40-digit arithmetic (mpmath): the subproblem 
 applied active set solved by its normal equations, its multipliers, their signs.
 """
 
+import itertools
+
 import mpmath
 import numpy as np
 import pytest
@@ -391,10 +393,14 @@ def test_wall_impact_qps_are_solved_exactly(tag):
     s = np.linalg.svd(q["M"], compute_uv=False)
     assert s[0] > WALL_QP_COND[tag] * s[-1]          # beyond double precision's reach
     nx = q["A"].shape[1]
-    solver = MultipleShootingQpSolver(N, nx, NU, H_INT, 13, float(data["rho"]))
+    # as the controller solves it (PAC's held force and impedance states, 19..27,
+    # eliminated) and with every state kept
+    solvers = [MultipleShootingQpSolver(N, nx, NU, H_INT, 13, float(data["rho"]),
+                                        exogenous=exogenous)
+               for exogenous in (range(19, 28), ())]
     working = tuple(map(tuple, data[f"{tag}_working"]))
     bounds = (q["lo_t"], q["hi_t"], q["lo_u"], q["hi_u"])
-    for hot in ((), working):
+    for solver, hot in itertools.product(solvers, ((), working)):
         sol = solver.solve(*(q[k] for k in LQ_KEYS[:7]), *bounds, hot)
         assert sol.status == QpStatus.OK_CONSTRAINED, sol.status
         # the applied du_0 is the optimum's (measured: within ... relative), and so is
@@ -409,3 +415,59 @@ def test_wall_impact_qps_are_solved_exactly(tag):
     assert relative <= 1e-12
     assert signed.min() > 0.0, signed.min()
     np.testing.assert_allclose(sol.du[:NU], x[:NU], rtol=1e-6, atol=1e-8)
+
+
+@pytest.mark.parametrize("use_impedance, force_model, exogenous", [
+    (True, "constant", range(19, 28)), (False, "constant", range(19, 22)),
+    (True, "decaying", range(19, 28)), (True, "environment", range(19, 22))])
+def test_the_states_the_inputs_never_reach_are_found_from_the_model(use_impedance, force_model,
+                                                                    exogenous):
+    """The eliminated states: no input enters them and nothing an input reaches does, in
+    the generated Jacobians' structure and in a linearization's numbers (the force the
+    ``environment`` model predicts follows the tool, so only its unused force state
+    stays out of reach)."""
+    from apc_drake.config import NmpcConfig, RobotConfig
+    from apc_drake.nmpc.ocp import OcpModel
+    ocp = OcpModel(RobotConfig(), NmpcConfig(force_model=force_model), None, use_impedance)
+    si = ocp.exogenous_states()
+    assert list(si) == list(exogenous)
+    ci = np.setdiff1d(np.arange(ocp.nx), si)
+    rng = np.random.default_rng(3)
+    Xs = np.zeros((ocp.N, ocp.nx))
+    Xs[:, 2] = 1.0
+    Xs[:, 6] = 1.0
+    Xs[:, 13:19] = 6.0
+    Xs += 0.05 * rng.standard_normal(Xs.shape)
+    _, A, B = ocp.step_and_jacobians(Xs, rng.standard_normal((ocp.N, NU)))
+    assert not B[:, si, :].any()
+    assert not A[:, si][:, :, ci].any()
+    if force_model == "environment":
+        return      # away from the surface its force (and so chi) does not move here
+    # the controllable part is really reached: every one of its states from some input
+    reach = np.abs(B[0][ci]).sum(axis=1) > 0
+    for _ in range(ocp.nx):
+        reach |= (np.abs(A[0][np.ix_(ci, ci)]) @ reach) > 0
+    assert reach.all()
+
+
+def test_eliminating_the_exogenous_states_keeps_the_solution():
+    """The reduced QP and the full one give the same inputs (random data with PAC's
+    structure), and eliminating a state an input reaches is refused."""
+    data = np.load(WALL_QPS)
+    q = {k: data[f"sensors_{k}"] for k in LQ_KEYS}
+    rng = np.random.default_rng(5)
+    q["e0"] = q["e0"] + 0.1 * rng.standard_normal(q["e0"].shape)
+    full = MultipleShootingQpSolver(N, 28, NU, H_INT, 13, float(data["rho"]))
+    reduced = MultipleShootingQpSolver(N, 28, NU, H_INT, 13, float(data["rho"]),
+                                       exogenous=range(19, 28))
+    inf = np.full(N * NU, np.inf)
+    for bounds in ((q["lo_t"], q["hi_t"], q["lo_u"], q["hi_u"]), (-inf, inf, -inf, inf)):
+        a = full.solve(*(q[k] for k in LQ_KEYS[:7]), *bounds)
+        b = reduced.solve(*(q[k] for k in LQ_KEYS[:7]), *bounds)
+        assert a.status == b.status and a.status.ok
+        np.testing.assert_allclose(b.du, a.du, rtol=1e-7, atol=1e-7 * np.abs(a.du).max())
+        assert b.cond == pytest.approx(a.cond, rel=1e-6)
+    with pytest.raises(ValueError, match="thrusts"):
+        MultipleShootingQpSolver(N, 28, NU, H_INT, 13, 1e-6, exogenous=[13, 20])
+    with pytest.raises(ValueError, match="exogenous"):
+        MultipleShootingQpSolver(N, 28, NU, H_INT, 13, 1e-6, exogenous=[28])

@@ -45,8 +45,13 @@ within the rounding (Thm. 16.5), so it is kept and never dropped again.
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
-from numba import njit
+from llvmlite import ir
+from numba import njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 STATUS_CONVERGED = 0
 STATUS_ITERATION_LIMIT = 1
@@ -58,6 +63,31 @@ STATUS_NOT_CONVEX = 3
 STATUS_INFEASIBLE = 4
 STATUS_CYCLING = 5
 """The method met no progress within its iteration cap after taking a drop back."""
+STATUS_DEADLINE = 6
+"""The wall clock passed the solve's deadline: the point satisfies every bound (the
+iterates stay feasible) but its KKT conditions are not verified."""
+
+_CLOCK_MONOTONIC = time.CLOCK_MONOTONIC
+
+
+@intrinsic
+def monotonic(typingctx):
+    """``time.monotonic()`` inside compiled code (libc's ``clock_gettime`` on
+    ``CLOCK_MONOTONIC``, the clock of Python's ``time.monotonic``), declared as an
+    external symbol so that numba can cache the functions that call it."""
+    def codegen(context, builder, signature, args):
+        i32, i64, f64 = ir.IntType(32), ir.IntType(64), ir.DoubleType()
+        timespec = ir.ArrayType(i64, 2)       # struct timespec {time_t; long} on LP64
+        ts = cgutils.alloca_once(builder, timespec)
+        fn = cgutils.get_or_insert_function(
+            builder.module, ir.FunctionType(i32, [i32, timespec.as_pointer()]),
+            "clock_gettime")
+        builder.call(fn, [ir.Constant(i32, _CLOCK_MONOTONIC), ts])
+        sec = builder.load(cgutils.gep_inbounds(builder, ts, 0, 0))
+        nsec = builder.load(cgutils.gep_inbounds(builder, ts, 0, 1))
+        return builder.fadd(builder.sitofp(sec, f64),
+                            builder.fmul(builder.sitofp(nsec, f64), ir.Constant(f64, 1e-9)))
+    return types.float64(), codegen
 
 FREE, RATE, THRUST = 0, 1, 2
 
@@ -578,12 +608,14 @@ def _subproblem(A, B, gap, e0, Q, q, U, rho, h, g0, cg, wk):
 
 @njit(cache=True, error_model="numpy")
 def solve(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, x0, wside, max_iter, tol_p,
-          tol_d, tol_s, du_out, wk):
+          tol_d, tol_s, du_out, wk, deadline):
     """Primal active-set method (see the module docstring) from the feasible point
     ``x0`` (n) and the working set ``wside`` (2n, tight at x0, changed in place);
     ``wk`` from :func:`_workspace`.  Writes the solution to ``du_out`` (n).  Returns
     (status, iterations, largest condition number of a stage Hessian of the final
-    subproblem, stationarity residual relative)."""
+    subproblem, stationarity residual relative).  Past ``deadline`` (the clock of
+    :func:`monotonic`; ``inf``: none) it stops with its current iterate, which satisfies
+    every bound (:data:`STATUS_DEADLINE`)."""
     N, nx, nu = B.shape[0], B.shape[1], B.shape[2]
     n = N * nu
     kind, val, origin, final = wk[0], wk[1], wk[2], wk[3]
@@ -597,7 +629,11 @@ def solve(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, x0, wside, max_iter, t
     dropped = np.zeros(2 * n, np.int64)     # the side of each bound just dropped
     ndropped = 0
     cond = np.nan
+    timed = deadline < np.inf
     for it in range(1, max_iter + 1):
+        if timed and monotonic() > deadline:
+            du_out[:] = x
+            return STATUS_DEADLINE, it - 1, cond, np.nan
         if not stage_equations(wside, lo, hi, N, nu, h, kind, val, origin, final):
             du_out[:] = x
             return STATUS_DEPENDENT, it, cond, np.nan
@@ -711,7 +747,7 @@ def _feasible(v, lo, hi, N, nu, h, tol, Av):
 
 @njit(cache=True, error_model="numpy")
 def solve_step(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, hot, max_iter, tol_p,
-               tol_d, tol_s, du_out, wside):
+               tol_d, tol_s, du_out, wside, deadline):
     """The QP of one RTI step: (1) the unconstrained minimizer (empty working set); if it
     satisfies every bound it is the solution; (2) else the hot start ``hot`` (2n, the
     previous step's working set), accepted if its subproblem's solution is feasible and
@@ -719,8 +755,9 @@ def solve_step(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, hot, max_iter, to
     :func:`solve` from the hot start's (or the unconstrained) solution made feasible,
     with the bounds that are tight there (hot-start rows first) as its working set.
     ``cg`` is the free response of the thrusts (:func:`free_thrust`).  Writes
-    ``du_out`` (n) and the final working set ``wside`` (2n).  Returns (status, path,
-    iterations, condition number, stationarity residual relative)."""
+    ``du_out`` (n) and the final working set ``wside`` (2n); ``deadline`` stops stage
+    (3) (see :func:`solve`).  Returns (status, path, iterations, condition number,
+    stationarity residual relative)."""
     N, nx, nu = B.shape[0], B.shape[1], B.shape[2]
     n = N * nu
     wk = _workspace(N, nx, nu)
@@ -783,7 +820,8 @@ def solve_step(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, hot, max_iter, to
             if not stage_equations(wside, lo, hi, N, nu, h, kind, val, origin, final):
                 wside[r] = 0
     status, its, cond, res = solve(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, x0,
-                                   wside, max_iter, tol_p, tol_d, tol_s, du_out, wk)
+                                   wside, max_iter, tol_p, tol_d, tol_s, du_out, wk,
+                                   deadline)
     return status, PATH_ACTIVE_SET, its, cond, res
 
 
@@ -815,4 +853,4 @@ def warm_up() -> None:
                         np.empty((N + 1, 1)))
     solve_step(A, B, gap, e0, Q, q, np.zeros((N, nu)), 1e-6, h, 2, cg, lo, hi,
                np.zeros(2 * n, np.int64), 50, 1e-8, 1e-9, 1e-8, np.zeros(n),
-               np.zeros(2 * n, np.int64))
+               np.zeros(2 * n, np.int64), np.inf)

@@ -92,6 +92,10 @@ class QpStatus(enum.IntEnum):
     """A stage Hessian is not numerically positive definite (only possible with
     ``nmpc.input_weight: 0``)."""
     NON_FINITE = 6
+    DEADLINE = 7
+    """Stopped at the solve's deadline (``deadline`` of
+    :meth:`MultipleShootingQpSolver.solve`): the point satisfies every bound but its KKT
+    conditions are not verified; the controller applies its deadline fallback."""
 
     @property
     def ok(self) -> bool:
@@ -245,11 +249,11 @@ class MultipleShootingQpSolver:
         self._hot = np.zeros(2 * self.n, np.int64)
         self._program = None          # the MathematicalProgram of stage 4, made when needed
         self.stats = {"unconstrained": 0, "hot_start": 0, "active_set": 0, "osqp": 0,
-                      "failed": 0, "inaccurate": 0, "iterations": 0}
+                      "failed": 0, "inaccurate": 0, "deadline": 0, "iterations": 0}
         """Counts of solves by path (``unconstrained``, ``hot_start``: the previous
         working set verified, ``active_set``, ``osqp``: verified after the OSQP stage),
-        of ``failed`` and ``inaccurate`` ones, and the total active-set
-        ``iterations``."""
+        of ``failed`` and ``inaccurate`` ones, of those stopped at their ``deadline``,
+        and the total active-set ``iterations``."""
 
     def free_thrust(self, A, gap, e0) -> np.ndarray:
         """The thrusts' free response (du = 0) at the nodes, (N+1, nu) deviations; the
@@ -259,13 +263,15 @@ class MultipleShootingQpSolver:
         return self._cg
 
     def solve(self, A, B, gap, e0, Cw, rw, U, lo_t, hi_t, lo_u, hi_u, working=(),
-              cg=None) -> QpSolution:
+              cg=None, deadline: float = np.inf) -> QpSolution:
         """Solve the QP of the module docstring: dynamics ``A`` (N, nx, nx), ``B`` (N, nx,
         nu), gaps ``gap`` (N, nx), initial deviation ``e0``; weighted residual rows
         ``Cw`` (N+1, m, nx) and residuals ``rw`` (N+1, m); the guess's inputs ``U`` (N,
         nu) of the input cost; bounds on the stacked inputs.  ``working`` is the hot
         start (the previous ``QpSolution.working``); ``cg`` the thrusts' free response
-        if :meth:`free_thrust` was called for these data.  Never raises on numerical
+        if :meth:`free_thrust` was called for these data; ``deadline``, a time of
+        ``time.monotonic()``, stops the active-set method when the clock passes it
+        (``QpStatus.DEADLINE``; the default ``inf``: never).  Never raises on numerical
         trouble: the status says what happened."""
         lo = np.concatenate((lo_t, lo_u))
         hi = np.concatenate((hi_t, hi_u))
@@ -286,7 +292,8 @@ class MultipleShootingQpSolver:
             reduced = (Ar, Br, gapr, e0r, Qr, qr, self._g0r)
         else:
             reduced = (A, B, gap, e0, self._Q, self._q, self.g0)
-        status, path, its, cond = self._active_set(reduced, U, cg, lo, hi, working)
+        status, path, its, cond = self._active_set(reduced, U, cg, lo, hi, working,
+                                                   deadline)
         name = _PATHS[path]
         if status in (active_set.STATUS_ITERATION_LIMIT, active_set.STATUS_CYCLING,
                       active_set.STATUS_DEPENDENT):
@@ -297,7 +304,8 @@ class MultipleShootingQpSolver:
             guess = self._program.solve(A, B, gap, e0, self._Q, self._q, U, self.rho, cg,
                                         lo_t, hi_t, lo_u, hi_u)
             if guess is not None:
-                again, _, more, cond2 = self._active_set(reduced, U, cg, lo, hi, guess)
+                again, _, more, cond2 = self._active_set(reduced, U, cg, lo, hi, guess,
+                                                         deadline)
                 its += more
                 if again == active_set.STATUS_CONVERGED:
                     status, name, cond = again, "osqp", cond2
@@ -305,6 +313,9 @@ class MultipleShootingQpSolver:
                     self._du[:] = first
         du = self._du.copy()
         self.stats["iterations"] += its
+        if status == active_set.STATUS_DEADLINE:
+            self.stats["deadline"] += 1
+            return QpSolution(du, QpStatus.DEADLINE, its, cond=cond, path=name)
         if status == active_set.STATUS_NOT_CONVEX:
             self.stats["failed"] += 1
             return QpSolution(None, QpStatus.NOT_CONVEX, its, cond=float("inf"), path=name)
@@ -324,7 +335,7 @@ class MultipleShootingQpSolver:
         pairs = tuple((int(r), int(w[r])) for r in np.flatnonzero(w))
         return QpSolution(du, QpStatus.OK_CONSTRAINED, its, pairs, cond, name)
 
-    def _active_set(self, data, U, cg, lo, hi, working):
+    def _active_set(self, data, U, cg, lo, hi, working, deadline=np.inf):
         """Stages 1-3 (:func:`apc_drake.nmpc.active_set.solve_step`) on ``data`` (the
         dynamics, costs and thrust index, with the exogenous states eliminated) from the
         hot start ``working``: (status, path, iterations, cond); the point in
@@ -336,7 +347,8 @@ class MultipleShootingQpSolver:
             hot[row] = side
         status, path, its, cond, _ = active_set.solve_step(
             A, B, gap, e0, Q, q, U, self.rho, self.h, g0, cg, lo, hi, hot,
-            self.max_iterations, PRIMAL_TOL, DUAL_TOL, STATIONARITY_TOL, self._du, self._wside)
+            self.max_iterations, PRIMAL_TOL, DUAL_TOL, STATIONARITY_TOL, self._du, self._wside,
+            float(deadline))
         return status, path, its, cond
 
 

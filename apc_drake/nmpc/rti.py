@@ -43,6 +43,11 @@ from apc_drake.hexarotor.model import X
 from apc_drake.nmpc.ocp import OcpModel
 from apc_drake.nmpc.qp import MultipleShootingQpSolver, QpStatus
 
+DEADLINE_RESERVE = 0.1
+"""With ``nmpc.deadline_fallback``, the QP's active-set method must stop by the step's
+start plus ``(1 - DEADLINE_RESERVE)`` times the budget, leaving the rest of the budget
+(0.4 ms at 250 Hz) to the work after the QP (the trajectory update, the command)."""
+
 DIVERGED = 1e6
 """A warm start with any entry beyond this magnitude is discarded (cold start)."""
 
@@ -145,10 +150,11 @@ class RtiSolver:
         return M, c
 
     def step(self, x0: np.ndarray, refs: np.ndarray, Xg: np.ndarray, Ug: np.ndarray,
-             working: tuple = ()) -> QpResult:
+             working: tuple = (), deadline: float = np.inf) -> QpResult:
         """One RTI step from the guess (Xg, Ug) for initial state ``x0`` (nx) and
         references ``refs`` (N+1, 19); ``working`` is the QP hot start (the previous
-        step's ``QpResult.working``).  Returns the updated trajectories."""
+        step's ``QpResult.working``); ``deadline`` (``time.monotonic()``) stops the QP's
+        active-set method (``QpStatus.DEADLINE``).  Returns the updated trajectories."""
         ocp = self.ocp
         t0 = time.perf_counter()
         # --- linearization: all shooting nodes at once
@@ -159,7 +165,8 @@ class RtiSolver:
         gap, e0, Cw, rw, cg, lo_t, hi_t, lo_u, hi_u = self._qp_data(x0, Xg, Ug, Fx, A, r, C)
         t2 = time.perf_counter()
         # --- QP
-        sol = self.qp.solve(A, B, gap, e0, Cw, rw, Ug, lo_t, hi_t, lo_u, hi_u, working, cg)
+        sol = self.qp.solve(A, B, gap, e0, Cw, rw, Ug, lo_t, hi_t, lo_u, hi_u, working, cg,
+                            deadline)
         t3 = time.perf_counter()
         if self.qp_observer is not None:
             M, c_ls = self.condensed(x0, Xg, Ug, Fx, A, B, C, r)
@@ -172,7 +179,8 @@ class RtiSolver:
                                   Cw=Cw.copy(), rw=rw.copy(), cg=cg.copy(),
                                   working=tuple(working), t_solve=t3 - t2))
         du = sol.du
-        if du is not None and (sol.status.ok or sol.status == QpStatus.INACCURATE) \
+        if du is not None and (sol.status.ok or sol.status in (QpStatus.INACCURATE,
+                                                               QpStatus.DEADLINE)) \
                 and np.isfinite(du).all():
             Xn = np.empty_like(Xg)
             Un = np.empty_like(Ug)
@@ -344,9 +352,11 @@ class NmpcController:
         """One control step.  ``x_robot`` (22) holds the measured contact force in its f
         entries; ``refs`` is (N+1, 19).  Returns (u (6), new memory, ControlInfo).
 
-        Deadline: the step's wall-clock time is measured against :attr:`budget`.  Over
-        it, with ``nmpc.deadline_fallback``, the late result is discarded and the
-        *deadline fallback* applied: the previous solution shifted by one period and
+        Deadline: the step's wall-clock time is measured against :attr:`budget`.  With
+        ``nmpc.deadline_fallback`` the QP's active-set method is stopped when the clock
+        passes ``(1 - DEADLINE_RESERVE) * budget`` after the step's start (so the step
+        ends in time), and a step stopped so, or over its budget anyway, has its result
+        discarded and the *deadline fallback* applied: the previous solution shifted by one period and
         made feasible from the current state (:func:`feasible_shift`; zero thrust
         rates, which hold the thrusts, before the first solution), status
         ``deadline_fallback``, counted in ``deadline_fallbacks``; the impedance state
@@ -354,10 +364,14 @@ class NmpcController:
         command acts ``min(step time, period)`` after the update (the budget, for a
         fallback: the instant the deadline passes), the previous one until then."""
         t_start = self.clock()
-        u, new, info = self._control(m, x_robot, refs)
+        deadline = (time.monotonic() + (1.0 - DEADLINE_RESERVE) * self.budget
+                    if self.deadline_fallback else np.inf)
+        u, new, info = self._control(m, x_robot, refs, deadline)
         t_step = self.clock() - t_start
         over = t_step > self.budget
-        if over and self.deadline_fallback and new.status in (STATUS_OK, STATUS_QP_INACCURATE):
+        stopped = new.qp_status == int(QpStatus.DEADLINE)
+        if (over or stopped) and self.deadline_fallback \
+                and new.status in (STATUS_OK, STATUS_QP_INACCURATE):
             # (a failed step has applied the shifted previous solution already)
             u, new = self._deadline_fallback(m, new, x_robot)
             delay = min(self.budget, self.period)
@@ -398,7 +412,8 @@ class NmpcController:
         t_update = offset + (m.steps - 1) * self.period
         return m.previous_command if t < t_update + m.delay - 1e-12 else m.command
 
-    def _control(self, m: NmpcMemory, x_robot: np.ndarray, refs: np.ndarray):
+    def _control(self, m: NmpcMemory, x_robot: np.ndarray, refs: np.ndarray,
+                 deadline: float = np.inf):
         ocp = self.ocp
         steps = m.steps + 1
         chi = m.chi
@@ -425,7 +440,7 @@ class NmpcController:
                 if not np.abs(Xg).max() < DIVERGED:     # also False for NaN
                     Xg, Ug = initial_guess(ocp, x0)   # the warm start diverged: cold start now
             try:
-                res = self.solver.step(x0, refs, Xg, Ug, m.working)
+                res = self.solver.step(x0, refs, Xg, Ug, m.working, deadline)
             except (np.linalg.LinAlgError, FloatingPointError, ValueError,
                     ZeroDivisionError):
                 # numbers the checks let through (a state that is finite but absurd)
@@ -433,7 +448,7 @@ class NmpcController:
                 X_, U_ = (None, None) if m.X is None else shift(ocp, m.X, m.U, self.period)
                 return self._fallback(m, STATUS_QP_FAILED, None, X_, U_, chi, chi_force,
                                       steps)
-        if not (res.ok or res.qp_status == QpStatus.INACCURATE):
+        if not (res.ok or res.qp_status in (QpStatus.INACCURATE, QpStatus.DEADLINE)):
             Xg[0] = x0
             return self._fallback(m, STATUS_QP_FAILED, res, Xg, Ug, chi, chi_force, steps)
         status, inaccurate = STATUS_OK, m.inaccurate
