@@ -41,4 +41,6 @@ def test_ci_runs_the_readmes_commands():
     assert 'apc" run "$ROOT/diagrams/free_flight_pulse.yaml"' in ci
     assert tests == ".venv/bin/python -m pytest -q -n auto"
     assert '"$VENV/bin/python" -m pytest -q -n auto' in ci
-    assert '"$VENV/bin/python" -m pytest -q -m slow' in ci
+    # the long tests, all of them: the closed-loop ones over the cores, then the serial
+    assert '''"$VENV/bin/python" -m pytest -q -m 'slow and not serial' -n auto''' in ci
+    assert '''"$VENV/bin/python" -m pytest -q -m 'slow and serial' ''' in ci
