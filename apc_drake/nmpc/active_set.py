@@ -358,13 +358,13 @@ def _cond1(S, L, n, tmp):
 
 
 @njit(cache=True, error_model="numpy")
-def eqp(A, B, gap, e0, Q, q, U, rho, h, g0, cg, kind, val, K, kff, dx, du, gu, ws,
-        Pall, pall, condk, kstart):
+def eqp(A, B, gap, e0, Q, q, U, rho, h, g0, cg, kind, val, K, kff, dx, du, gu, Pall, pall,
+        condk, kstart):
     """The equality-constrained QP of the stage equations (``kind``, ``val``) by a
     Riccati recursion: writes the input deviations ``du`` (N, nu), the state
     deviations ``dx`` (N+1, nx) and the gradient of the cost with respect to the inputs
     ``gu`` (N, nu, through the adjoint of the dynamics); ``K``, ``kff`` (the stage
-    feedback), ``ws`` workspace; ``Pall``, ``pall`` (N+1, ...) the cost-to-go and
+    feedback); ``Pall``, ``pall`` (N+1, ...) the cost-to-go and
     ``condk`` (N) the 1-norm condition number of each stage Hessian.  Only the stages
     ``kstart`` down to 0 are recomputed: the later ones (their equations unchanged)
     keep their cost-to-go, feedback and condition number from the previous call.
@@ -569,13 +569,13 @@ def multipliers(gu, kind, origin, final, wside, N, nu, h, nu_out):
 # ------------------------------------------------------------------------- the method
 @njit(cache=True)
 def _workspace(N, nx, nu):
-    """(kind, val, origin, final, K, kff, dx, du, gu, ws, Pall, pall, condk, prev_kind,
+    """(kind, val, origin, final, K, kff, dx, du, gu, Pall, pall, condk, prev_kind,
     prev_val): the arrays of :func:`stage_equations` and :func:`eqp`, and the stage
     equations of the last subproblem solved (to recompute only the stages that
     changed)."""
     return (np.zeros((N, nu), np.int64), np.zeros((N, nu)), np.zeros((N, nu), np.int64),
             np.zeros((N, nu), np.int64), np.zeros((N, nu, nx)), np.zeros((N, nu)),
-            np.zeros((N + 1, nx)), np.zeros((N, nu)), np.zeros((N, nu)), np.zeros((nx, nx)),
+            np.zeros((N + 1, nx)), np.zeros((N, nu)), np.zeros((N, nu)),
             np.zeros((N + 1, nx, nx)), np.zeros((N + 1, nx)), np.ones(N),
             np.full((N, nu), -1, np.int64), np.zeros((N, nu)))
 
@@ -585,7 +585,7 @@ def _subproblem(A, B, gap, e0, Q, q, U, rho, h, g0, cg, wk):
     """:func:`eqp` for the stage equations in the workspace ``wk``, recomputing the
     backward recursion only from the last stage whose equation changed since the
     previous call."""
-    (kind, val, origin, final, K, kff, dx, du, gu, ws, Pall, pall, condk, prev_kind,
+    (kind, val, origin, final, K, kff, dx, du, gu, Pall, pall, condk, prev_kind,
      prev_val) = wk
     N, nu = kind.shape
     kstart = -1
@@ -597,7 +597,7 @@ def _subproblem(A, B, gap, e0, Q, q, U, rho, h, g0, cg, wk):
         if kstart >= 0:
             break
     ok, cond = eqp(A, B, gap, e0, Q, q, U, rho, h, g0, cg, kind, val, K, kff, dx, du, gu,
-                   ws, Pall, pall, condk, kstart)
+                   Pall, pall, condk, kstart)
     if ok:
         prev_kind[:, :] = kind
         prev_val[:, :] = val

@@ -13,7 +13,9 @@ weight, ``A_t = h kron(tril(ones(N, N)), I_nu)``: the thrusts are integrated exa
 from the rates).  It is solved by :mod:`apc_drake.nmpc.active_set`: a primal active-set
 method whose equality-constrained subproblems are solved by a Riccati recursion.
 
-How a step is solved:
+How a step is solved: first the states the inputs never reach (PAC's held force and
+impedance states: their deviations follow from ``e0`` alone) are eliminated exactly,
+so the recursion carries 19 of PAC's 28 states (its cost grows with their cube); then
 
 1. **Unconstrained.**  The Riccati recursion with no bound held gives the exact
    minimizer; if it satisfies every bound it is the solution (the KKT conditions hold
@@ -42,6 +44,10 @@ held force makes the pitch an inverted pendulum); its least-squares matrix reach
 cond 1e10-1e12 and double precision could no longer decide the multipliers' signs
 without extended-precision refinement.  The recursion factorizes only the 6 x 6 stage
 Hessians ``rho I + B' P B``, whose condition number is the ``cond`` reported here.
+
+A deadline (``time.monotonic()``) stops stage 3 between two iterations with its
+current point, which satisfies every bound (``QpStatus.DEADLINE``): the controller's
+``nmpc.deadline_fallback`` sets it so that a step ends within its budget.
 
 Every solve reports a :class:`QpStatus`; "inaccurate" (the method stopped without
 verifying the KKT conditions: iteration cap, or a multiplier of the wrong sign it had
