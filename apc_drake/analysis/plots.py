@@ -102,6 +102,37 @@ def actuator_force_x(signals: dict, robot) -> tuple[np.ndarray, np.ndarray]:
     return st.t[:n], np.einsum("nij,nj->ni", R, f_B)[:, 0]
 
 
+def _error_grids(out_dir, factors, damping_ratios, cell_name, errors_of, which, ylabel,
+                 cell_title, title, path, zero_line=False) -> Path:
+    """One Fig. 5 grid (a row per inertia or mass factor, a column per damping ratio):
+    error ``which`` (0 or 1) of ``errors_of(signals) -> (t, e0, e1)`` (or None) for both
+    controllers in every cell; ``cell_title`` is formatted with the cell's ``m`` and
+    ``z``.  Returns the figure's path."""
+    colors = {"pac": "tab:blue", "sota": "tab:red"}
+    labels = {"pac": "PAC", "sota": "SoTA"}
+    rows, cols = len(factors), len(damping_ratios)
+    fig, axes = subplots(rows, cols, figsize=(4 * cols, 3 * rows), sharex=True, squeeze=False)
+    for i, m in enumerate(factors):
+        for j, z in enumerate(damping_ratios):
+            a = axes[i, j]
+            for c in ("pac", "sota"):
+                sig = _load_cell(out_dir, cell_name(c, m, z))
+                errors = None if sig is None else errors_of(sig)
+                if errors is None:
+                    continue
+                a.plot(errors[0], errors[1 + which], color=colors[c], label=labels[c], lw=1)
+            a.set_title(cell_title.format(m=m, z=z), fontsize=9)
+            if zero_line:
+                a.axhline(0.0, color="k", lw=0.5)
+            if j == 0:
+                a.set_ylabel(ylabel)
+    if axes[0, 0].get_legend_handles_labels()[0]:
+        axes[0, 0].legend(fontsize=8)
+    fig.suptitle(title)
+    save_figure(fig, path)
+    return path
+
+
 def plot_sweep_figures(out_dir, base, mass_factors, damping_ratios, cell_name) -> list[Path]:
     """Fig. 4 (base cell), Fig. 5 (grids of e_p and e_v), Fig. 6 (mbar = 0.1 m,
     zeta = 1.5 thrusts and actuator force) from the sweep's saved signals.
@@ -134,30 +165,11 @@ def plot_sweep_figures(out_dir, base, mass_factors, damping_ratios, cell_name) -
     save_figure(fig, out_dir / "fig4_base.png")
     written.append(out_dir / "fig4_base.png")
     # Fig. 5: grids
-    for which, title in (("e_p", "$e_p$ (m)"), ("e_v", "$e_v$ (m/s)")):
-        rows, cols = len(mass_factors), len(damping_ratios)
-        fig, axes = subplots(rows, cols, figsize=(4 * cols, 3 * rows), sharex=True,
-                             squeeze=False)
-        for i, m in enumerate(mass_factors):
-            for j, z in enumerate(damping_ratios):
-                a = axes[i, j]
-                for c in ("pac", "sota"):
-                    sig = _load_cell(out_dir, cell_name(c, m, z))
-                    if sig is None:
-                        continue
-                    t, e_p, e_v = impedance_errors(sig)
-                    a.plot(t, e_p if which == "e_p" else e_v, color=colors[c], label=labels[c],
-                           lw=1)
-                a.set_title(rf"$\bar m$ = {m:g} m, $\zeta$ = {z:g}", fontsize=9)
-                a.axhline(0.0, color="k", lw=0.5)
-                if j == 0:
-                    a.set_ylabel(title)
-        if axes[0, 0].get_legend_handles_labels()[0]:
-            axes[0, 0].legend(fontsize=8)
-        fig.suptitle(f"Fig. 5: {title} against the ideal impedance")
-        path = out_dir / f"fig5_{which}.png"
-        save_figure(fig, path)
-        written.append(path)
+    for k, (which, title) in enumerate((("e_p", "$e_p$ (m)"), ("e_v", "$e_v$ (m/s)"))):
+        written.append(_error_grids(
+            out_dir, mass_factors, damping_ratios, cell_name, impedance_errors, k, title,
+            r"$\bar m$ = {m:g} m, $\zeta$ = {z:g}", f"Fig. 5: {title} against the ideal "
+            "impedance", out_dir / f"fig5_{which}.png", zero_line=True))
     # Fig. 6: mbar = 0.1 m, zeta = 1.5
     fig, ax = subplots(2, 1, figsize=(8, 6), sharex=True)
     for c, ls in (("pac", "-"), ("sota", "--")):
@@ -218,30 +230,19 @@ def plot_rotational_sweep_figures(out_dir, inertia_factors, damping_ratios,
     fig.suptitle(r"Fig. 4 (rotational): torque pulse, $\bar J$ = base, $\zeta = 1$")
     save_figure(fig, out_dir / "fig4_rot_base.png")
     written.append(out_dir / "fig4_rot_base.png")
-    for which, title in (("e_rot", r"$|e_{rot}|$ (rad)"), ("e_w", r"$|e_\omega|$ (rad/s)")):
-        rows, cols = len(inertia_factors), len(damping_ratios)
-        fig, axes = subplots(rows, cols, figsize=(4 * cols, 3 * rows), sharex=True,
-                             squeeze=False)
-        for i, m in enumerate(inertia_factors):
-            for j, z in enumerate(damping_ratios):
-                a = axes[i, j]
-                for c in ("pac", "sota"):
-                    sig = _load_cell(out_dir, cell_name(c, m, z))
-                    errors = None if sig is None else rotational_errors(sig)
-                    if errors is None:
-                        continue
-                    t, e_rot, e_w = errors
-                    a.plot(t, np.linalg.norm(e_rot if which == "e_rot" else e_w, axis=1),
-                           color=colors[c], label=labels[c], lw=1)
-                a.set_title(rf"$\bar J$ = {m:g} x base, $\zeta$ = {z:g}", fontsize=9)
-                if j == 0:
-                    a.set_ylabel(title)
-        if axes[0, 0].get_legend_handles_labels()[0]:
-            axes[0, 0].legend(fontsize=8)
-        fig.suptitle(f"Fig. 5 (rotational): {title} against the ideal rotational impedance")
-        path = out_dir / f"fig5_{which}.png"
-        save_figure(fig, path)
-        written.append(path)
+    def rotational(sig):
+        errors = rotational_errors(sig)
+        if errors is None:
+            return None
+        t, e_rot, e_w = errors
+        return t, np.linalg.norm(e_rot, axis=1), np.linalg.norm(e_w, axis=1)
+
+    for k, (which, title) in enumerate((("e_rot", r"$|e_{rot}|$ (rad)"),
+                                        ("e_w", r"$|e_\omega|$ (rad/s)"))):
+        written.append(_error_grids(
+            out_dir, inertia_factors, damping_ratios, cell_name, rotational, k, title,
+            r"$\bar J$ = {m:g} x base, $\zeta$ = {z:g}", f"Fig. 5 (rotational): {title} "
+            "against the ideal rotational impedance", out_dir / f"fig5_{which}.png"))
     return written
 
 
