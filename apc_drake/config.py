@@ -20,6 +20,7 @@ import typing
 from pathlib import Path
 
 import numpy as np
+from pydrake.common import schema
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 from pydrake.multibody.plant import MultibodyPlantConfig
 from pydrake.systems.analysis import GetIntegrationSchemes, SimulatorConfig
@@ -855,9 +856,9 @@ class MismatchConfig:
     parameters (mass, inertia, centre of mass, the tool's frame) and the propellers'
     thrust ratio.  The defaults are no mismatch."""
 
-    mass_scale: float = 1.0
+    mass_scale: float = ranged(1.0, 0.2, 5.0, "-")
     """The body link's mass times this."""
-    inertia_scale: float = 1.0
+    inertia_scale: float = ranged(1.0, 0.2, 5.0, "-")
     """The body's central rotational inertia times this (one factor for all axes: this
     robot is nearly flat, Iz = Ix + Iy, so scaling the axes independently would break
     the triangle inequality that any rigid body satisfies)."""
@@ -866,23 +867,15 @@ class MismatchConfig:
     tool_offset: list[float] = dc.field(default_factory=lambda: [0.0, 0.0, 0.0])
     """The tool tip (the force/torque sensor frame) moved by this (m, in B): a tool
     longer or shorter than the controllers believe."""
-    thrust_scale: float = 1.0
+    thrust_scale: float = ranged(1.0, 0.2, 5.0, "-")
     """Every rotor's thrust (and drag moment) times this: a thrust coefficient off by
     ``thrust_scale - 1``."""
 
     def check(self) -> None:
-        """Scales within [0.2, 5], offsets of three numbers and bounded length."""
-        if not 0.2 <= self.mass_scale <= 5.0:
-            raise ConfigError(f"mismatch.mass_scale: must be in [0.2, 5], got {self.mass_scale}",
-                              "mismatch.mass_scale")
-        if not 0.2 <= self.thrust_scale <= 5.0:
-            raise ConfigError(f"mismatch.thrust_scale: must be in [0.2, 5], got {self.thrust_scale}",
-                              "mismatch.thrust_scale")
+        """Offsets of three numbers and bounded length (the scales' ranges are stated
+        with them)."""
         for name in ("com_offset", "tool_offset"):
             _length(f"mismatch.{name}", getattr(self, name), 3)
-        if not 0.2 <= self.inertia_scale <= 5.0:
-            raise ConfigError(f"mismatch.inertia_scale: must be in [0.2, 5], got "
-                              f"{self.inertia_scale}", "mismatch.inertia_scale")
         if not float(np.linalg.norm(self.com_offset)) <= 0.1:
             raise ConfigError(f"mismatch.com_offset: must be at most 0.1 m long, got "
                               f"{self.com_offset}", "mismatch.com_offset")
@@ -896,58 +889,261 @@ CONTACT_MODELS = ("point", "hydroelastic_with_fallback")
 tip as a compliant hydroelastic sphere against the rigid hydroelastic wall
 (``models/hexarotor.sdf``), with point contact for the rest."""
 
-UNCERTAIN_FIELDS = ("mismatch.mass_scale", "mismatch.inertia_scale", "mismatch.com_offset",
-                    "mismatch.tool_offset", "mismatch.thrust_scale", "sensors.mocap.latency",
-                    "sensors.ft.latency",
-                    "simulation.control_delay", "simulation.rotor_time_constant",
-                    "wall.face_x", "wall.tip_stiffness", "wall.tip_relaxation_time",
-                    "external_force.force")
-"""The fields an ``uncertainty`` entry may draw: the plant side only, so that the
-controllers and the estimator keep their nominal models."""
+DistributionVariant = typing.Union[float, schema.Deterministic, schema.Gaussian, schema.Uniform,
+                                   schema.UniformDiscrete]
+"""Drake's ``schema::DistributionVariant``: a plain number (deterministic) or one of the
+tagged scalar distributions ``!Deterministic {value: v}``, ``!Gaussian {mean: m, stddev:
+s}``, ``!Uniform {min: a, max: b}``, ``!UniformDiscrete {values: [...]}``;
+``schema.ToDistribution`` turns it into a distribution with ``.Sample(generator)``."""
+
+DistributionVector3Variant = typing.Union[np.ndarray, schema.DeterministicVector[3],
+                                          schema.GaussianVector[3], schema.UniformVector[3]]
+"""Drake's ``schema::DistributionVectorVariant<3>`` (the type of
+``schema.Transform.translation``) without the scalar alternatives, which Drake refuses for
+a fixed size of 3: a list of 3 numbers or ``!DeterministicVector {value: [...]}``,
+``!GaussianVector {mean: [...], stddev: [...]}`` (one ``stddev`` for all elements, or
+three), ``!UniformVector {min: [...], max: [...]}``; ``schema.ToDistributionVector``."""
 
 
 @dc.dataclass
-class UncertainParameter:
-    """One randomized field of a Monte Carlo study (``apc montecarlo``)."""
+class MismatchUncertainty:
+    """Distributions of the ``mismatch`` fields (each draws the field's value itself; unset:
+    the scenario's value)."""
 
-    field: str = ""
-    """Dotted path, one of :data:`UNCERTAIN_FIELDS`; for a list field every element is
-    drawn independently."""
-    distribution: str = "uniform"
-    """``uniform`` on [low, high] or ``normal`` with standard deviation ``std`` (mean 0),
-    drawn with Drake's ``schema.Uniform`` / ``schema.Gaussian``."""
-    low: float = 0.0
-    """Lower end of a uniform draw."""
-    high: float = 0.0
-    """Upper end of a uniform draw."""
-    std: float = 0.0
-    """Standard deviation of a normal draw."""
-    relative: bool = False
-    """``true``: the nominal value times (1 + draw); ``false``: nominal + draw."""
+    mass_scale: typing.Optional[DistributionVariant] = None
+    """``mismatch.mass_scale``: the body link's mass factor, e.g. ``!Uniform {min: 0.9,
+    max: 1.1}`` for +-10 %."""
+    inertia_scale: typing.Optional[DistributionVariant] = None
+    """``mismatch.inertia_scale``: the body's rotational inertia factor."""
+    com_offset: typing.Optional[DistributionVector3Variant] = None
+    """``mismatch.com_offset``: the centre-of-mass offset (m, in B), e.g. ``!GaussianVector
+    {mean: [0, 0, 0], stddev: [0.01]}``."""
+    tool_offset: typing.Optional[DistributionVector3Variant] = None
+    """``mismatch.tool_offset``: the tool tip's offset (m, in B)."""
+    thrust_scale: typing.Optional[DistributionVariant] = None
+    """``mismatch.thrust_scale``: every rotor's thrust factor."""
+
+
+@dc.dataclass
+class MocapUncertainty:
+    """Distributions of ``sensors.mocap`` fields."""
+
+    latency: typing.Optional[DistributionVariant] = None
+    """``sensors.mocap.latency`` (s)."""
+
+
+@dc.dataclass
+class FtUncertainty:
+    """Distributions of ``sensors.ft`` fields."""
+
+    latency: typing.Optional[DistributionVariant] = None
+    """``sensors.ft.latency`` (s; a whole number of sample periods, so
+    ``!UniformDiscrete {values: [...]}``)."""
+
+
+@dc.dataclass
+class SensorsUncertainty:
+    """Distributions of ``sensors`` fields."""
+
+    mocap: MocapUncertainty = dc.field(default_factory=MocapUncertainty)
+    ft: FtUncertainty = dc.field(default_factory=FtUncertainty)
+
+
+@dc.dataclass
+class SimulationUncertainty:
+    """Distributions of ``simulation`` fields."""
+
+    control_delay: typing.Optional[DistributionVariant] = None
+    """``simulation.control_delay`` (s; a whole number of plant steps, so
+    ``!UniformDiscrete {values: [...]}``)."""
+    rotor_time_constant: typing.Optional[DistributionVariant] = None
+    """``simulation.rotor_time_constant`` (s)."""
+
+
+@dc.dataclass
+class WallUncertainty:
+    """Distributions of ``wall`` fields."""
+
+    face_x: typing.Optional[DistributionVariant] = None
+    """``wall.face_x`` (m)."""
+    tip_stiffness: typing.Optional[DistributionVariant] = None
+    """``wall.tip_stiffness`` (N/m)."""
+    tip_relaxation_time: typing.Optional[DistributionVariant] = None
+    """``wall.tip_relaxation_time`` (s)."""
+
+
+@dc.dataclass
+class ExternalForceUncertainty:
+    """Distributions of ``external_force`` fields."""
+
+    force: typing.Optional[DistributionVector3Variant] = None
+    """``external_force.force`` (N, in W)."""
 
 
 @dc.dataclass
 class UncertaintyConfig:
-    """The distributions of a Monte Carlo study; empty: every sample is nominal."""
+    """The distributions of a Monte Carlo study (``apc montecarlo``; ignored by ``apc
+    run``), Drake's typed distributions written with their YAML tags.  The section mirrors
+    the plant-side sections it may randomize (only those, so that the controllers and the
+    estimator keep their nominal models): ``uncertainty.mismatch.mass_scale`` draws
+    ``mismatch.mass_scale``, and so on.  Each distribution draws the field's value itself
+    (not an offset from the scenario's value); an unset field keeps the scenario's value.
+    Sample ``k`` draws the set fields in this schema's order from one
+    ``RandomGenerator`` (:func:`apc_drake.studies.montecarlo.draw_sample`).
 
-    parameters: list[UncertainParameter] = dc.field(default_factory=list)
-    """The randomized fields, each drawn independently per sample."""
+    A field with a physical range (``docs/scenario_fields.md``) must have a distribution
+    whose every draw is inside it: a ``!Uniform`` or ``!UniformDiscrete`` reaching outside
+    the range, or a ``!Gaussian`` (unbounded) on a ranged field, is refused when the
+    scenario is loaded (nothing is clipped or drawn again).  The other rules of a field
+    (e.g. ``mismatch.com_offset`` at most 0.1 m long, a latency a whole number of sample
+    periods) are checked on every drawn sample before any run starts; a sample that breaks
+    one stops the study with an error naming the sample and the field.  Empty: every sample
+    is nominal."""
+
+    mismatch: MismatchUncertainty = dc.field(default_factory=MismatchUncertainty)
+    sensors: SensorsUncertainty = dc.field(default_factory=SensorsUncertainty)
+    simulation: SimulationUncertainty = dc.field(default_factory=SimulationUncertainty)
+    wall: WallUncertainty = dc.field(default_factory=WallUncertainty)
+    external_force: ExternalForceUncertainty = dc.field(
+        default_factory=ExternalForceUncertainty)
 
     def check(self) -> None:
-        """Each randomized field known, randomized once, with a proper distribution."""
-        for i, p in enumerate(self.parameters):
-            path = f"uncertainty.parameters[{i}]"
-            if p.field not in UNCERTAIN_FIELDS:
-                raise ConfigError(f"{path}.field: must be one of {', '.join(UNCERTAIN_FIELDS)}, "
-                                  f"got {p.field!r}", f"{path}.field")
-            if p.field in [q.field for q in self.parameters[:i]]:
-                raise ConfigError(f"{path}.field: {p.field} is randomized twice", f"{path}.field")
-            _one_of(f"{path}.distribution", p.distribution, ("uniform", "normal"))
-            if p.distribution == "uniform" and not p.low <= p.high:
-                raise ConfigError(f"{path}.high: must be >= low ({p.high} < {p.low})",
-                                  f"{path}.high")
-            if p.distribution == "normal" and not p.std >= 0.0:
-                raise ConfigError(f"{path}.std: must be >= 0, got {p.std}", f"{path}.std")
+        """Each distribution proper (min <= max, stddev >= 0, values given, 3 elements
+        for a vector field) and, where the field has a physical range, inside it."""
+        for field, dist in uncertain_fields(self):
+            _check_distribution(f"uncertainty.{field}", field, dist)
+
+
+def _uncertain_paths(cls=UncertaintyConfig, path: str = "") -> list[tuple[str, bool]]:
+    """(dotted scenario path, whether it is a 3-vector) of every field the ``uncertainty``
+    schema may draw, in its order."""
+    out = []
+    hints = typing.get_type_hints(cls)
+    for f in dc.fields(cls):
+        where = f"{path}.{f.name}" if path else f.name
+        tp = hints[f.name]
+        if dc.is_dataclass(tp):
+            out += _uncertain_paths(tp, where)
+        else:
+            out.append((where, schema.UniformVector[3] in typing.get_args(tp)))
+    return out
+
+
+UNCERTAIN_FIELDS = tuple(p for p, _ in _uncertain_paths())
+"""The scenario fields the ``uncertainty`` section may draw (the plant side only)."""
+_VECTOR_FIELDS = frozenset(p for p, vec in _uncertain_paths() if vec)
+
+
+def uncertain_fields(u: UncertaintyConfig) -> list[tuple[str, object]]:
+    """``(scenario field path, distribution)`` for every field ``u`` draws (those set), in
+    the order they are drawn."""
+    out = []
+    for field in UNCERTAIN_FIELDS:
+        obj = u
+        for part in field.split("."):
+            obj = getattr(obj, part)
+        if obj is not None:
+            out.append((field, obj))
+    return out
+
+
+def is_vector_field(field: str) -> bool:
+    """Whether uncertain scenario field ``field`` is a 3-vector (drawn with
+    ``schema.ToDistributionVector``) rather than a number (``schema.ToDistribution``)."""
+    return field in _VECTOR_FIELDS
+
+
+def _target_field(field: str) -> dc.Field:
+    """The scenario dataclass field at dotted path ``field``."""
+    cls = Scenario
+    *head, last = field.split(".")
+    for part in head:
+        cls = typing.get_type_hints(cls)[part]
+    return next(f for f in dc.fields(cls) if f.name == last)
+
+
+def _intervals(dist) -> list[tuple[float, float] | None]:
+    """The interval every draw of each element lies in (one per point of a discrete
+    distribution); ``None`` for an unbounded element (a Gaussian with stddev > 0)."""
+    if isinstance(dist, (int, float)):
+        return [(float(dist), float(dist))]
+    if isinstance(dist, np.ndarray):
+        return [(float(v), float(v)) for v in dist]
+    name = type(dist).__name__
+    if isinstance(dist, schema.Deterministic):
+        return [(dist.value, dist.value)]
+    if isinstance(dist, schema.Gaussian):
+        return [(dist.mean, dist.mean) if dist.stddev == 0 else None]
+    if isinstance(dist, schema.Uniform):
+        return [(dist.min, dist.max)]
+    if isinstance(dist, schema.UniformDiscrete):
+        return [(float(v), float(v)) for v in dist.values]
+    if name.startswith("DeterministicVector"):
+        return [(float(v), float(v)) for v in dist.value]
+    if name.startswith("UniformVector"):
+        return [(float(a), float(b)) for a, b in zip(dist.min, dist.max)]
+    if name.startswith("GaussianVector"):
+        std = list(dist.stddev) * (len(dist.mean) if len(dist.stddev) == 1 else 1)
+        return [(float(m), float(m)) if s == 0 else None for m, s in zip(dist.mean, std)]
+    raise TypeError(f"not a Drake distribution: {dist!r}")
+
+
+def _check_distribution(path: str, field: str, dist) -> None:
+    """One distribution of the ``uncertainty`` section (``path``) for scenario ``field``."""
+    name = type(dist).__name__.split("𝓣")[0]
+    if isinstance(dist, (schema.Uniform,)) and not dist.min <= dist.max:
+        raise ConfigError(f"{path}: !Uniform needs min <= max, got min {dist.min:g}, max "
+                          f"{dist.max:g}", path)
+    if name == "UniformVector" and not np.all(np.asarray(dist.min) <= np.asarray(dist.max)):
+        raise ConfigError(f"{path}: !UniformVector needs min <= max in every element, got "
+                          f"min {list(dist.min)}, max {list(dist.max)}", path)
+    if isinstance(dist, schema.Gaussian) and not dist.stddev >= 0:
+        raise ConfigError(f"{path}: !Gaussian needs stddev >= 0, got {dist.stddev:g}", path)
+    if name == "GaussianVector":
+        if len(dist.stddev) not in (1, 3) or not np.all(np.asarray(dist.stddev) >= 0):
+            raise ConfigError(f"{path}: !GaussianVector needs stddev of 1 or 3 elements, "
+                              f"each >= 0, got {list(dist.stddev)}", path)
+    if isinstance(dist, schema.UniformDiscrete) and not dist.values:
+        raise ConfigError(f"{path}: !UniformDiscrete needs at least one value", path)
+    if isinstance(dist, np.ndarray) and len(dist) != 3:
+        raise ConfigError(f"{path}: needs 3 entries, got {len(dist)}", path)
+    meta = _target_field(field).metadata
+    if "range" not in meta:
+        return                   # the field's other rules: checked on every drawn sample
+    low, high = meta["range"]
+    for interval in _intervals(dist):
+        if interval is None:
+            raise ConfigError(f"{path}: {field} has a physical range [{low:g}, {high:g}] "
+                              f"{meta['unit']} and a !{name} draws outside any range; use "
+                              "a bounded distribution (!Uniform, !UniformDiscrete)", path)
+        a, b = interval
+        if meta["zero_unused"] and a == b == 0:
+            continue
+        lo, hi = a, b
+        if meta["magnitude"]:
+            lo, hi = (0.0 if a <= 0 <= b else min(abs(a), abs(b))), max(abs(a), abs(b))
+        if not (low <= lo and hi <= high):
+            what = "|value|" if meta["magnitude"] else "value"
+            raise ConfigError(f"{path}: draws {what}s in [{lo:g}, {hi:g}], outside the "
+                              f"physical range of {field}, [{low:g}, {high:g}] "
+                              f"{meta['unit']}", path)
+
+
+def describe_distribution(dist) -> str:
+    """A distribution as its YAML text, e.g. ``!Uniform {min: 0.9, max: 1.1}``."""
+    if isinstance(dist, (int, float)):
+        return f"{float(dist):g}"
+    if isinstance(dist, np.ndarray):
+        return "[" + ", ".join(f"{v:g}" for v in dist) + "]"
+    name = type(dist).__name__.split("𝓣")[0]
+
+    def text(v):
+        if isinstance(v, (list, np.ndarray)):
+            return "[" + ", ".join(f"{float(x):g}" for x in v) + "]"
+        return f"{float(v):g}"
+
+    fields = ", ".join(f"{f.name}: {text(getattr(dist, f.name))}" for f in type(dist).__fields__)
+    return f"!{name} {{{fields}}}"
 
 
 @dc.dataclass
@@ -1113,7 +1309,7 @@ def _finite_everywhere(obj, path: str = "") -> None:
             raise ConfigError(f"{path}: must be at most {MAX_MAGNITUDE:g} in magnitude, "
                               f"got {obj:g}", path)
         return
-    if isinstance(obj, (list, tuple)):
+    if isinstance(obj, (list, tuple, np.ndarray)):
         for i, item in enumerate(obj):
             _finite_everywhere(item, f"{path}[{i}]")
         return

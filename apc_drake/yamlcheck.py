@@ -12,6 +12,12 @@ from (file and line, or which ``--set`` snippet):
   is, null);
 * scalars that are not a number, an integer, a boolean or a string as the field needs
   (quoted numbers count as strings).
+* Drake's distributions (the ``uncertainty`` section, fields typed
+  :data:`apc_drake.config.DistributionVariant` or ``DistributionVector3Variant``): the
+  tag (``!Uniform``, ``!Gaussian``, ...) must be one the field takes, the mapping must
+  have exactly that distribution's keys (Drake's loader would leave a missing one at its
+  default, uninitialized memory for the vector ones), and a vector the field's size; a
+  tag anywhere else is refused.
 
 Each of these is what Drake's loader lacks, not a second loader: on its own it reports
 an unknown field without its section, a duplicate key not at all, a wrong scalar without
@@ -36,6 +42,7 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+from pydrake.common import pretty_class_name
 
 
 class YamlFieldError(ValueError):
@@ -162,6 +169,12 @@ def _is_null(node) -> bool:
 
 def _walk(node, tp, path: str, source: Source, provenance: Provenance) -> None:
     where = source.where(node)
+    if _distribution_options(tp):
+        _walk_distribution(node, tp, path, source, provenance)
+        return
+    if isinstance(node.tag, str) and node.tag.startswith("!"):
+        raise YamlFieldError(path, f"a tag ({node.tag}) is allowed only on a distribution "
+                                   "field (the uncertainty section)", where)
     if _is_section(tp):
         if not isinstance(node, yaml.MappingNode):
             name = path or "the scenario"
@@ -254,6 +267,87 @@ def _walk(node, tp, path: str, source: Source, provenance: Provenance) -> None:
 
 
 _RESOLVER = yaml.resolver.Resolver()
+
+
+# ------------------------------------------------------------ Drake's distributions
+def _tag_name(cls) -> str:
+    """The YAML tag Drake's loader reads for ``cls`` (``GaussianVector[3]``:
+    ``GaussianVector``)."""
+    return pretty_class_name(cls).split("[", 1)[0]
+
+
+def _template_size(cls) -> int | None:
+    """N of a Drake vector distribution ``GaussianVector[N]`` (None for the others)."""
+    name = pretty_class_name(cls)
+    return int(name.split("[", 1)[1].rstrip("]")) if "[" in name and \
+        name.split("[", 1)[1].rstrip("]").isdigit() else None
+
+
+def _distribution_options(tp) -> dict:
+    """{tag: class} of a field typed as one of Drake's distribution variants
+    (``typing.Union`` of tagged schema classes, as :data:`apc_drake.config.
+    DistributionVariant`), or {} for any other type."""
+    if typing.get_origin(tp) is not typing.Union:
+        return {}
+    return {_tag_name(t): t for t in typing.get_args(tp)
+            if isinstance(t, type) and t.__module__.startswith("pydrake.common.schema")}
+
+
+def _walk_distribution(node, tp, path: str, source: Source, provenance: Provenance) -> None:
+    """A distribution field: null (unset), a plain number or list of numbers (the value
+    itself), or a mapping with the tag of one of Drake's distributions and exactly that
+    distribution's keys."""
+    where = source.where(node)
+    provenance[path] = where
+    options = _distribution_options(tp)
+    args = typing.get_args(tp)
+    plain = [t for t in args if t in (float, np.ndarray)]
+    accepted = ", ".join(f"!{t}" for t in options)
+    size = next((n for n in map(_template_size, options.values()) if n), None)
+    plain_text = ({float: "a number", np.ndarray: f"a list of {size} numbers"}[plain[0]]
+                  if plain else "")
+    tag = node.tag if isinstance(node.tag, str) and node.tag.startswith("!") else None
+    if tag is None:
+        if _is_null(node) and type(None) in args:
+            return
+        if isinstance(node, yaml.MappingNode):
+            raise YamlFieldError(path, f"a distribution needs its tag, one of {accepted} "
+                                       f"(e.g. !Uniform {{min: 0.9, max: 1.1}}), or give "
+                                       f"{plain_text}", where)
+        if not plain:
+            raise YamlFieldError(path, f"must be one of {accepted}, got {_kind(node)}", where)
+        _walk(node, plain[0], path, source, provenance)
+        if plain[0] is np.ndarray and size and len(node.value) != size:
+            raise YamlFieldError(path, f"needs {size} numbers, got {len(node.value)}", where)
+        return
+    name = tag[1:]
+    if name not in options:
+        raise YamlFieldError(path, f"unknown distribution tag {tag}: this field takes "
+                                   f"{accepted}" + (f" or {plain_text}" if plain_text else ""),
+                             where)
+    cls = options[name]
+    keys = [f.name for f in cls.__fields__]
+    example = ", ".join(f"{k}: ..." for k in keys)
+    if not isinstance(node, yaml.MappingNode):
+        raise YamlFieldError(path, f"{tag} needs a mapping {{{example}}}, got {_kind(node)}",
+                             where)
+    untagged = yaml.MappingNode("tag:yaml.org,2002:map", node.value, node.start_mark,
+                                node.end_mark, node.flow_style)
+    _walk(untagged, cls, path, source, provenance)
+    given = {k.value for k, _ in node.value}
+    missing = [k for k in keys if k not in given]
+    if missing:
+        raise YamlFieldError(path, f"{tag} needs {', '.join(missing)} too "
+                                   f"({tag} {{{example}}})", where)
+    n = _template_size(cls)
+    for key_node, value_node in node.value:
+        if n and isinstance(value_node, yaml.SequenceNode):
+            count = len(value_node.value)
+            if count != n and not (key_node.value == "stddev" and count == 1):
+                one = " (or 1, the same for all)" if key_node.value == "stddev" else ""
+                raise YamlFieldError(f"{path}.{key_node.value}",
+                                     f"needs {n} numbers{one}, got {count}",
+                                     source.where(value_node))
 
 NAMED_CHOICES = {"estimation": ("perfect", "ukf")}
 """String fields that name one of a few choices: a plain ``true`` or a number there is

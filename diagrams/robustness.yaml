@@ -19,23 +19,26 @@ estimation: ukf
 simulation:
   duration: 8.0
 uncertainty:
-  parameters:
+  # Drake's typed distributions (pydrake.common.schema); each draws the field's value
+  # itself, and the controllers keep the nominal robot section.
+  mismatch:
     # Mass within +-10 %: a different battery (the usual 4-6S packs of this class differ by
     # 100-300 g against 2.8 kg), cables, a scale's error.
-    - {field: mismatch.mass_scale, distribution: uniform, low: -0.1, high: 0.1, relative: true}
+    mass_scale: !Uniform {min: 0.9, max: 1.1}
     # Rotational inertia within +-20 % (one factor for all axes): CAD or pendulum
     # estimates of multirotor inertia are rarely better than 10-20 %.
-    - {field: mismatch.inertia_scale, distribution: uniform, low: -0.2, high: 0.2,
-       relative: true}
+    inertia_scale: !Uniform {min: 0.8, max: 1.2}
     # Centre of mass: 1 cm standard deviation per axis (battery placement, payload), so
     # offsets of 1-2 cm are common.
-    - {field: mismatch.com_offset, distribution: normal, std: 0.01}
+    com_offset: !GaussianVector {mean: [0.0, 0.0, 0.0], stddev: [0.01, 0.01, 0.01]}
     # Tool tip within +-1 cm per axis of where the controllers put it (mounting tolerance,
     # a bent or swapped tool).
-    - {field: mismatch.tool_offset, distribution: uniform, low: -0.01, high: 0.01}
+    tool_offset: !UniformVector {min: [-0.01, -0.01, -0.01], max: [0.01, 0.01, 0.01]}
     # Thrust coefficient within +-5 %: battery voltage sag over a flight and propeller
     # wear change the thrust per commanded thrust by about that much.
-    - {field: mismatch.thrust_scale, distribution: uniform, low: -0.05, high: 0.05,
-       relative: true}
-    # Motion-capture latency 0-10 ms (nominal 0): camera exposure, processing and the link.
-    - {field: sensors.mocap.latency, distribution: uniform, low: 0.0, high: 0.01}
+    thrust_scale: !Uniform {min: 0.95, max: 1.05}
+  sensors:
+    mocap:
+      # Motion-capture latency 0-10 ms (nominal 0): camera exposure, processing and the
+      # link.
+      latency: !Uniform {min: 0.0, max: 0.01}

@@ -31,26 +31,32 @@ simulation:
   rotor_time_constant: 0.03
   control_delay: 0.003
 uncertainty:
-  parameters:
+  # Drake's typed distributions (pydrake.common.schema); each draws the field's value
+  # itself (not an offset from the value above), and the controllers keep the nominal
+  # robot section.
+  mismatch:
     # The robot, as in diagrams/robustness.yaml (each range justified there): mass
     # +-10 %, inertia +-20 %, centre of mass 1 cm per axis, tool tip +-1 cm, thrust
     # coefficient +-5 %, mocap latency 0-10 ms.
-    - {field: mismatch.mass_scale, distribution: uniform, low: -0.1, high: 0.1, relative: true}
-    - {field: mismatch.inertia_scale, distribution: uniform, low: -0.2, high: 0.2,
-       relative: true}
-    - {field: mismatch.com_offset, distribution: normal, std: 0.01}
-    - {field: mismatch.tool_offset, distribution: uniform, low: -0.01, high: 0.01}
-    - {field: mismatch.thrust_scale, distribution: uniform, low: -0.05, high: 0.05,
-       relative: true}
-    - {field: sensors.mocap.latency, distribution: uniform, low: 0.0, high: 0.01}
+    mass_scale: !Uniform {min: 0.9, max: 1.1}
+    inertia_scale: !Uniform {min: 0.8, max: 1.2}
+    com_offset: !GaussianVector {mean: [0.0, 0.0, 0.0], stddev: [0.01, 0.01, 0.01]}
+    tool_offset: !UniformVector {min: [-0.01, -0.01, -0.01], max: [0.01, 0.01, 0.01]}
+    thrust_scale: !Uniform {min: 0.95, max: 1.05}
+  sensors:
+    mocap:
+      latency: !Uniform {min: 0.0, max: 0.01}
+  simulation:
     # Rotor lag 20-60 ms (nominal 30): the range of motor + ESC time constants of
     # multirotors of this size.
-    - {field: simulation.rotor_time_constant, distribution: uniform, low: -0.01, high: 0.03}
-    # The wall 1 cm nearer or farther than measured (a tape measure or a mocap marker on
-    # the wall): +-0.11 N of steady force at K = 11.2 N/m.
-    - {field: wall.face_x, distribution: uniform, low: -0.01, high: 0.01}
-    # Tip stiffness 1e4-3e4 N/m: Hertz for rubber of 5-20 MPa at these forces.
-    - {field: wall.tip_stiffness, distribution: uniform, low: -0.5, high: 0.5, relative: true}
-    # Tip relaxation time 1-10 ms (the pair: 3-12 ms with the wall's 2 ms): restitution from
-    # about 0.65 (hard rubber) to about 0.2 (a softer, lossier tip).
-    - {field: wall.tip_relaxation_time, distribution: uniform, low: -0.001, high: 0.008}
+    rotor_time_constant: !Uniform {min: 0.02, max: 0.06}
+  wall:
+    # The wall 1 cm nearer or farther than measured (nominal 0.45 m; a tape measure or a
+    # mocap marker on the wall): +-0.11 N of steady force at K = 11.2 N/m.
+    face_x: !Uniform {min: 0.44, max: 0.46}
+    # Tip stiffness 1e4-3e4 N/m (nominal 2e4): Hertz for rubber of 5-20 MPa at these
+    # forces.
+    tip_stiffness: !Uniform {min: 1.0e4, max: 3.0e4}
+    # Tip relaxation time 1-10 ms (nominal 2; the pair: 3-12 ms with the wall's 2 ms):
+    # restitution from about 0.65 (hard rubber) to about 0.2 (a softer, lossier tip).
+    tip_relaxation_time: !Uniform {min: 0.001, max: 0.010}

@@ -1,11 +1,13 @@
 """Monte Carlo robustness studies: both controllers on the same randomly mismatched robot.
 
 A study draws ``N`` samples of the scenario's ``uncertainty`` section
-(:class:`apc_drake.config.UncertaintyConfig`): sample ``k`` uses Drake's
-``RandomGenerator`` seeded by :func:`sample_seed` (``random_seed`` and ``k``), draws
-each parameter with ``pydrake.common.schema.Uniform`` or ``Gaussian``, sets the drawn
-values in the plant-side fields (``mismatch``, mocap latency, wall, ...) and uses the
-same seed for the sensor noise.  PAC and SoTA then run on that same drawn plant and the
+(:class:`apc_drake.config.UncertaintyConfig`: Drake's typed distributions, written
+``!Uniform {min, max}``, ``!GaussianVector {mean, stddev}``, ...): sample ``k`` uses
+Drake's ``RandomGenerator`` seeded by :func:`sample_seed` (``random_seed`` and ``k``),
+samples each set field's distribution from it in the schema's order
+(``schema.ToDistribution(...).Sample`` or ``schema.ToDistributionVector(...).Sample``),
+sets the drawn values in the plant-side fields (``mismatch``, mocap latency, wall, ...)
+and uses the same seed for the sensor noise.  PAC and SoTA then run on that same drawn plant and the
 same noise, each with the nominal ``robot`` model: paired samples.  Any sample can be
 run again alone (``apc montecarlo ... --sample K``) and reproduces its metrics.
 
@@ -27,12 +29,13 @@ from pathlib import Path
 
 import numpy as np
 from pydrake.common import RandomGenerator
-from pydrake.common.schema import Gaussian, Uniform
+from pydrake.common.schema import ToDistribution, ToDistributionVector
 
 from apc_drake import io as aio
 from apc_drake.analysis.plots import save_figure, subplots
-from apc_drake.config import (FEEDBACK_CONTROLLERS, ConfigError, Scenario, dump_scenario,
-                              load_scenario, validate)
+from apc_drake.config import (FEEDBACK_CONTROLLERS, ConfigError, Scenario,
+                              describe_distribution, dump_scenario, is_vector_field,
+                              load_scenario, uncertain_fields, validate)
 from apc_drake.scenarios.run import run_record, store_files
 from apc_drake.studies.runner import RECYCLE_AFTER
 from apc_drake.studies.study import RunItem, Study, run_study
@@ -49,12 +52,6 @@ def sample_seed(random_seed: int, k: int) -> int:
     return (int(random_seed) * 1_000_003 + 7_919 * (k + 1)) % (2 ** 32)
 
 
-def _get(obj, path: str):
-    for part in path.split("."):
-        obj = getattr(obj, part)
-    return obj
-
-
 def _set(obj, path: str, value) -> None:
     *head, last = path.split(".")
     for part in head:
@@ -69,22 +66,14 @@ def draw_sample(base: Scenario, k: int) -> tuple[Scenario, dict]:
     generator = RandomGenerator(sample_seed(base.random_seed, k))
     s = copy.deepcopy(base)
     drawn = {}
-    for p in base.uncertainty.parameters:
-        dist = (Uniform(p.low, p.high) if p.distribution == "uniform"
-                else Gaussian(0.0, p.std))
-        nominal = _get(base, p.field)
-
-        def one(v):
-            d = dist.Sample(generator)
-            return float(v * (1.0 + d) if p.relative else v + d)
-
-        if isinstance(nominal, list):
-            value = [one(v) for v in nominal]
-            drawn.update({f"{p.field}[{i}]": v for i, v in enumerate(value)})
+    for field, dist in uncertain_fields(base.uncertainty):
+        if is_vector_field(field):
+            value = [float(v) for v in ToDistributionVector(dist).Sample(generator)]
+            drawn.update({f"{field}[{i}]": v for i, v in enumerate(value)})
         else:
-            value = one(nominal)
-            drawn[p.field] = value
-        _set(s, p.field, value)
+            value = float(ToDistribution(dist).Sample(generator))
+            drawn[field] = value
+        _set(s, field, value)
     s.random_seed = sample_seed(base.random_seed, k)
     s.name = f"{base.name}_s{k:05d}"
     try:
@@ -274,7 +263,7 @@ def write_summary(rows, out_dir: Path, base: Scenario, samples: int, wall: float
                   failed: dict, interrupted) -> dict:
     """``summary.csv``, ``summary.md``, ``montecarlo.json`` and the plots."""
     info = summarize(rows)
-    params = [p for p in base.uncertainty.parameters]
+    params = uncertain_fields(base.uncertainty)
     drawn_keys = sorted({k for r in rows for k in r if "." in k})
     with aio.atomic_open(out_dir / "summary.csv", "w") as f:
         cols = ["sample", "controller", "success", *SUMMARY_KEYS, "force_std",
@@ -296,10 +285,8 @@ def write_summary(rows, out_dir: Path, base: Scenario, samples: int, wall: float
         lines += [f"**{len(failed)} runs failed**: " + ", ".join(sorted(failed)), ""]
     lines += [f"{len(rows)} runs in {wall:.0f} s on {workers or '?'} workers.", "",
               "Randomized (plant side; the controllers keep the nominal model):", ""]
-    for p in params:
-        rng = (f"uniform [{p.low:g}, {p.high:g}]" if p.distribution == "uniform"
-               else f"normal, std {p.std:g}")
-        lines.append(f"- `{p.field}`: {rng}{' relative' if p.relative else ''}")
+    for field, dist in params:
+        lines.append(f"- `{field}`: `{describe_distribution(dist)}`")
     lines += ["", f"Success: not crashed, within {LOST_DISTANCE:g} m of the reference, the "
               "estimate never degraded, at most half the QPs failed.", "",
               "| controller | runs | success | e_p RMS median (mm) | e_p 5-95 % (mm) | "
