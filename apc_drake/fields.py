@@ -16,7 +16,9 @@ import inspect
 import textwrap
 import typing
 
-from apc_drake import config
+import numpy as np
+
+from apc_drake import config, yamlcheck
 
 
 @functools.lru_cache(maxsize=None)
@@ -38,6 +40,12 @@ def field_docs(cls) -> dict[str, str]:
 
 
 def _type_name(tp) -> str:
+    options = yamlcheck._distribution_options(tp)
+    if options:                # Drake's DistributionVariant and DistributionVectorVariant
+        args = typing.get_args(tp)
+        plain = ["a number"] if float in args else ["a list"] if np.ndarray in args else []
+        return ("Drake distribution: " + ", ".join(plain + [f"`!{t}`" for t in options])
+                + (" (optional)" if type(None) in args else ""))
     origin = typing.get_origin(tp)
     if origin is typing.Union:
         args = [a for a in typing.get_args(tp) if a is not type(None)]

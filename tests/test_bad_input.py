@@ -150,6 +150,39 @@ SNIPPETS = [
     ("{simulation: {robot_model: ''}}", "simulation.robot_model"),
     ("{wall: {enabled: true, face_x: 0.1}}", "wall.face_x"),
     ("{visualization: {publish_period: -1}}", "visualization.publish_period"),
+    # the uncertainty section: Drake's typed distributions (!Uniform, !GaussianVector, ...)
+    ("{uncertainty: {parameters: []}}", "uncertainty.parameters"),      # the old spelling
+    ("{uncertainty: {mismatch: {mass_scal: !Uniform {min: 0.9, max: 1.1}}}}",
+     "uncertainty.mismatch.mass_scal"),
+    ("{uncertainty: {mismatch: {mass_scale: !Unifrm {min: 0.9, max: 1.1}}}}",
+     "uncertainty.mismatch.mass_scale: unknown distribution tag !Unifrm"),
+    ("{uncertainty: {mismatch: {com_offset: !Uniform {min: 0, max: 1}}}}",
+     "uncertainty.mismatch.com_offset: unknown distribution tag !Uniform"),
+    ("{uncertainty: {mismatch: {mass_scale: !Uniform {min: 0.9, mx: 1.1}}}}",
+     "uncertainty.mismatch.mass_scale.mx"),
+    ("{uncertainty: {mismatch: {mass_scale: !Uniform {min: 0.9}}}}",
+     "uncertainty.mismatch.mass_scale: !Uniform needs max"),
+    ("{uncertainty: {mismatch: {mass_scale: {min: 0.9, max: 1.1}}}}",
+     "uncertainty.mismatch.mass_scale: a distribution needs its tag"),
+    ("{uncertainty: {mismatch: {mass_scale: !Uniform 3}}}", "uncertainty.mismatch.mass_scale"),
+    ("{uncertainty: {mismatch: {mass_scale: !Uniform {min: x, max: 1.1}}}}",
+     "uncertainty.mismatch.mass_scale.min"),
+    ("{uncertainty: {mismatch: {mass_scale: !Uniform {min: .nan, max: 1.1}}}}",
+     "uncertainty.mismatch.mass_scale.min"),
+    ("{uncertainty: {mismatch: {mass_scale: !Gaussian {mean: 1.0, stddev: 0.1}}}}",
+     "uncertainty.mismatch.mass_scale"),
+    ("{uncertainty: {mismatch: {inertia_scale: !Uniform {min: 0.1, max: 1.2}}}}",
+     "uncertainty.mismatch.inertia_scale"),
+    ("{uncertainty: {mismatch: {mass_scale: !Gaussian {mean: 1.0, stddev: -0.1}}}}",
+     "uncertainty.mismatch.mass_scale"),
+    ("{uncertainty: {mismatch: {tool_offset: !UniformVector {min: [0, 0], max: [1, 1]}}}}",
+     "uncertainty.mismatch.tool_offset.min"),
+    ("{uncertainty: {mismatch: {com_offset: [0.0, 0.0]}}}", "uncertainty.mismatch.com_offset"),
+    ("{uncertainty: {mismatch: {com_offset: !GaussianVector {mean: [0, 0, 0], "
+     "stddev: [0.1, 0.1]}}}}", "uncertainty.mismatch.com_offset.stddev"),
+    ("{uncertainty: {wall: {tip_stiffness: !UniformDiscrete {values: []}}}}",
+     "uncertainty.wall.tip_stiffness"),
+    ("{robot: {mass: !Uniform {min: 2.0, max: 3.0}}}", "robot.mass"),  # a tag elsewhere
 ]
 
 
@@ -192,10 +225,14 @@ def _files(tmp: "os.PathLike"):
         ("string_num.yaml", "nmpc:\n  horizon: '1.5'\n", "nmpc.horizon"),
         ("binary.yaml", "\x00\x01\x02", "binary.yaml"),
         ("name.yaml", "name: ../../escape\n", "name"),
+        ("tag.yaml", "uncertainty:\n  mismatch:\n    mass_scale: !Unform {min: 0.9, max: 1}\n",
+         "uncertainty.mismatch.mass_scale: unknown distribution tag !Unform"),
+        ("dist_key.yaml", "uncertainty:\n  wall:\n    face_x: !Gaussian {mean: 1, std: 0.1}\n",
+         "uncertainty.wall.face_x.std"),
     ]
 
 
-@pytest.mark.parametrize("index", range(15))
+@pytest.mark.parametrize("index", range(17))
 def test_bad_scenario_file_is_exit_2_naming_file_and_field(index, tmp_path, capsys):
     name, text, needle = _files(tmp_path)[index]
     path = tmp_path / name
@@ -204,6 +241,24 @@ def test_bad_scenario_file_is_exit_2_naming_file_and_field(index, tmp_path, caps
     assert code == 2, err
     assert needle in err and name in err, err
     assert "Traceback" not in err and len(err.splitlines()) == 1, err
+
+
+def test_a_bad_distribution_in_a_file_names_its_line(tmp_path, capsys):
+    """The uncertainty section's errors name the field and the file's line, from the YAML
+    walk (an unknown field, a wrong tag) and from the range check after loading."""
+    path = tmp_path / "u.yaml"
+    for text, needle in (
+            ("name: u\nuncertainty:\n  mismatch:\n    mass_scale: !Uniform {min: 0.9, "
+             "max: 1.1}\n    thrust: !Uniform {min: 0.9, max: 1.1}\n",
+             "uncertainty.mismatch.thrust: unknown field"),
+            ("name: u\nuncertainty:\n  mismatch:\n    mass_scale: !Uniform {min: 0.9, "
+             "max: 1.1}\n    thrust_scale: !Uniform {min: 0.1, max: 1.1}\n",
+             "uncertainty.mismatch.thrust_scale: draws values in [0.1, 1.1]")):
+        path.write_text(text)
+        code, err = _run(["montecarlo", str(path), "--samples", "1", "--out",
+                          str(tmp_path / "o")], capsys)
+        assert code == 2 and needle in err and "u.yaml, line 5" in err, err
+        assert not (tmp_path / "o").exists()
 
 
 def test_bad_value_in_a_file_names_its_line(tmp_path, capsys):

@@ -51,6 +51,11 @@ def test_defaults_validate_and_round_trip():
     ("{reference: {waypoints: [[1.0, 0, 0, 1], [0.5, 0, 0, 1]]}}", "reference.waypoints[1]"),
     ("{reference: {waypoints: [[1.0, 0, 0]]}}", "reference.waypoints[0]"),
     ("{external_force: {force: [1.0, .nan, 0.0]}}", "external_force.force"),
+    ("{mismatch: {mass_scale: 6.0}}", "mismatch.mass_scale"),
+    ("{uncertainty: {mismatch: {thrust_scale: !Uniform {min: 0.1, max: 1.0}}}}",
+     "uncertainty.mismatch.thrust_scale"),
+    ("{uncertainty: {external_force: {force: !UniformVector {min: [0, 0, 0], "
+     "max: [1, .inf, 1]}}}}", "uncertainty.external_force.force"),
 ])
 def test_validation_names_the_field(override, field):
     with pytest.raises(ConfigError) as info:

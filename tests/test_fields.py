@@ -31,10 +31,10 @@ def test_the_checked_in_page_is_what_the_schema_generates():
 def test_every_field_is_on_the_page_with_its_docstring_and_range():
     text = field_reference()
     missing = []
-    for cls in _config_classes() + [config.UncertainParameter]:
+    for cls in _config_classes():
         docs = field_docs(cls)
         for f in dc.fields(cls):
-            if dc.is_dataclass(getattr(cls(), f.name)) or f.name == "parameters":
+            if dc.is_dataclass(getattr(cls(), f.name)):
                 continue
             if not docs.get(f.name):
                 missing.append(f"{cls.__name__}.{f.name}")

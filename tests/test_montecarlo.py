@@ -35,6 +35,8 @@ def test_draws_are_reproducible_and_follow_their_distributions():
     assert abs(com.std() - 0.01) < 0.0015 and abs(com.mean()) < 0.0015
     latency = np.array([d["sensors.mocap.latency"] for d in draws])
     assert latency.min() >= 0.0 and latency.max() <= 0.01
+    tool = np.array([[d[f"mismatch.tool_offset[{i}]"] for i in range(3)] for d in draws])
+    assert np.abs(tool).max() <= 0.01 and np.abs(tool).max() > 0.009     # uniform +-1 cm
     # the drawn values are in the sample's scenario; the controllers' robot stays nominal
     s, d = draw_sample(base, 0)
     assert s.mismatch.mass_scale == d["mismatch.mass_scale"]
@@ -42,12 +44,84 @@ def test_draws_are_reproducible_and_follow_their_distributions():
 
 
 def test_a_draw_outside_the_valid_range_names_the_sample():
+    """A field without a stated range (com_offset: at most 0.1 m long, a rule of its
+    section) is checked on every draw: a 1 m Gaussian breaks it in some sample, and the
+    error names the sample and the field."""
     base = load_scenario(ROBUST, overrides=[
-        "{uncertainty: {parameters: [{field: mismatch.mass_scale, distribution: normal, "
-        "std: 10.0}]}}"])
-    with pytest.raises(ConfigError, match=r"uncertainty: sample \d+ draws an invalid"):
+        "{uncertainty: {mismatch: {com_offset: !GaussianVector {mean: [0, 0, 0], "
+        "stddev: [1.0]}}}}"])
+    with pytest.raises(ConfigError, match=r"uncertainty: sample \d+ draws an invalid "
+                                          r"scenario: mismatch.com_offset"):
         for k in range(20):
             draw_sample(base, k)
+
+
+@pytest.mark.parametrize("snippet, message", [
+    # a Gaussian can draw anything: refused on a field with a physical range
+    ("{uncertainty: {mismatch: {mass_scale: !Gaussian {mean: 1.0, stddev: 0.1}}}}",
+     r"^uncertainty.mismatch.mass_scale: mismatch.mass_scale has a physical range "
+     r"\[0.2, 5\].*!Gaussian"),
+    # a uniform reaching outside the range
+    ("{uncertainty: {sensors: {mocap: {latency: !Uniform {min: -0.01, max: 0.01}}}}}",
+     r"^uncertainty.sensors.mocap.latency: draws values in \[-0.01, 0.01\], outside"),
+    ("{uncertainty: {mismatch: {thrust_scale: !UniformDiscrete {values: [1.0, 6.0]}}}}",
+     r"^uncertainty.mismatch.thrust_scale: draws values in \[6, 6\]"),
+    ("{uncertainty: {mismatch: {mass_scale: !Uniform {min: 1.1, max: 0.9}}}}",
+     r"^uncertainty.mismatch.mass_scale: !Uniform needs min <= max"),
+])
+def test_a_distribution_that_can_leave_the_range_is_refused_at_load(snippet, message):
+    with pytest.raises(ConfigError, match=message) as info:
+        load_scenario(ROBUST, overrides=[snippet])
+    assert info.value.path.startswith("uncertainty.") and "--set #1" in str(info.value)
+
+
+def test_a_gaussian_is_allowed_where_the_field_has_no_range_and_a_zero_spread_anywhere():
+    s = load_scenario(ROBUST, overrides=[
+        "{uncertainty: {mismatch: {mass_scale: !Gaussian {mean: 1.1, stddev: 0.0}}, "
+        "wall: {face_x: !Gaussian {mean: 1.0, stddev: 0.001}}}}"])
+    _, d = draw_sample(s, 0)
+    assert d["mismatch.mass_scale"] == 1.1 and abs(d["wall.face_x"] - 1.0) < 0.01
+
+
+def test_a_sample_drawn_through_the_yaml_tags_is_drakes_distribution_sampled_directly():
+    """The YAML tags are Drake's own distributions: sample k of the scenario equals the
+    same schema distributions sampled, in the schema's order, from a RandomGenerator
+    with the sample's seed."""
+    from pydrake.common import RandomGenerator
+    from pydrake.common.schema import Gaussian, GaussianVector, Uniform, UniformDiscrete
+
+    base = load_scenario(ROBUST, overrides=[
+        "{uncertainty: {mismatch: {mass_scale: !Uniform {min: 0.9, max: 1.1}, "
+        "com_offset: !GaussianVector {mean: [0.0, 0.01, 0.0], stddev: [0.01]}}, "
+        "sensors: {ft: {latency: !UniformDiscrete {values: [0.0, 0.001, 0.002]}}}, "
+        "wall: {face_x: !Gaussian {mean: 1.0, stddev: 0.002}}}}",
+        "{uncertainty: {mismatch: {inertia_scale: null, tool_offset: null, "
+        "thrust_scale: null}, sensors: {mocap: {latency: null}}}}"])
+    for k in (0, 5):
+        _, drawn = draw_sample(base, k)
+        g = RandomGenerator(sample_seed(base.random_seed, k))
+        mass = Uniform(0.9, 1.1).Sample(g)
+        com = GaussianVector[3](mean=[0.0, 0.01, 0.0], stddev=[0.01]).Sample(g)
+        latency = UniformDiscrete(values=[0.0, 0.001, 0.002]).Sample(g)
+        face = Gaussian(1.0, 0.002).Sample(g)
+        assert drawn == {"mismatch.mass_scale": mass, "mismatch.com_offset[0]": com[0],
+                         "mismatch.com_offset[1]": com[1], "mismatch.com_offset[2]": com[2],
+                         "sensors.ft.latency": latency, "wall.face_x": face}
+
+
+def test_the_study_scenario_round_trips_with_its_distributions():
+    """The base scenario goes to the workers as YAML (dump_scenario): the tags come back
+    as the same distributions, so every worker draws what the client drew."""
+    from apc_drake.config import describe_distribution, dump_scenario, uncertain_fields
+
+    base = load_scenario(ROOT / "diagrams" / "robustness_wall.yaml")
+    again = load_scenario(data=dump_scenario(base))
+    assert ([(f, describe_distribution(d)) for f, d in uncertain_fields(again.uncertainty)]
+            == [(f, describe_distribution(d)) for f, d in uncertain_fields(base.uncertainty)])
+    assert describe_distribution(base.uncertainty.mismatch.mass_scale) == \
+        "!Uniform {min: 0.9, max: 1.1}"
+    for k in range(3):
+        assert draw_sample(again, k)[1] == draw_sample(base, k)[1]
 
 
 def test_bootstrap_interval_covers_the_median():
