@@ -6,7 +6,6 @@ loop per non-default model."""
 
 import numpy as np
 import pytest
-from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
 
 from apc_drake.config import (FORCE_MODELS, ConfigError, ImpedanceConfig, NmpcConfig,
                               RobotConfig, load_scenario)
@@ -16,6 +15,9 @@ from apc_drake.nmpc.models import force
 from apc_drake.nmpc.ocp import (NO_SURFACE, PREDICTION_MODELS, OcpModel,
                                 environment_parameters, prediction_model_name)
 from apc_drake.sensing.surface import SURFACE_FIELDS, predicted_force
+from autodiff import (assert_dynamics_jacobians_match_autodiff,
+                      assert_residual_jacobians_match_autodiff,
+                      assert_rk4_sensitivities_match_autodiff, random_states)
 from conftest import ROOT
 
 ROBOT = RobotConfig(tool_offset=[0.4, 0.05, -0.1])
@@ -34,17 +36,14 @@ def _ocp(force_model, use_impedance, surface=SURFACE, **nmpc):
 
 
 def _states(rng, n, nx, near_surface=False, eps=1e-3):
-    Xs = rng.normal(size=(n, nx))
-    Xs[:, X.q] /= np.linalg.norm(Xs[:, X.q], axis=1, keepdims=True)
-    Xs[:, X.gamma] = rng.uniform(0.5, 12.0, (n, 6))
-    Xs[:, X.f] *= 5.0
-    if near_surface:     # penetrations of a few smoothing widths, in and out of contact
+    def near(Xs):        # penetrations of a few smoothing widths, in and out of contact
         c = SURFACE[3:6]
         tangent = rng.normal(size=(n, 3)) * 0.05
         tangent -= np.outer(tangent @ N_IN, N_IN)
         Xs[:, X.p] = c + tangent + np.outer(rng.uniform(-4, 8, n) * eps, N_IN)
         Xs[:, X.v] *= 0.05
-    return Xs, rng.normal(size=(n, 6)) * 10.0
+
+    return random_states(rng, n, nx, adjust=near if near_surface else None)
 
 
 def test_the_force_models_are_the_config_values_and_the_table_picks_the_model():
@@ -170,36 +169,14 @@ def test_generated_derivatives_of_the_force_models_match_autodiff(rng, fm, use_i
     f, res = codegen.generic_functions(PREDICTION_MODELS[name].definition(fm))
     eps = ocp.params[ocp._force][-1] if ocp.uses_surface else 1e-3
     Xs, Us = _states(rng, ocp.N, ocp.nx, near_surface=fm == "environment", eps=eps)
-    Xn, Ax, Bu = ocp.step_and_jacobians(Xs, Us)
-    for i in range(len(Xs)):
-        xdot, A, B = np.empty(ocp.nx), np.zeros((ocp.nx,) * 2), np.zeros((ocp.nx, 6))
-        ocp.model.dynamics_jacobian(Xs[i], Us[i], ocp.params, xdot, A, B)
-        ad = InitializeAutoDiff(np.r_[Xs[i], Us[i]])[:, 0]
-        fa = np.array(f(ad[:ocp.nx], ad[ocp.nx:], ocp.params))
-        np.testing.assert_allclose(ExtractValue(fa)[:, 0], xdot, rtol=1e-12, atol=1e-12)
-        G = ExtractGradient(fa)
-        scale = max(np.max(np.abs(G)), 1e-12)
-        assert np.max(np.abs(A - G[:, :ocp.nx])) / scale < 1e-10
-        assert np.max(np.abs(B - G[:, ocp.nx:])) / scale < 1e-10
-        xn = codegen.rk4_generic(f, ad[:ocp.nx], ad[ocp.nx:], ocp.params, ocp.h, X.q.start)
-        np.testing.assert_allclose(ExtractValue(xn)[:, 0], Xn[i], rtol=1e-12, atol=1e-12)
-        G = ExtractGradient(xn)
-        scale = max(np.max(np.abs(G)), 1e-12)
-        assert np.max(np.abs(Ax[i] - G[:, :ocp.nx])) / scale < 1e-10
-        assert np.max(np.abs(Bu[i] - G[:, ocp.nx:])) / scale < 1e-10
+    # (each derivative relative to the largest entry of its whole gradient, as before)
+    assert_dynamics_jacobians_match_autodiff(ocp, f, Xs, Us, whole_scale=True)
+    _, Ax, _ = assert_rk4_sensitivities_match_autodiff(ocp, f, Xs, Us, whole_scale=True)
     if fm == "environment":       # the contact is in the derivatives: dv/dp along n
         assert np.max(np.abs(Ax[:, X.v, X.p])) > 0.1
     refs = np.zeros((len(Xs), 19))
     refs[:, 9] = 1.0
-    r, C = ocp.residuals(Xs, refs, jacobian=True)
-    rows = ocp.active_rows
-    for i in range(len(Xs)):
-        ad = InitializeAutoDiff(Xs[i])[:, 0]
-        ra = np.array(res(ad, refs[i], ocp.params))
-        np.testing.assert_allclose(r[i, rows], ExtractValue(ra)[rows, 0], rtol=1e-12,
-                                   atol=1e-12)
-        G = ExtractGradient(ra)[rows]
-        assert np.max(np.abs(C[i, rows] - G)) / max(np.max(np.abs(G)), 1e-12) < 1e-10
+    assert_residual_jacobians_match_autodiff(ocp, res, Xs, refs)
 
 
 @pytest.mark.parametrize("snippet,field", [

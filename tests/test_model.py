@@ -5,7 +5,6 @@ import numpy as np
 import pytest
 import scipy.linalg
 import sympy as sp
-from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
 
 from apc_drake.config import ImpedanceConfig, NmpcConfig, RobotConfig
 from apc_drake.hexarotor.model import X, impedance_matrices
@@ -13,7 +12,11 @@ from apc_drake.hexarotor.rotation import (attitude_error, quat_exp, quat_log, qu
                                           quat_to_rotation)
 from apc_drake.nmpc import codegen
 from apc_drake.nmpc.models import hexarotor, pac, tracking
-from apc_drake.nmpc.ocp import OcpModel, hover_reference
+from apc_drake.nmpc.ocp import OcpModel
+from autodiff import (assert_dynamics_jacobians_match_autodiff,
+                      assert_residual_jacobians_match_autodiff,
+                      assert_rk4_sensitivities_match_autodiff, random_refs,
+                      random_states, rel_err)
 
 ROBOT = RobotConfig(tool_offset=[0.4, 0.05, -0.1])
 IMPEDANCE = ImpedanceConfig(apparent_mass=1.3, damping_ratio=0.7)
@@ -24,27 +27,6 @@ def _ocp(kind, **nmpc):
     return OcpModel(ROBOT, NmpcConfig(**nmpc), IMPEDANCE, use_impedance=KINDS[kind][0])
 
 
-def _random_states(rng, n, nx=X.size):
-    Xs = rng.normal(size=(n, nx))
-    Xs[:, X.q] /= np.linalg.norm(Xs[:, X.q], axis=1, keepdims=True)
-    Xs[:, X.gamma] = rng.uniform(0.5, 12.0, (n, 6))
-    Xs[:, X.f] *= 5.0
-    return Xs, rng.normal(size=(n, 6)) * 10.0
-
-
-def _random_refs(rng, n):
-    refs = hover_reference([0.4, 0.0, 1.0], n)
-    refs[:, 0:9] += rng.normal(size=(n, 9))
-    q_ref = rng.normal(size=(n, 4))
-    refs[:, 9:13] = q_ref / np.linalg.norm(q_ref, axis=1, keepdims=True)
-    refs[:, 13:19] = rng.normal(size=(n, 6))
-    return refs
-
-
-def _rel_err(a, b):
-    return np.max(np.abs(a - b)) / max(np.max(np.abs(b)), 1e-12)
-
-
 def _generic(kind):
     return codegen.generic_functions(KINDS[kind][1].definition())
 
@@ -53,16 +35,8 @@ def _generic(kind):
 def test_generated_continuous_jacobians_match_autodiff(rng, kind):
     ocp = _ocp(kind)
     f, _ = _generic(kind)
-    Xs, Us = _random_states(rng, 8, ocp.nx)
-    for i in range(len(Xs)):
-        xdot, A, B = np.empty(ocp.nx), np.zeros((ocp.nx, ocp.nx)), np.zeros((ocp.nx, 6))
-        ocp.model.dynamics_jacobian(Xs[i], Us[i], ocp.params, xdot, A, B)
-        ad = InitializeAutoDiff(np.r_[Xs[i], Us[i]])[:, 0]
-        fa = np.array(f(ad[:ocp.nx], ad[ocp.nx:], ocp.params))
-        np.testing.assert_allclose(ExtractValue(fa)[:, 0], xdot, rtol=1e-12, atol=1e-12)
-        G = ExtractGradient(fa)
-        assert _rel_err(A, G[:, :ocp.nx]) < 1e-10
-        assert _rel_err(B, G[:, ocp.nx:]) < 1e-10
+    Xs, Us = random_states(rng, 8, ocp.nx)
+    for B in assert_dynamics_jacobians_match_autodiff(ocp, f, Xs, Us):
         np.testing.assert_array_equal(B[X.gamma], np.eye(6))      # eq. 3
 
 
@@ -70,15 +44,8 @@ def test_generated_continuous_jacobians_match_autodiff(rng, kind):
 def test_generated_rk4_sensitivities_match_autodiff(rng, kind):
     ocp = _ocp(kind)
     f, _ = _generic(kind)
-    Xs, Us = _random_states(rng, ocp.N, ocp.nx)
-    Xn, Ax, Bu = ocp.step_and_jacobians(Xs, Us)
-    for i in range(len(Xs)):
-        ad = InitializeAutoDiff(np.r_[Xs[i], Us[i]])[:, 0]
-        xn = codegen.rk4_generic(f, ad[:ocp.nx], ad[ocp.nx:], ocp.params, ocp.h, X.q.start)
-        np.testing.assert_allclose(ExtractValue(xn)[:, 0], Xn[i], rtol=1e-12, atol=1e-12)
-        G = ExtractGradient(xn)
-        assert _rel_err(Ax[i], G[:, :ocp.nx]) < 1e-10
-        assert _rel_err(Bu[i], G[:, ocp.nx:]) < 1e-10
+    Xs, Us = random_states(rng, ocp.N, ocp.nx)
+    assert_rk4_sensitivities_match_autodiff(ocp, f, Xs, Us)
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -86,25 +53,19 @@ def test_generated_rk4_sensitivities_match_autodiff(rng, kind):
 def test_generated_residual_jacobians_match_autodiff(rng, kind, acc_weights):
     ocp = _ocp(kind, weight_acceleration=acc_weights, weight_angular_acceleration=acc_weights)
     _, res = _generic(kind)
-    Xs, _ = _random_states(rng, 6, ocp.nx)
-    refs = _random_refs(rng, 6)
-    r, C = ocp.residuals(Xs, refs, jacobian=True)
+    Xs, _ = random_states(rng, 6, ocp.nx)
+    refs = random_refs(rng, 6)
+    r, C = assert_residual_jacobians_match_autodiff(ocp, res, Xs, refs)
     rows = ocp.active_rows
     assert rows.size == (18 if acc_weights else 12)
     off = np.setdiff1d(np.arange(18), rows)
     assert np.all(r[:, off] == 0.0) and np.all(C[:, off] == 0.0)   # not generated
-    for i in range(len(Xs)):
-        ad = InitializeAutoDiff(Xs[i])[:, 0]
-        ra = np.array(res(ad, refs[i], ocp.params))
-        np.testing.assert_allclose(r[i, rows], ExtractValue(ra)[rows, 0], rtol=1e-12,
-                                   atol=1e-12)
-        assert _rel_err(C[i, rows], ExtractGradient(ra)[rows]) < 1e-10
 
 
 @pytest.mark.parametrize("kind", KINDS)
 def test_rk4_jacobian_matches_central_differences(rng, kind):
     ocp = _ocp(kind)
-    Xs, Us = _random_states(rng, 1, ocp.nx)
+    Xs, Us = random_states(rng, 1, ocp.nx)
     eps = 1e-6
     _, Ax, Bu = ocp.step_and_jacobians(np.repeat(Xs, ocp.N, 0), np.repeat(Us, ocp.N, 0))
     J = np.zeros((ocp.nx, ocp.nx + 6))
@@ -116,13 +77,13 @@ def test_rk4_jacobian_matches_central_differences(rng, kind):
         fp = ocp.step(zp[None, :ocp.nx], zp[None, ocp.nx:])[0]
         fm = ocp.step(zm[None, :ocp.nx], zm[None, ocp.nx:])[0]
         J[:, j] = (fp - fm) / (2 * eps)
-    assert _rel_err(Ax[0], J[:, :ocp.nx]) < 1e-6
-    assert _rel_err(Bu[0], J[:, ocp.nx:]) < 1e-6
+    assert rel_err(Ax[0], J[:, :ocp.nx]) < 1e-6
+    assert rel_err(Bu[0], J[:, ocp.nx:]) < 1e-6
 
 
 def test_rk4_keeps_unit_quaternion_and_matches_fine_integration(rng):
     ocp = _ocp("tracking")
-    Xs, Us = _random_states(rng, 4)
+    Xs, Us = random_states(rng, 4)
     Xn = ocp.step(Xs, Us)
     np.testing.assert_allclose(np.linalg.norm(Xn[:, X.q], axis=1), 1.0, atol=1e-14)
     # 100 steps of 1 ms reach nearly the same state (RK4 is 4th order)
@@ -135,7 +96,7 @@ def test_rk4_keeps_unit_quaternion_and_matches_fine_integration(rng):
 def test_pac_impedance_block_is_the_rk4_transition_of_eq5(rng):
     """PAC's chi rows: RK4 of the linear eq. 5 is exactly (Phi, Gamma)."""
     ocp = _ocp("pac")
-    Xs, Us = _random_states(rng, ocp.N, ocp.nx)
+    Xs, Us = random_states(rng, ocp.N, ocp.nx)
     Xn, Ax, _ = ocp.step_and_jacobians(Xs, Us)
     np.testing.assert_allclose(Xn[:, ocp.chi], Xs[:, ocp.chi] @ ocp.Phi.T
                                + Xs[:, X.f] @ ocp.Gamma.T, atol=1e-13)
@@ -151,8 +112,8 @@ def test_generated_residual_is_eq8(rng, kind):
     error of apc_drake.hexarotor.rotation, the impedance matrices of eq. 5), both
     attitude signs."""
     ocp = _ocp(kind)
-    Xs, _ = _random_states(rng, 8, ocp.nx)
-    refs = _random_refs(rng, 8)
+    Xs, _ = random_states(rng, 8, ocp.nx)
+    refs = random_refs(rng, 8)
     refs[::2, 9:13] = Xs[::2, X.q] * [1, 1, 1, 1] + 0.1       # near q: positive scalar part
     refs[1::2, 9:13] = -Xs[1::2, X.q] + 0.1                   # near -q: negative
     refs[:, 9:13] /= np.linalg.norm(refs[:, 9:13], axis=1, keepdims=True)

@@ -6,7 +6,6 @@ held torque in eq. 2b, the rotational impedance block against the exact transiti
 import numpy as np
 import pytest
 import scipy.linalg
-from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
 
 from apc_drake.config import (ImpedanceConfig, NmpcConfig, RobotConfig,
                               RotationalImpedanceConfig)
@@ -15,7 +14,10 @@ from apc_drake.hexarotor.model import X
 from apc_drake.hexarotor.rotation import attitude_error, quat_exp, quat_multiply
 from apc_drake.nmpc import codegen
 from apc_drake.nmpc.models import rotational
-from apc_drake.nmpc.ocp import OcpModel, hover_reference
+from apc_drake.nmpc.ocp import OcpModel
+from autodiff import (assert_residual_jacobians_match_autodiff,
+                      assert_rk4_sensitivities_match_autodiff, random_refs)
+from autodiff import random_states as _states
 
 ROBOT = RobotConfig(tool_offset=[0.4, 0.05, -0.1])
 ROT = RotationalImpedanceConfig(enabled=True, inertia=[0.3, 0.5, 0.8],
@@ -30,27 +32,13 @@ def _ocp(kind, **nmpc):
     return OcpModel(ROBOT, NmpcConfig(**nmpc), IMPEDANCE, use_impedance=KINDS[kind][0])
 
 
-def _random_states(rng, n, nx):
-    Xs = rng.normal(size=(n, nx))
-    Xs[:, X.q] /= np.linalg.norm(Xs[:, X.q], axis=1, keepdims=True)
-    Xs[:, X.gamma] = rng.uniform(0.5, 12.0, (n, 6))
-    Xs[:, X.f] *= 5.0
-    if nx > 25:
+def _theta(Xs):
+    if Xs.shape[1] > 25:
         Xs[:, 31:34] *= 0.3          # theta: rotation vectors up to about 1 rad
-    return Xs, rng.normal(size=(n, 6)) * 10.0
 
 
-def _random_refs(rng, n):
-    refs = hover_reference([0.4, 0.0, 1.0], n)
-    refs[:, 0:9] += rng.normal(size=(n, 9))
-    q_ref = rng.normal(size=(n, 4))
-    refs[:, 9:13] = q_ref / np.linalg.norm(q_ref, axis=1, keepdims=True)
-    refs[:, 13:19] = rng.normal(size=(n, 6))
-    return refs
-
-
-def _rel_err(a, b):
-    return np.max(np.abs(a - b)) / max(np.max(np.abs(b)), 1e-12)
+def _random_states(rng, n, nx):
+    return _states(rng, n, nx, adjust=_theta)
 
 
 def test_layout():
@@ -68,14 +56,7 @@ def test_generated_rk4_sensitivities_match_autodiff(rng, kind):
     ocp = _ocp(kind)
     f, _ = codegen.generic_functions(KINDS[kind][1]())
     Xs, Us = _random_states(rng, ocp.N, ocp.nx)
-    Xn, Ax, Bu = ocp.step_and_jacobians(Xs, Us)
-    for i in range(len(Xs)):
-        ad = InitializeAutoDiff(np.r_[Xs[i], Us[i]])[:, 0]
-        xn = codegen.rk4_generic(f, ad[:ocp.nx], ad[ocp.nx:], ocp.params, ocp.h, X.q.start)
-        np.testing.assert_allclose(ExtractValue(xn)[:, 0], Xn[i], rtol=1e-12, atol=1e-12)
-        G = ExtractGradient(xn)
-        assert _rel_err(Ax[i], G[:, :ocp.nx]) < 1e-10
-        assert _rel_err(Bu[i], G[:, ocp.nx:]) < 1e-10
+    assert_rk4_sensitivities_match_autodiff(ocp, f, Xs, Us)
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -84,15 +65,8 @@ def test_generated_residual_jacobians_match_autodiff(rng, kind, acc_weights):
     ocp = _ocp(kind, weight_acceleration=acc_weights, weight_angular_acceleration=acc_weights)
     _, res = codegen.generic_functions(KINDS[kind][1]())
     Xs, _ = _random_states(rng, 6, ocp.nx)
-    refs = _random_refs(rng, 6)
-    r, C = ocp.residuals(Xs, refs, jacobian=True)
-    rows = ocp.active_rows
-    for i in range(len(Xs)):
-        ad = InitializeAutoDiff(Xs[i])[:, 0]
-        ra = np.array(res(ad, refs[i], ocp.params))
-        np.testing.assert_allclose(r[i, rows], ExtractValue(ra)[rows, 0], rtol=1e-12,
-                                   atol=1e-12)
-        assert _rel_err(C[i, rows], ExtractGradient(ra)[rows]) < 1e-10
+    refs = random_refs(rng, 6)
+    assert_residual_jacobians_match_autodiff(ocp, res, Xs, refs)
 
 
 def test_residual_is_eq8_against_the_rotated_reference(rng):
@@ -100,7 +74,7 @@ def test_residual_is_eq8_against_the_rotated_reference(rng):
     helpers; rate rows: w - (w_r + theta_dot), w_dot - (w_dot_r + theta_ddot)."""
     ocp = _ocp("pac", weight_angular_acceleration=1.0)
     Xs, _ = _random_states(rng, 8, ocp.nx)
-    refs = _random_refs(rng, 8)
+    refs = random_refs(rng, 8)
     theta, theta_dot = Xs[:, 31:34], Xs[:, 34:37]
     q_d = quat_multiply(refs[:, 9:13], quat_exp(theta))
     # near q and near -q: both signs of the scalar part
