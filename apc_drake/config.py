@@ -925,28 +925,20 @@ class MismatchUncertainty:
 
 
 @dc.dataclass
-class MocapUncertainty:
-    """Distributions of ``sensors.mocap`` fields."""
+class SensorUncertainty:
+    """Distributions of one sensor's fields (``sensors.mocap`` or ``sensors.ft``)."""
 
     latency: typing.Optional[DistributionVariant] = None
-    """``sensors.mocap.latency`` (s)."""
-
-
-@dc.dataclass
-class FtUncertainty:
-    """Distributions of ``sensors.ft`` fields."""
-
-    latency: typing.Optional[DistributionVariant] = None
-    """``sensors.ft.latency`` (s; a whole number of sample periods, so
-    ``!UniformDiscrete {values: [...]}``)."""
+    """The sensor's ``latency`` (s).  ``sensors.ft.latency`` is a whole number of sample
+    periods, so give it as ``!UniformDiscrete {values: [...]}``."""
 
 
 @dc.dataclass
 class SensorsUncertainty:
     """Distributions of ``sensors`` fields."""
 
-    mocap: MocapUncertainty = dc.field(default_factory=MocapUncertainty)
-    ft: FtUncertainty = dc.field(default_factory=FtUncertainty)
+    mocap: SensorUncertainty = dc.field(default_factory=SensorUncertainty)
+    ft: SensorUncertainty = dc.field(default_factory=SensorUncertainty)
 
 
 @dc.dataclass
