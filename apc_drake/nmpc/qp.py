@@ -217,8 +217,11 @@ class MultipleShootingQpSolver:
     ``num_intervals`` N, ``num_states`` nx, ``num_inputs`` nu, the shooting interval
     ``interval`` h, ``thrust_start``: the state index of the first rotor thrust (the
     thrusts are states ``thrust_start .. thrust_start + nu - 1`` with ``d gamma/dt =
-    u``), ``input_weight`` rho.  Keeps no memory between calls (the controller does), so
-    the same data give the same result.
+    u``), ``input_weight`` rho, ``exogenous``: the indices of the states no input
+    reaches (structurally: no input in their dynamics, and no state an input reaches;
+    eliminated exactly before the recursion; giving a state an input does reach gives
+    a wrong solution, the thrusts are refused).  Keeps no memory between calls (the
+    controller does), so the same data give the same result.
     """
 
     def __init__(self, num_intervals: int, num_states: int, num_inputs: int, interval: float,
