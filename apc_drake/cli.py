@@ -7,6 +7,7 @@ and the other library functions.
 from __future__ import annotations
 
 import argparse
+import math
 import shutil
 import signal
 import subprocess
@@ -62,10 +63,13 @@ def cmd_run(args) -> int:
             "max_penetration", "max_pitch_deg", "surface_offset_error",
             "surface_normal_error_deg", "realtime_factor", "crashed")
     for k in keys:
-        if k not in m:
-            continue
         v = m.get(k)
+        if k not in m or (isinstance(v, float) and math.isnan(v)):
+            continue        # not measured in this scenario (no pulse window, no wall)
         print(f"  {k:28s} {v:.6g}" if isinstance(v, float) else f"  {k:28s} {v}")
+    for w in m.get("steady_windows") or []:
+        print(f"  steady force {w['start']:g}-{w['end']:g} s   mean {w['normal_force_mean']:.4g} N,"
+              f" std {w['normal_force_std']:.4g} N (steady_windows in metrics.json)")
     for line in m.get("warnings", []):
         print(f"apc: warning: {line}", file=sys.stderr)
     return 0

@@ -113,8 +113,43 @@ def file_source(path) -> Source:
 
 
 def snippet_source(text: str, index: int) -> Source:
+    """The ``--set`` snippet number ``index``; a one-line mapping with dotted keys
+    (``simulation.duration: 3.0``, as ``--axis`` takes them) is read as the nested
+    mapping it names (``{simulation: {duration: 3.0}}``)."""
     shown = text if len(text) <= 80 else text[:77] + "..."
-    return Source(text, f"--set #{index} {shown!r}")
+    return Source(_undot(text), f"--set #{index} {shown!r}")
+
+
+def _undot(text: str) -> str:
+    """``a.b: v, c: w`` -> ``{a: {b: v}, c: w}`` for a one-line YAML mapping whose keys
+    hold dots (each value's own text kept as written); anything else unchanged."""
+    if "\n" in text.strip():
+        return text
+    try:
+        node = yaml.compose(text if text.strip().startswith("{") else "{" + text + "}",
+                            Loader=yaml.SafeLoader)
+    except yaml.YAMLError:
+        return text
+    if not isinstance(node, yaml.MappingNode) or not any(
+            isinstance(k, yaml.ScalarNode) and "." in k.value for k, _ in node.value):
+        return text
+    src = text if text.strip().startswith("{") else "{" + text + "}"
+    tree: dict = {}
+    for k, v in node.value:
+        if not isinstance(k, yaml.ScalarNode):
+            return text
+        *parents, leaf = k.value.split(".")
+        at = tree
+        for name in parents:
+            at = at.setdefault(name, {})
+            if not isinstance(at, dict):
+                return text        # a key given both as a value and as a parent
+        at[leaf] = src[v.start_mark.index:v.end_mark.index]
+
+    def emit(t):
+        return "{" + ", ".join(f"{key}: {emit(val) if isinstance(val, dict) else val}"
+                               for key, val in t.items()) + "}"
+    return emit(tree)
 
 
 def check(source: Source, schema, provenance: Provenance | None = None) -> None:

@@ -1,5 +1,7 @@
 """Typed scenario loading and validation: every rule names its field."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -109,3 +111,20 @@ def test_estimation_names_its_estimator(value):
         load_scenario(overrides=[f"{{estimation: {value}}}"])
     assert exc.value.path == "estimation"
     assert load_scenario(overrides=["{estimation: ukf}"]).estimation == "ukf"
+
+
+def test_dotted_set_keys_name_the_nested_fields():
+    """``--set 'simulation.duration: 3.0'`` (the form ``--axis`` takes) is the nested
+    mapping it names; an unknown dotted field is an error naming it and the snippet."""
+    from apc_drake.config import ConfigError, load_scenario
+    wall = Path(__file__).resolve().parents[1] / "diagrams" / "wall_push.yaml"
+    dotted = load_scenario(wall, overrides=[
+        "simulation.duration: 3.0", "{nmpc.force_model: decaying, controller: sota}"])
+    nested = load_scenario(wall, overrides=[
+        "{simulation: {duration: 3.0}}", "{nmpc: {force_model: decaying}, controller: sota}"])
+    assert dump_scenario(dotted) == dump_scenario(nested)
+    assert dotted.simulation.duration == 3.0 and dotted.nmpc.force_model == "decaying"
+    with pytest.raises(ConfigError, match=r"simulation\.durations: unknown field.*"
+                                          r"--set #1 'simulation\.durations: 1'") as err:
+        load_scenario(wall, overrides=["simulation.durations: 1"])
+    assert err.value.path == "simulation.durations"

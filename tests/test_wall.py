@@ -116,6 +116,9 @@ def test_wall_scenario_metrics_and_report(tmp_path):
     (window,) = m["steady_windows"]
     assert window["start"] == pytest.approx(3.0)
     assert window["normal_force_mean"] > 1.0
+    # the second window (the deeper push, from 14 s) is beyond this run: said, not 0 N
+    assert m["steady_windows_cut"] == [[14.0, None]]
+    assert any("steady window(s) from 14 s" in w for w in m["warnings"]), m["warnings"]
     # the FT chain (estimation: ukf in wall_push.yaml) against the contact results: in
     # steady contact the hard deadband passes the force unbiased, within noise and lag
     assert scenario.sensors.ft.deadband_mode == "hard"
@@ -323,3 +326,14 @@ def test_a_tilted_wall_is_where_its_fields_say(tilt):
             d = [r.distance for r in query.ComputeSignedDistanceToPoint(p, 1.0)
                  if r.id_G in wall_ids]
             assert d and d[0] == pytest.approx(gap, abs=1e-9), (z, gap, d)
+
+
+@pytest.mark.parametrize("t_end, expected", [
+    (3.0, []), (3.5, []), (4.0, [(3.0, 4.0)]), (12.5, [(3.0, 12.0)]),
+    (22.0, [(3.0, 12.0), (14.0, 22.0)])])
+def test_steady_windows_cut_by_the_end_of_a_run(t_end, expected):
+    """A window the end of a shortened run cuts below MIN_STEADY_WINDOW is not measured
+    (a window of one sample once reported a steady force std of 0 N)."""
+    from apc_drake.analysis.metrics import MIN_STEADY_WINDOW, steady_windows
+    assert MIN_STEADY_WINDOW == 1.0
+    assert steady_windows(load_scenario(WALL), t_end) == expected

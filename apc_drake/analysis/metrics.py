@@ -233,9 +233,16 @@ def pitch_angles(quaternions: np.ndarray) -> np.ndarray:
     return np.arcsin(np.clip(2.0 * (w * y - z * x), -1.0, 1.0))
 
 
-def steady_windows(scenario: Scenario, t_end: float) -> list[tuple[float, float]]:
+MIN_STEADY_WINDOW = 1.0
+"""Shortest steady window measured (s): a window the end of a (shortened) run cuts
+below this is left out, and the run's warnings say so."""
+
+
+def steady_windows(scenario: Scenario, t_end: float,
+                   min_length: float = MIN_STEADY_WINDOW) -> list[tuple[float, float]]:
     """Windows where the reference holds still after a move: from the end of each move
-    plus :data:`SETTLE_TIME` to the start of the next move (or the end of the run)."""
+    plus :data:`SETTLE_TIME` to the start of the next move (or the end of the run), each
+    at least ``min_length`` long after the end of the run cuts it."""
     wp = np.asarray(scenario.reference.waypoints, float).reshape(-1, 4)
     windows = []
     for i in range(1, len(wp)):
@@ -247,7 +254,7 @@ def steady_windows(scenario: Scenario, t_end: float) -> list[tuple[float, float]
             if np.any(wp[j, 1:] != wp[j - 1, 1:]):
                 stop = wp[j - 1, 0]
                 break
-        if stop > start:
+        if stop > start and min(stop, t_end) - start >= min_length:
             windows.append((float(start), float(min(stop, t_end))))
     return windows
 
@@ -284,6 +291,11 @@ def contact_metrics(scenario: Scenario, signals: dict) -> dict:
                         "normal_force_std": float(np.std(fn)),
                         "normal_force_peak_to_peak": float(np.ptp(fn))})
     m["steady_windows"] = windows
+    # the windows of the whole reference that this run does not measure (cut by its end)
+    measured = [w["start"] for w in windows]
+    m["steady_windows_cut"] = [
+        [a, b if np.isfinite(b) else None]
+        for a, b in steady_windows(scenario, np.inf, min_length=0.0) if a not in measured]
     st = signals["state"]
     # the deepest point of the tip sphere (models/hexarotor.sdf: radius TIP_RADIUS, its
     # centre TIP_RADIUS behind E along x_B) beyond the face, along the normal
@@ -429,6 +441,12 @@ def run_warnings(metrics: dict) -> list[str]:
                    f"{100 * metrics['ukf_imu_rejected_fraction']:.1f} % of the IMU and "
                    f"{100 * metrics['ukf_mocap_rejected_fraction']:.1f} % of the motion-capture "
                    f"samples rejected)")
+    cut = metrics.get("steady_windows_cut") or []
+    if cut:
+        spans = ", ".join(f"{a:g}-{b:g} s" if b is not None else f"from {a:g} s"
+                          for a, b in cut)
+        out.append(f"steady window(s) {spans}: the end of the run leaves less than "
+                   f"{MIN_STEADY_WINDOW:g} s of them, so their force is not measured")
     frac = metrics.get("qp_failed_or_inaccurate_fraction", 0.0)
     if frac > QP_FAILURE_WARNING:
         out.append(f"{100 * frac:.0f} % of the QPs failed or were inaccurate: the numbers "
