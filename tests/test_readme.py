@@ -44,3 +44,16 @@ def test_ci_runs_the_readmes_commands():
     # the long tests, all of them: the closed-loop ones over the cores, then the serial
     assert '''"$VENV/bin/python" -m pytest -q -m 'slow and not serial' -n auto''' in ci
     assert '''"$VENV/bin/python" -m pytest -q -m 'slow and serial' ''' in ci
+
+
+def test_the_docs_link_only_to_files_that_exist():
+    """Every relative link in docs/ and CHANGELOG.md names a file or folder that exists
+    (relative to the page; an anchor after '#' is not checked)."""
+    pages = sorted((ROOT / "docs").rglob("*.md")) + [ROOT / "CHANGELOG.md"]
+    missing = []
+    for page in pages:
+        for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", page.read_text()):
+            if not target.startswith(("http://", "https://", "mailto:")) and \
+                    not (page.parent / target).exists():
+                missing.append(f"{page.relative_to(ROOT)}: {target}")
+    assert not missing, missing
