@@ -321,9 +321,12 @@ class NmpcConfig:
     (shift, RTI step, bookkeeping) exceeds it is over its deadline and counted in the
     run metric ``steps_over_period``.  Unset: the control period ``1 / rate``."""
     deadline_fallback: bool = False
-    """``true``: a step over its deadline discards its late result and applies the
-    fallback of :mod:`apc_drake.nmpc.rti` (the shifted previous solution made feasible),
-    as a real-time controller must; the step's status is ``deadline_fallback``.
+    """``true``: every step ends by its deadline, as a real-time controller must: the
+    QP's active-set method stops at 90 % of the budget and the step applies its last
+    point (within every bound; the next step's QP goes on from its working set), and a
+    step over its deadline for another reason discards its late result and applies the
+    shifted previous solution made feasible (:mod:`apc_drake.nmpc.rti`); either way the
+    step's status is ``deadline_fallback``, counted in ``deadline_fallbacks``.
     ``false`` (default): over-deadline steps are counted only and their result applied,
     so runs stay deterministic (the decision depends on the machine)."""
     solve_time_as_delay: bool = False

@@ -36,6 +36,14 @@ LABELS = {"t_linearize": "(a) linearize", "t_condense": "(b) QP data",
           "t_solve": "(c) QP solve", "t_total": "(d) total RTI step"}
 
 
+def pac_exogenous(nx: int):
+    """The states PAC's controller eliminates from its QPs (the recorded QPs are PAC's),
+    so that they are solved as the controller solves them."""
+    ocp = OcpModel(Scenario().robot, NmpcConfig(), None, True)
+    assert ocp.nx == nx, (ocp.nx, nx)
+    return ocp.exogenous_states()
+
+
 class ClosedLoop:
     """One controller and its NumPy plant; :meth:`step` runs one control period."""
 
@@ -170,7 +178,8 @@ def osqp_contribution(qps, repeats: int = 3) -> list:
     rows = []
     for q in qps:
         N, nx, nu = q["B"].shape
-        solver = MultipleShootingQpSolver(N, nx, nu, 0.1, X.gamma.start, 1e-6)
+        solver = MultipleShootingQpSolver(N, nx, nu, 0.1, X.gamma.start, 1e-6,
+                                          exogenous=pac_exogenous(nx))
         data = [q[k] for k in LQ_KEYS]
         seeds = [("hot start", q["working"], 0.0, 0)]
         for label, settings in (
@@ -224,7 +233,8 @@ def main():
         for q in qps:
             N, nx, nu = q["B"].shape
             from apc_drake.nmpc.qp import MultipleShootingQpSolver
-            solver = MultipleShootingQpSolver(N, nx, nu, 0.1, X.gamma.start, 1e-6)
+            solver = MultipleShootingQpSolver(N, nx, nu, 0.1, X.gamma.start, 1e-6,
+                                              exogenous=pac_exogenous(nx))
             times = []
             for _ in range(10):
                 t0 = time.perf_counter()

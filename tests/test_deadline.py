@@ -15,7 +15,7 @@ from apc_drake.hexarotor.allocation import RobotModel, hover_thrusts
 from apc_drake.hexarotor.model import X
 from apc_drake.nmpc.ocp import OcpModel, hover_reference
 from apc_drake.nmpc import active_set
-from apc_drake.nmpc.qp import MultipleShootingQpSolver
+from apc_drake.nmpc.qp import MultipleShootingQpSolver, QpStatus
 from apc_drake.nmpc.rti import (STATUS_DEADLINE_FALLBACK, STATUS_OK, NmpcController,
                                 feasible_shift, shift)
 from apc_drake.control.blocks import nmpc_systems
@@ -178,7 +178,13 @@ def test_an_injected_budget_counts_every_step_and_applies_the_fallback():
     assert r.metrics["steps_over_period"] == steps == r.metrics["deadline_fallbacks"]
     status = r.signals["solver_status"]
     assert np.all(status.col("status")[1:] == STATUS_DEADLINE_FALLBACK)
-    assert np.all(r.signals["command"].data == 0.0)     # never a solution to shift
+    # never a solution to shift, so zero rates, except where a constrained QP stopped at
+    # its deadline (the real clock passes a 1 ns budget at once) gave its feasible point
+    stopped = status.col("qp_status") == int(QpStatus.DEADLINE)
+    t_first = status.t[np.argmax(stopped)] if stopped.any() else np.inf
+    command = r.signals["command"]
+    assert (command.t < t_first).any()
+    assert np.all(command.data[command.t < t_first] == 0.0)
     relaxed = load_scenario(DIAGRAMS / "free_flight_pulse.yaml", overrides=base + [
         "{nmpc: {step_budget: 100.0, deadline_fallback: true}}"])
     r2 = run(relaxed, progress=False)
@@ -297,17 +303,25 @@ def test_a_qp_past_its_deadline_stops_with_a_point_within_every_bound():
     assert solver.stats["deadline"] == 1
 
 
-def test_with_the_fallback_a_step_whose_qp_is_stopped_applies_it_and_ends_in_time():
+def test_with_the_fallback_a_step_whose_qp_is_stopped_applies_its_point():
     """A budget too short for any active-set iteration: every constrained step's QP is
-    stopped at its deadline and the step applies the deadline fallback (counted), while
-    unconstrained steps (no active-set iteration) are solved as usual."""
+    stopped at its deadline and the step applies the stopped QP's point (counted), while
+    unconstrained steps (no active-set iteration) end over the budget and apply the
+    shifted previous solution."""
     ctl = controller(deadline_fallback=True, step_budget=1e-9)
-    ctl.clock = FakeClock(1e-12)        # every step ends in time by the step's own clock
     m = ctl.initial_memory()
     refs = hover_reference(P_HOVER, ctl.ocp.N + 1)
-    statuses = []
+    qp_statuses = []
     for offset in (0.0, 0.0, 0.6, 0.6, 0.6):
         _, m, info = ctl.control(m, hover_state((offset, 0.0, 0.0)), refs)
-        statuses.append(m.status)
-    assert statuses == [STATUS_OK] * 2 + [STATUS_DEADLINE_FALLBACK] * 3
-    assert m.deadline_fallbacks >= 3 and m.inaccurate == 0 and m.failures == 0
+        assert m.status == STATUS_DEADLINE_FALLBACK and info.over_budget
+        qp_statuses.append(m.qp_status)
+    # unconstrained steps have no active-set iteration to stop: over their (1 ns) budget
+    # they apply the shifted previous solution (no QP status); the constrained ones stop
+    assert qp_statuses == [-1] * 2 + [int(QpStatus.DEADLINE)] * 3
+    assert m.deadline_fallbacks == 5 and m.inaccurate == 0 and m.failures == 0
+    # the stopped QP's point was applied (within the rate bounds) and its working set is
+    # the next step's hot start
+    assert m.working and m.qp_status == int(QpStatus.DEADLINE)
+    lo, hi = ctl.ocp.rate_bounds(m.X[0:1, X.gamma])
+    assert np.all(m.command >= lo[0] - 1e-9) and np.all(m.command <= hi[0] + 1e-9)

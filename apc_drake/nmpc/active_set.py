@@ -613,9 +613,10 @@ def solve(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, x0, wside, max_iter, t
     ``x0`` (n) and the working set ``wside`` (2n, tight at x0, changed in place);
     ``wk`` from :func:`_workspace`.  Writes the solution to ``du_out`` (n).  Returns
     (status, iterations, largest condition number of a stage Hessian of the final
-    subproblem, stationarity residual relative).  Past ``deadline`` (the clock of
-    :func:`monotonic`; ``inf``: none) it stops with its current iterate, which satisfies
-    every bound (:data:`STATUS_DEADLINE`)."""
+    subproblem, stationarity residual relative).  When one more iteration (as long as
+    the longest so far) would end past ``deadline`` (the clock of :func:`monotonic`;
+    ``inf``: none), it stops with its current iterate, which satisfies every bound
+    (:data:`STATUS_DEADLINE`)."""
     N, nx, nu = B.shape[0], B.shape[1], B.shape[2]
     n = N * nu
     kind, val, origin, final = wk[0], wk[1], wk[2], wk[3]
@@ -630,10 +631,16 @@ def solve(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, x0, wside, max_iter, t
     ndropped = 0
     cond = np.nan
     timed = deadline < np.inf
+    t_last = monotonic() if timed else 0.0
+    longest = 0.0                       # the longest iteration so far (s)
     for it in range(1, max_iter + 1):
-        if timed and monotonic() > deadline:
-            du_out[:] = x
-            return STATUS_DEADLINE, it - 1, cond, np.nan
+        if timed:
+            now = monotonic()
+            longest = max(longest, now - t_last)
+            t_last = now
+            if now + longest > deadline:     # the next iteration would end too late
+                du_out[:] = x
+                return STATUS_DEADLINE, it - 1, cond, np.nan
         if not stage_equations(wside, lo, hi, N, nu, h, kind, val, origin, final):
             du_out[:] = x
             return STATUS_DEPENDENT, it, cond, np.nan

@@ -101,7 +101,7 @@ class QpStatus(enum.IntEnum):
     DEADLINE = 7
     """Stopped at the solve's deadline (``deadline`` of
     :meth:`MultipleShootingQpSolver.solve`): the point satisfies every bound but its KKT
-    conditions are not verified; the controller applies its deadline fallback."""
+    conditions are not verified; ``working`` is the working set it stopped with."""
 
     @property
     def ok(self) -> bool:
@@ -323,8 +323,11 @@ class MultipleShootingQpSolver:
         du = self._du.copy()
         self.stats["iterations"] += its
         if status == active_set.STATUS_DEADLINE:
+            # the point and its working set: the next step's hot start goes on from here
             self.stats["deadline"] += 1
-            return QpSolution(du, QpStatus.DEADLINE, its, cond=cond, path=name)
+            w = self._wside
+            pairs = tuple((int(r), int(w[r])) for r in np.flatnonzero(w))
+            return QpSolution(du, QpStatus.DEADLINE, its, pairs, cond, name)
         if status == active_set.STATUS_NOT_CONVEX:
             self.stats["failed"] += 1
             return QpSolution(None, QpStatus.NOT_CONVEX, its, cond=float("inf"), path=name)

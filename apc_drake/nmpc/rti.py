@@ -354,9 +354,13 @@ class NmpcController:
 
         Deadline: the step's wall-clock time is measured against :attr:`budget`.  With
         ``nmpc.deadline_fallback`` the QP's active-set method is stopped when the clock
-        passes ``(1 - DEADLINE_RESERVE) * budget`` after the step's start (so the step
-        ends in time), and a step stopped so, or over its budget anyway, has its result
-        discarded and the *deadline fallback* applied: the previous solution shifted by one period and
+        passes ``(1 - DEADLINE_RESERVE) * budget`` after the step's start, so that the
+        step ends in time: the step applies the method's last point (it satisfies every
+        bound and costs no more than the point the method started from) and its working
+        set starts the next step's QP, so the work goes on where it stopped; status
+        ``deadline_fallback``, counted in ``deadline_fallbacks``.  A step over its
+        budget for another reason has its late result discarded and the *deadline
+        fallback* applied: the previous solution shifted by one period and
         made feasible from the current state (:func:`feasible_shift`; zero thrust
         rates, which hold the thrusts, before the first solution), status
         ``deadline_fallback``, counted in ``deadline_fallbacks``; the impedance state
@@ -364,13 +368,14 @@ class NmpcController:
         command acts ``min(step time, period)`` after the update (the budget, for a
         fallback: the instant the deadline passes), the previous one until then."""
         t_start = self.clock()
+        # the QP reads the machine's monotonic clock; a clock a test injects decides alone
         deadline = (time.monotonic() + (1.0 - DEADLINE_RESERVE) * self.budget
-                    if self.deadline_fallback else np.inf)
+                    if self.deadline_fallback and self.clock is time.perf_counter else np.inf)
         u, new, info = self._control(m, x_robot, refs, deadline)
         t_step = self.clock() - t_start
         over = t_step > self.budget
         stopped = new.qp_status == int(QpStatus.DEADLINE)
-        if (over or stopped) and self.deadline_fallback \
+        if over and not stopped and self.deadline_fallback \
                 and new.status in (STATUS_OK, STATUS_QP_INACCURATE):
             # (a failed step has applied the shifted previous solution already)
             u, new = self._deadline_fallback(m, new, x_robot)
@@ -451,8 +456,11 @@ class NmpcController:
         if not (res.ok or res.qp_status in (QpStatus.INACCURATE, QpStatus.DEADLINE)):
             Xg[0] = x0
             return self._fallback(m, STATUS_QP_FAILED, res, Xg, Ug, chi, chi_force, steps)
-        status, inaccurate = STATUS_OK, m.inaccurate
-        if not res.ok:
+        status, inaccurate, fallbacks = STATUS_OK, m.inaccurate, m.deadline_fallbacks
+        if res.qp_status == QpStatus.DEADLINE:
+            # the deadline fallback of a QP stopped in time: its last (feasible) point
+            status, fallbacks = STATUS_DEADLINE_FALLBACK, m.deadline_fallbacks + 1
+        elif not res.ok:
             status, inaccurate = STATUS_QP_INACCURATE, m.inaccurate + 1
         u = self._command(res.X, res.U)
         new = NmpcMemory(X=res.X, U=res.U, chi=chi, chi_force=chi_force, working=res.working,
@@ -460,7 +468,7 @@ class NmpcController:
                          qp_iterations=res.qp_iterations, failures=m.failures,
                          inaccurate=inaccurate, consecutive_failures=0, steps=steps,
                          qp_cond=float(res.qp_cond),
-                         deadline_fallbacks=m.deadline_fallbacks)
+                         deadline_fallbacks=fallbacks)
         return u, new, ControlInfo(res.t_linearize, res.t_condense, res.t_solve, res.t_total)
 
     def _command(self, Xs, Us):
