@@ -76,14 +76,15 @@ SOLVER_STATUS_FIELDS = ("status", "qp_status", "qp_iterations", "failures", "ina
                         "qp_cond", "deadline_fallbacks")
 """Entries of the ``solver_status`` port.  ``status``: 0 ok, 1 QP failed (fallback to the
 shifted previous solution), 2 invalid input, 3 inaccurate QP (applied, counted),
-4 over the step's deadline with ``nmpc.deadline_fallback`` (the deadline fallback of
-:meth:`apc_drake.nmpc.rti.NmpcController.control` applied); ``qp_cond``: the condition
+4 the deadline fallback with ``nmpc.deadline_fallback`` (the QP stopped in time, its
+point applied, or the step over its deadline, the shifted previous solution applied:
+:meth:`apc_drake.nmpc.rti.NmpcController.control`); ``qp_cond``: the condition
 number of the step's QP (:class:`apc_drake.nmpc.qp.QpSolution`; nan without a QP);
 ``deadline_fallbacks``: running count of status 4;
 ``qp_status``: the :class:`apc_drake.nmpc.qp.QpStatus` of the step's QP (0 exact
 unconstrained, 1 constrained and KKT-verified, 2 inaccurate, 3 iteration limit,
-4 infeasible, 5 not convex, 6 non-finite; -1 no QP); ``failures`` and ``inaccurate`` are
-running counts.  Solve times are not part of the Context: see
+4 infeasible, 5 not convex, 6 non-finite, 7 stopped at its deadline; -1 no QP);
+``failures`` and ``inaccurate`` are running counts.  Solve times are not part of the Context: see
 :meth:`NmpcSystem.timing_log`."""
 TIMING_FIELDS = ("t", "linearize_ms", "condense_ms", "qp_ms", "total_ms", "step_ms")
 """Columns of :meth:`NmpcSystem.timing_log`: the update time (s), the RTI step's parts and
