@@ -617,7 +617,7 @@ def solve(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, x0, wside, max_iter, t
     the longest so far) would end past ``deadline`` (the clock of :func:`monotonic`;
     ``inf``: none), it stops with its current iterate, which satisfies every bound
     (:data:`STATUS_DEADLINE`)."""
-    N, nx, nu = B.shape[0], B.shape[1], B.shape[2]
+    N, nu = B.shape[0], B.shape[2]
     n = N * nu
     kind, val, origin, final = wk[0], wk[1], wk[2], wk[3]
     du, gu = wk[7], wk[8]

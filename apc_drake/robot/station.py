@@ -49,10 +49,7 @@ from apc_drake.scenarios.build import reference_source
 from apc_drake.scenarios.run import (RunMonitor, RunResult, STATE_COLUMNS, check_scenario,
                                      write_results)
 from apc_drake.scenarios.sources import make_force_source
-from apc_drake.scenarios.station import add_station_plant
-from apc_drake.sensing.ft import make_butterworth, make_ft_sensor
-from apc_drake.sensing.imu import make_imu
-from apc_drake.sensing.mocap import make_mocap
+from apc_drake.scenarios.station import add_sensors, add_station_plant
 
 GUARD_FIELDS = ("accepted", "malformed", "non_finite", "out_of_range", "stale", "future",
                 "replayed", "after_failsafe", "failsafe", "failsafe_time", "last_seq",
@@ -109,20 +106,7 @@ def make_robot_station(scenario: Scenario, meshcat=None):
     builder = DiagramBuilder()
     hx, true_state, true_force, _ = add_station_plant(builder, scenario)
     plant = hx.plant
-    se = scenario.sensors
-    imu = builder.AddNamedSystem("imu", make_imu(se.imu, hx.body,
-                                                 plant.gravity_field().gravity_vector()))
-    builder.Connect(plant.get_body_poses_output_port(), imu.GetInputPort("body_poses"))
-    builder.Connect(plant.get_body_spatial_velocities_output_port(),
-                    imu.GetInputPort("body_spatial_velocities"))
-    builder.Connect(plant.get_body_spatial_accelerations_output_port(),
-                    imu.GetInputPort("body_spatial_accelerations"))
-    mocap = builder.AddNamedSystem("mocap", make_mocap(se.mocap))
-    builder.Connect(plant.get_state_output_port(), mocap.GetInputPort("plant_state"))
-    ft = builder.AddNamedSystem("ft_sensor", make_ft_sensor(se.ft))
-    builder.Connect(hx.ft_wrench.get_output_port(), ft.GetInputPort("wrench"))
-    butter = builder.AddNamedSystem("ft_butterworth", make_butterworth(se.ft))
-    builder.Connect(ft.GetOutputPort("wrench"), butter.get_input_port())
+    imu, mocap, ft, butter = add_sensors(builder, hx, scenario.sensors)
     builder.ExportOutput(butter.get_output_port(), "filtered_wrench")
     builder.ExportOutput(imu.GetOutputPort("measurement"), "imu_measurement")
     builder.ExportOutput(imu.GetOutputPort("bias"), "imu_bias")

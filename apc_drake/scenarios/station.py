@@ -145,6 +145,26 @@ class TrueState(LeafSystem):
                                                        self._o_BE))
 
 
+def add_sensors(builder: DiagramBuilder, hx, sensors):
+    """The IMU, the motion-capture system and the FT sensor with its Butterworth filter,
+    on the outputs of the hexarotor plant ``hx``: ``(imu, mocap, ft, butterworth)``."""
+    plant = hx.plant
+    imu = builder.AddNamedSystem("imu", make_imu(sensors.imu, hx.body,
+                                                 plant.gravity_field().gravity_vector()))
+    builder.Connect(plant.get_body_poses_output_port(), imu.GetInputPort("body_poses"))
+    builder.Connect(plant.get_body_spatial_velocities_output_port(),
+                    imu.GetInputPort("body_spatial_velocities"))
+    builder.Connect(plant.get_body_spatial_accelerations_output_port(),
+                    imu.GetInputPort("body_spatial_accelerations"))
+    mocap = builder.AddNamedSystem("mocap", make_mocap(sensors.mocap))
+    builder.Connect(plant.get_state_output_port(), mocap.GetInputPort("plant_state"))
+    ft = builder.AddNamedSystem("ft_sensor", make_ft_sensor(sensors.ft))
+    builder.Connect(hx.ft_wrench.get_output_port(), ft.GetInputPort("wrench"))
+    butter = builder.AddNamedSystem("ft_butterworth", make_butterworth(sensors.ft))
+    builder.Connect(ft.GetOutputPort("wrench"), butter.get_input_port())
+    return imu, mocap, ft, butter
+
+
 def add_station_plant(builder: DiagramBuilder, scenario: Scenario):
     """What every station has: the plant of ``scenario`` with its rotors and wall, the
     exported inputs ``thrust_rate_command``, ``external_force`` and ``external_torque``,
@@ -201,25 +221,13 @@ def make_hexarotor_station(scenario: Scenario, meshcat=None):
 
     if uses_estimation(scenario):
         se = scenario.sensors
-        imu = builder.AddNamedSystem("imu", make_imu(se.imu, hx.body,
-                                                     plant.gravity_field().gravity_vector()))
-        builder.Connect(plant.get_body_poses_output_port(), imu.GetInputPort("body_poses"))
-        builder.Connect(plant.get_body_spatial_velocities_output_port(),
-                        imu.GetInputPort("body_spatial_velocities"))
-        builder.Connect(plant.get_body_spatial_accelerations_output_port(),
-                        imu.GetInputPort("body_spatial_accelerations"))
-        mocap = builder.AddNamedSystem("mocap", make_mocap(se.mocap))
-        builder.Connect(plant.get_state_output_port(), mocap.GetInputPort("plant_state"))
+        imu, mocap, ft, butter = add_sensors(builder, hx, se)
         ukf = builder.AddNamedSystem("ukf", UkfEstimator(
             se.ukf, se.imu, se.mocap, initial_nominal_state(sim.initial_position,
                                                             sim.initial_yaw_deg),
             robot.tool_offset))
         builder.Connect(imu.GetOutputPort("measurement"), ukf.GetInputPort("imu_measurement"))
         builder.Connect(mocap.GetOutputPort("sample"), ukf.GetInputPort("mocap_sample"))
-        ft = builder.AddNamedSystem("ft_sensor", make_ft_sensor(se.ft))
-        builder.Connect(hx.ft_wrench.get_output_port(), ft.GetInputPort("wrench"))
-        butter = builder.AddNamedSystem("ft_butterworth", make_butterworth(se.ft))
-        builder.Connect(ft.GetOutputPort("wrench"), butter.get_input_port())
         force_path = builder.AddNamedSystem("force_path", ForcePath(se.ft))
         builder.Connect(butter.get_output_port(), force_path.GetInputPort("filtered_wrench"))
         builder.Connect(ukf.GetOutputPort("estimated_state"),
