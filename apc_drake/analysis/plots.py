@@ -102,6 +102,33 @@ def actuator_force_x(signals: dict, robot) -> tuple[np.ndarray, np.ndarray]:
     return st.t[:n], np.einsum("nij,nj->ni", R, f_B)[:, 0]
 
 
+def _base_cell_figure(out_dir, cell_name, curves, ylabels, title, path) -> Path:
+    """One Fig. 4: the base cell (factor 1, zeta = 1) of both controllers, two axes;
+    ``curves(signals) -> (t, y0, y1, ideal0, ideal1)``, the ideal response drawn once
+    (from PAC's run).  Returns the figure's path."""
+    colors = {"pac": "tab:blue", "sota": "tab:red"}
+    labels = {"pac": "PAC", "sota": "SoTA"}
+    fig, ax = subplots(2, 1, figsize=(8, 6), sharex=True)
+    for c in ("pac", "sota"):
+        sig = _load_cell(out_dir, cell_name(c, 1.0, 1.0))
+        if sig is None:
+            continue
+        t, y0, y1, ideal0, ideal1 = curves(sig)
+        ax[0].plot(t, y0, color=colors[c], label=labels[c])
+        ax[1].plot(t, y1, color=colors[c], label=labels[c])
+        if c == "pac":
+            ax[0].plot(t, ideal0, "k--", label="ideal impedance")
+            ax[1].plot(t, ideal1, "k--", label="ideal impedance")
+    ax[0].set_ylabel(ylabels[0])
+    ax[1].set_ylabel(ylabels[1])
+    ax[1].set_xlabel("t (s)")
+    if ax[0].get_legend_handles_labels()[0]:
+        ax[0].legend()
+    fig.suptitle(title)
+    save_figure(fig, path)
+    return path
+
+
 def _error_grids(out_dir, factors, damping_ratios, cell_name, errors_of, which, ylabel,
                  cell_title, title, path, zero_line=False) -> Path:
     """One Fig. 5 grid (a row per inertia or mass factor, a column per damping ratio):
@@ -139,31 +166,19 @@ def plot_sweep_figures(out_dir, base, mass_factors, damping_ratios, cell_name) -
     ``cell_name(controller, mass_factor, damping_ratio)`` names a cell's folder."""
     mass_factors, damping_ratios = tuple(mass_factors), tuple(damping_ratios)
     out_dir = Path(out_dir)
-    written = []
     colors = {"pac": "tab:blue", "sota": "tab:red"}
     labels = {"pac": "PAC", "sota": "SoTA"}
     # Fig. 4: base case mbar = m, zeta = 1
-    fig, ax = subplots(2, 1, figsize=(8, 6), sharex=True)
-    for c in ("pac", "sota"):
-        sig = _load_cell(out_dir, cell_name(c, 1.0, 1.0))
-        if sig is None:
-            continue
+    def translational(sig):
         st, ref, ideal = sig["state"], sig["reference"], sig["ideal_impedance"]
-        ax[0].plot(st.t, st.col("p_WE_x"), color=colors[c], label=labels[c])
-        ax[1].plot(st.t, st.col("v_WE_x"), color=colors[c], label=labels[c])
-        if c == "pac":
-            ax[0].plot(st.t, ref.data[:len(st.t), REF.p.start] + ideal.col("delta_x")[:len(st.t)],
-                       "k--", label="ideal impedance")
-            ax[1].plot(st.t, ref.data[:len(st.t), REF.v.start]
-                       + ideal.col("delta_dot_x")[:len(st.t)], "k--", label="ideal impedance")
-    ax[0].set_ylabel("$p_x$ (m)")
-    ax[1].set_ylabel(r"$\dot p_x$ (m/s)")
-    ax[1].set_xlabel("t (s)")
-    if ax[0].get_legend_handles_labels()[0]:
-        ax[0].legend()
-    fig.suptitle(r"Fig. 4: free-flight pulse, $\bar m = m$, $\zeta = 1$")
-    save_figure(fig, out_dir / "fig4_base.png")
-    written.append(out_dir / "fig4_base.png")
+        n = min(len(st.t), len(ref.t), len(ideal.t))
+        return (st.t[:n], st.col("p_WE_x")[:n], st.col("v_WE_x")[:n],
+                ref.data[:n, REF.p.start] + ideal.col("delta_x")[:n],
+                ref.data[:n, REF.v.start] + ideal.col("delta_dot_x")[:n])
+
+    written = [_base_cell_figure(
+        out_dir, cell_name, translational, ("$p_x$ (m)", r"$\dot p_x$ (m/s)"),
+        r"Fig. 4: free-flight pulse, $\bar m = m$, $\zeta = 1$", out_dir / "fig4_base.png")]
     # Fig. 5: grids
     for k, (which, title) in enumerate((("e_p", "$e_p$ (m)"), ("e_v", "$e_v$ (m/s)"))):
         written.append(_error_grids(
@@ -205,31 +220,20 @@ def plot_rotational_sweep_figures(out_dir, inertia_factors, damping_ratios,
     from apc_drake.hexarotor.rotation import quat_conjugate, quat_log, quat_multiply
 
     out_dir = Path(out_dir)
-    written = []
-    colors = {"pac": "tab:blue", "sota": "tab:red"}
-    labels = {"pac": "PAC", "sota": "SoTA"}
-    fig, ax = subplots(2, 1, figsize=(8, 6), sharex=True)
-    for c in ("pac", "sota"):
-        sig = _load_cell(out_dir, cell_name(c, 1.0, 1.0))
-        if sig is None:
-            continue
+
+    def base(sig):
         st, ref, ideal = sig["state"], sig["reference"], sig["ideal_rotational_impedance"]
         n = min(len(st.t), len(ideal.t))
         q = np.column_stack([st.col(k)[:n] for k in ("q_w", "q_x", "q_y", "q_z")])
         rot = quat_log(quat_multiply(quat_conjugate(ref.data[:n, REF.q]), q))
-        ax[0].plot(st.t[:n], rot[:, 0], color=colors[c], label=labels[c])
-        ax[1].plot(st.t[:n], st.col("w_x")[:n], color=colors[c], label=labels[c])
-        if c == "pac":
-            ax[0].plot(st.t[:n], ideal.col("theta_x")[:n], "k--", label="ideal impedance")
-            ax[1].plot(st.t[:n], ideal.col("theta_dot_x")[:n], "k--", label="ideal impedance")
-    ax[0].set_ylabel(r"rotation about $x_E$ (rad)")
-    ax[1].set_ylabel(r"$\omega_x$ (rad/s)")
-    ax[1].set_xlabel("t (s)")
-    if ax[0].get_legend_handles_labels()[0]:
-        ax[0].legend()
-    fig.suptitle(r"Fig. 4 (rotational): torque pulse, $\bar J$ = base, $\zeta = 1$")
-    save_figure(fig, out_dir / "fig4_rot_base.png")
-    written.append(out_dir / "fig4_rot_base.png")
+        return (st.t[:n], rot[:, 0], st.col("w_x")[:n], ideal.col("theta_x")[:n],
+                ideal.col("theta_dot_x")[:n])
+
+    written = [_base_cell_figure(
+        out_dir, cell_name, base, (r"rotation about $x_E$ (rad)", r"$\omega_x$ (rad/s)"),
+        r"Fig. 4 (rotational): torque pulse, $\bar J$ = base, $\zeta = 1$",
+        out_dir / "fig4_rot_base.png")]
+
     def rotational(sig):
         errors = rotational_errors(sig)
         if errors is None:
