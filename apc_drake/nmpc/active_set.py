@@ -406,12 +406,19 @@ def eqp(A, B, gap, e0, Q, q, U, rho, h, g0, cg, kind, val, K, kff, dx, du, gu, P
                     At[a, g0 + i] -= Bk[a, i] / h
                 K[k, i, g0 + i] = -1.0 / h
                 kff[k, i] = d
-        # dense products (BLAS): PA = P At, Pg = P gt + p, then the new cost-to-go
-        # P <- Qt + At' PA - Rux' Ruu^-1 Rux, p <- qt + At' Pg - Rux' Ruu^-1 ru
-        PA = P @ At
-        Pg = P @ gt + p
-        Pn = Q[k] + At.T @ PA
-        pn = q[k] + At.T @ Pg
+        # dense products (BLAS), two for the stage: with M = [At, B_free, gt],
+        # Y = P M (its last column + p) and Z = M' Y hold At' P At, At' (P gt + p),
+        # Rux = B_free' P At, Ruu = B_free' P B_free and B_free' (P gt + p)
+        M = np.empty((nx, nx + nf + 1))
+        M[:, :nx] = At
+        for s in range(nf):
+            M[:, nx + s] = Bk[:, free[s]]
+        M[:, nx + nf] = gt
+        Y = P @ M
+        Y[:, nx + nf] += p
+        Z = M.T @ Y
+        Pn = Q[k] + Z[:nx, :nx]
+        pn = q[k] + Z[:nx, nx + nf]
         for i in range(nu):
             if kind[k, i] == THRUST:
                 gi = g0 + i
@@ -419,16 +426,16 @@ def eqp(A, B, gap, e0, Q, q, U, rho, h, g0, cg, kind, val, K, kff, dx, du, gu, P
                 pn[gi] -= rho / h * (U[k, i] + kff[k, i])
         condk[k] = 1.0
         if nf > 0:
-            Bf = np.empty((nx, nf))
+            Ruu = np.empty((nf, nf))
+            Rux = np.empty((nf, nx))
+            ru = np.empty(nf)
             for s in range(nf):
-                Bf[:, s] = Bk[:, free[s]]
-            PB = P @ Bf
-            Ruu = Bf.T @ PB
-            Rux = PB.T @ At
-            ru = Bf.T @ Pg
-            for s in range(nf):
+                for t in range(nf):
+                    Ruu[s, t] = Z[nx + s, nx + t]
                 Ruu[s, s] += rho
-                ru[s] += rho * U[k, free[s]]
+                for b in range(nx):
+                    Rux[s, b] = Z[nx + s, b]
+                ru[s] = Z[nx + s, nx + nf] + rho * U[k, free[s]]
             if not _cholesky(Ruu, nf, L):
                 return False, np.inf
             condk[k] = _cond1(Ruu, L, nf, tmp)
