@@ -218,6 +218,15 @@ def generate(model: ModelDefinition, rows=None) -> str:
 
 _TEMPLATE = '''
 @njit(cache=True, error_model="numpy")
+def _copy2(src, dst):
+    """dst[:, :] = src, as loops: numba's slice assignment from an array compiles its
+    shape-mismatch error message (string formatting), seconds of compile time."""
+    for i in range(src.shape[0]):
+        for j in range(src.shape[1]):
+            dst[i, j] = src[i, j]
+
+
+@njit(cache=True, error_model="numpy")
 def _sparse_product(A, S, c, out):
     """out += c * A @ S over the structural nonzeros of A (A_ROWS, A_COLS)."""
     m = S.shape[1]
@@ -228,11 +237,37 @@ def _sparse_product(A, S, c, out):
             out[i, j] += v * S[A_COLS[e], j]
 
 
-@njit(cache=True, error_model="numpy")
+def _writable(a):
+    """``a`` itself, or a copy where it is read-only: a read-only array is another numba
+    type, and every kernel (with the generated functions it calls) would be compiled
+    once more for it."""
+    return a if a.flags.writeable else a.copy()
+
+
 def rk4_steps(Xs, Us, h, p, jac, Xn, Ax, Bu):
     """One RK4 step (input held) per row of Xs (n, NX), Us (n, NU) into Xn, and with
     ``jac`` its sensitivities Ax (n, NX, NX) = dXn/dx and Bu (n, NX, NU) = dXn/du; the
     quaternion block (if any) renormalized, with its derivative."""
+    _rk4_steps(_writable(Xs), _writable(Us), float(h), _writable(p), bool(jac), Xn, Ax, Bu)
+
+
+def rollout(x0, Us, h, p, Xs):
+    """The state rolled out from ``x0`` under the inputs ``Us`` (N, NU), one
+    :func:`rk4_steps` step per row: fills ``Xs`` (N+1, NX)."""
+    _rollout(_writable(x0), _writable(Us), float(h), _writable(p), Xs)
+
+
+def residuals(Xs, refs, p, r, C):
+    """The residual of every node into r (n, NR) and dr/dx into C (n, NR, NX); entries
+    off the generated rows and the structural nonzeros are left as they are (zero them
+    once)."""
+    _residuals(_writable(Xs), _writable(refs), _writable(p), r, C)
+
+
+# The kernels: one numba signature each (the wrappers above pass writable C arrays,
+# floats and a bool), so that the generated functions are compiled once.
+@njit(cache=True, error_model="numpy")
+def _rk4_steps(Xs, Us, h, p, jac, Xn, Ax, Bu):
     n = Xs.shape[0]
     k1 = np.empty(NX)
     k2 = np.empty(NX)
@@ -256,27 +291,27 @@ def rk4_steps(Xs, Us, h, p, jac, Xn, Ax, Bu):
         u = Us[k]
         if jac:
             dynamics_jacobian(x, u, p, k1, A, B)
-            S1[:, :] = A
-            T1[:, :] = B
+            _copy2(A, S1)
+            _copy2(B, T1)
             for i in range(NX):
                 xs[i] = x[i] + 0.5 * h * k1[i]
             dynamics_jacobian(xs, u, p, k2, A, B)
-            S2[:, :] = A
-            T2[:, :] = B
+            _copy2(A, S2)
+            _copy2(B, T2)
             _sparse_product(A, S1, 0.5 * h, S2)
             _sparse_product(A, T1, 0.5 * h, T2)
             for i in range(NX):
                 xs[i] = x[i] + 0.5 * h * k2[i]
             dynamics_jacobian(xs, u, p, k3, A, B)
-            S3[:, :] = A
-            T3[:, :] = B
+            _copy2(A, S3)
+            _copy2(B, T3)
             _sparse_product(A, S2, 0.5 * h, S3)
             _sparse_product(A, T2, 0.5 * h, T3)
             for i in range(NX):
                 xs[i] = x[i] + h * k3[i]
             dynamics_jacobian(xs, u, p, k4, A, B)
-            S4[:, :] = A
-            T4[:, :] = B
+            _copy2(A, S4)
+            _copy2(B, T4)
             _sparse_product(A, S3, h, S4)
             _sparse_product(A, T3, h, T4)
         else:       # (one generated function: its Jacobian entries are cheap)
@@ -330,20 +365,18 @@ def rk4_steps(Xs, Us, h, p, jac, Xn, Ax, Bu):
 
 
 @njit(cache=True, error_model="numpy")
-def rollout(x0, Us, h, p, Xs):
-    """The state rolled out from ``x0`` under the inputs ``Us`` (N, NU), one
-    :func:`rk4_steps` step per row: fills ``Xs`` (N+1, NX)."""
+def _rollout(x0, Us, h, p, Xs):
     unused = np.empty((1, 1, 1))
-    Xs[0] = x0
+    no_jacobian = Us.shape[0] < 0       # False, but not a literal: _rk4_steps's own type
+    for i in range(x0.shape[0]):
+        Xs[0, i] = x0[i]
     for k in range(Us.shape[0]):
-        rk4_steps(Xs[k:k + 1], Us[k:k + 1], h, p, False, Xs[k + 1:k + 2], unused, unused)
+        _rk4_steps(Xs[k:k + 1], Us[k:k + 1], h, p, no_jacobian, Xs[k + 1:k + 2], unused,
+                   unused)
 
 
 @njit(cache=True, error_model="numpy")
-def residuals(Xs, refs, p, r, C):
-    """The residual of every node into r (n, NR) and dr/dx into C (n, NR, NX); entries
-    off the generated rows and the structural nonzeros are left as they are (zero them
-    once)."""
+def _residuals(Xs, refs, p, r, C):
     for k in range(Xs.shape[0]):
         residual_jacobian(Xs[k], refs[k], p, r[k], C[k])
 

@@ -105,8 +105,17 @@ def forward_update(A, B, Fx, Xg, Ug, e0, du, q0, Xn, Un):
             Un[k, j] = Ug[k, j] + du[k * nu + j]
 
 
-@njit(cache=True, error_model="numpy")
 def shift_into(Xs, Us, a, stepped, q0, Xsh, Ush):
+    """The warm start shifted by the fraction ``a`` of one interval (the kernel
+    :func:`_shift_into`); read-only inputs (the controller's memory) are copied, so the
+    kernel has one numba signature."""
+    _shift_into(Xs if Xs.flags.writeable else Xs.copy(),
+                Us if Us.flags.writeable else Us.copy(), float(a),
+                stepped if stepped.flags.writeable else stepped.copy(), int(q0), Xsh, Ush)
+
+
+@njit(cache=True, error_model="numpy")
+def _shift_into(Xs, Us, a, stepped, q0, Xsh, Ush):
     """The warm start advanced by a fraction ``a`` (< 1) of a shooting interval: every
     node moves toward the next one, the last toward ``stepped`` (its one step of the
     prediction model, last input held), the quaternion (columns q0..q0+3)

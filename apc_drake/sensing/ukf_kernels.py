@@ -66,7 +66,8 @@ def _retract(x, d, out, tmp4a, tmp4b):
     _qexp(d[6:9], tmp4a)
     _qmul(x[6:10], tmp4a, tmp4b)
     _normalize4(tmp4b)
-    out[6:10] = tmp4b
+    for i in range(4):
+        out[6 + i] = tmp4b[i]
     for i in range(6):
         out[10 + i] = x[10 + i] + d[9 + i]
 
@@ -111,8 +112,10 @@ def imu_step(x, gyro, accel, dt, out):
     qn = np.empty(4)
     _qmul(x[6:10], e, qn)
     _normalize4(qn)
-    out[6:10] = qn
-    out[10:16] = x[10:16]
+    for i in range(4):
+        out[6 + i] = qn[i]
+    for i in range(10, 16):
+        out[i] = x[i]
 
 
 @njit(cache=True, error_model="numpy")
@@ -141,7 +144,8 @@ def _sigma_points(x, P, scale):
     L = np.zeros((n, n))
     _cholesky(P, L)
     Xs = np.empty((2 * n + 1, 16))
-    Xs[0] = x
+    for i in range(16):
+        Xs[0, i] = x[i]
     d = np.empty(n)
     t4a = np.empty(4)
     t4b = np.empty(4)
@@ -150,11 +154,13 @@ def _sigma_points(x, P, scale):
         for i in range(n):
             d[i] = scale * L[i, j]
         _retract(x, d, row, t4a, t4b)
-        Xs[1 + j] = row
+        for i in range(16):
+            Xs[1 + j, i] = row[i]
         for i in range(n):
             d[i] = -d[i]
         _retract(x, d, row, t4a, t4b)
-        Xs[1 + n + j] = row
+        for i in range(16):
+            Xs[1 + n + j, i] = row[i]
     return Xs
 
 
@@ -168,14 +174,16 @@ def ukf_predict(x, P, gyro, accel, dt, wm, wc, scale, q_rates):
     row = np.empty(16)
     for k in range(m):
         imu_step(Xs[k], gyro, accel, dt, row)
-        Ys[k] = row
+        for i in range(16):
+            Ys[k, i] = row[i]
     D = np.empty((m, n))
     t4a = np.empty(4)
     t4b = np.empty(4)
     dk = np.empty(n)
     for k in range(m):
         _local(Ys[0], Ys[k], dk, t4a, t4b)
-        D[k] = dk
+        for i in range(n):
+            D[k, i] = dk[i]
     mean = np.zeros(n)
     for k in range(m):
         for i in range(n):
@@ -217,7 +225,8 @@ def ukf_update(x, P, p_meas, q_meas, wm, wc, scale, R_meas, gate):
     Z = np.empty((m, 6))
     t4 = np.empty(4)
     for k in range(m):
-        Z[k, 0:3] = Xs[k, 0:3]
+        for i in range(3):
+            Z[k, i] = Xs[k, i]
         _qmul(conj, Xs[k, 6:10], t4)
         _qlog(t4, Z[k, 3:6])
     z_mean = np.zeros(6)
@@ -227,8 +236,10 @@ def ukf_update(x, P, p_meas, q_meas, wm, wc, scale, R_meas, gate):
     S = R_meas.copy()
     C = np.zeros((n, 6))
     # sigma offsets in the error space: 0, +scale L[:, j], -scale L[:, j]
+    dz = np.empty(6)
     for k in range(m):
-        dz = Z[k] - z_mean
+        for i in range(6):
+            dz[i] = Z[k, i] - z_mean[i]
         for i in range(6):
             for j in range(6):
                 S[i, j] += wc[k] * dz[i] * dz[j]
@@ -258,21 +269,84 @@ def ukf_update(x, P, p_meas, q_meas, wm, wc, scale, R_meas, gate):
     for i in range(6):
         if not np.isfinite(nu[i]):
             return x, P, -1
-    Sinv = np.linalg.inv(S)
+    Sinv = np.empty((6, 6))
+    if not _inverse(S, Sinv):
+        return x, P, -1
     d2 = 0.0
     for i in range(6):
         for j in range(6):
             d2 += nu[i] * Sinv[i, j] * nu[j]
     if not (d2 <= gate):
         return x, P, 0
-    K = C @ Sinv
-    dx = K @ nu
+    # K = C S^-1, dx = K nu, P - K S K' symmetrized (loops: numba's @ and np.linalg
+    # compile for seconds, for 6x6 blocks)
+    K = np.zeros((n, 6))
+    dx = np.zeros(n)
+    for i in range(n):
+        for c in range(6):
+            acc = 0.0
+            for l in range(6):
+                acc += C[i, l] * Sinv[l, c]
+            K[i, c] = acc
+        for c in range(6):
+            dx[i] += K[i, c] * nu[c]
     x_new = np.empty(16)
     t4b = np.empty(4)
     _retract(x, dx, x_new, t4, t4b)
-    P_new = P - K @ S @ K.T
-    P_new = 0.5 * (P_new + P_new.T)
+    KS = np.zeros((n, 6))
+    for i in range(n):
+        for c in range(6):
+            acc = 0.0
+            for l in range(6):
+                acc += K[i, l] * S[l, c]
+            KS[i, c] = acc
+    P_new = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            acc = 0.0
+            for c in range(6):
+                acc += KS[i, c] * K[j, c]
+            P_new[i, j] = P[i, j] - acc
+    for i in range(n):
+        for j in range(i + 1, n):
+            v = 0.5 * (P_new[i, j] + P_new[j, i])
+            P_new[i, j] = v
+            P_new[j, i] = v
     return x_new, P_new, 1
+
+
+@njit(cache=True, error_model="numpy")
+def _inverse(S, out):
+    """The inverse of the small square matrix S into out (Gauss-Jordan, partial
+    pivoting); False if S is singular."""
+    n = S.shape[0]
+    W = S.copy()
+    for i in range(n):
+        for j in range(n):
+            out[i, j] = 1.0 if i == j else 0.0
+    for c in range(n):
+        p = c
+        for i in range(c + 1, n):
+            if abs(W[i, c]) > abs(W[p, c]):
+                p = i
+        if W[p, c] == 0.0:
+            return False
+        if p != c:
+            for j in range(n):
+                W[c, j], W[p, j] = W[p, j], W[c, j]
+                out[c, j], out[p, j] = out[p, j], out[c, j]
+        inv = 1.0 / W[c, c]
+        for j in range(n):
+            W[c, j] *= inv
+            out[c, j] *= inv
+        for i in range(n):
+            if i != c:
+                f = W[i, c]
+                if f != 0.0:
+                    for j in range(n):
+                        W[i, j] -= f * W[c, j]
+                        out[i, j] -= f * out[c, j]
+    return True
 
 
 def warm_up() -> None:
@@ -336,12 +410,16 @@ def ukf_tick(s, t, sample, mocap, wm, wc, scale, q_rates, q_outage, R_meas, gate
             if not np.isfinite(sample[i]):
                 finite = False
         if finite:
-            held[:] = sample
+            for i in range(6):
+                held[i] = sample[i]
             stale = False
         else:
             out[250] += 1.0
             stale = True
-    q = q_rates + q_outage if stale else q_rates
+    q = q_rates.copy()
+    if stale:
+        for i in range(q.shape[0]):
+            q[i] += q_outage[i]
     new_mocap = mocap[0] > 0.5 and mocap[1] > t_mocap
     if new_mocap:
         t_m = mocap[1]
@@ -392,11 +470,15 @@ def ukf_tick(s, t, sample, mocap, wm, wc, scale, q_rates, q_outage, R_meas, gate
         x = s[0:16].copy()
         P = s[16:241].copy().reshape(15, 15)
         out[257] = -np.inf
-    out[0:16] = x
-    out[16:241] = P.ravel()
+    for i in range(16):
+        out[i] = x[i]
+    for i in range(15):
+        for j in range(15):
+            out[16 + 15 * i + j] = P[i, j]
     out[241] = t_filter
     out[242] = t_mocap
-    out[243:249] = held
+    for i in range(6):
+        out[243 + i] = held[i]
     out[256] = 1.0 if stale else 0.0
     out[255] = 1.0 if (stale or t - out[257] > degraded_after) else 0.0
     return out
@@ -412,7 +494,9 @@ def estimate_at(s, t, o_BE, out):
     x = np.empty(16)
     dt = t - s[241]
     if dt > 0.0:
-        imu_step(s[0:16], s[243:246], s[246:249], dt, x)
+        # copies: ``s`` is the estimator's read-only Context state, and read-only slices
+        # would compile imu_step (and _qmul) once more for that type
+        imu_step(s[0:16].copy(), s[243:246].copy(), s[246:249].copy(), dt, x)
     else:
         for i in range(16):
             x[i] = s[i]
