@@ -39,6 +39,7 @@ def _add_scenario_args(p):
 
 
 def cmd_run(args) -> int:
+    threads.start_warm_ups()    # a first run: the QP solver compiles while Drake loads
     from apc_drake.scenarios.run import run
 
     scenario = _load(args)

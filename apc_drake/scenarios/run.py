@@ -163,62 +163,6 @@ AIRFRAME_RADIUS = 0.22
 hub box of ``models/hexarotor.sdf`` (0.3 x 0.3 m, half-diagonal 0.212 m) with a margin."""
 
 
-def _cache_is_cold(module) -> bool:
-    """True when numba's on-disk cache has no machine code for some compiled kernel of
-    ``module`` (read from its cache indexes: milliseconds).  False when it cannot tell
-    (no cache, a numba whose internals differ)."""
-    import numba
-
-    try:
-        return any(not obj._cache._cache_file._load_index() for obj in vars(module).values()
-                   if isinstance(obj, numba.core.registry.CPUDispatcher)
-                   and obj.__module__ == module.__name__)
-    except Exception:               # noqa: BLE001 (only a heuristic)
-        return False
-
-
-HELPER_WARM_UPS = ("apc_drake.nmpc.qp",)
-"""Modules whose ``warm_up()`` a first run (cold numba cache) runs in a helper process,
-in parallel with the rest of :func:`warm_up`: the QP solver's kernels take the longest
-to compile, and depend on nothing else (numba's cache is shared through its folder)."""
-
-
-@contextlib.contextmanager
-def _helpers(modules):
-    """Start one process per cold module of ``modules`` compiling it into numba's cache
-    (a machine with one core: none); yields, then waits for them.  A helper that fails
-    costs nothing but time: the warm-up that follows compiles what is still missing."""
-    import importlib
-    import os
-    import subprocess
-
-    cold = [m for m in modules if _cache_is_cold(importlib.import_module(m))]
-    procs = []
-    if cold and (os.cpu_count() or 1) > 1:
-        for name in cold:
-            code = ("from apc_drake import threads; threads.configure_environment(); "
-                    f"import {name} as m; m.warm_up()")
-            try:
-                procs.append(subprocess.Popen([sys.executable, "-c", code],
-                                              stdin=subprocess.DEVNULL,
-                                              stdout=subprocess.DEVNULL,
-                                              stderr=subprocess.DEVNULL))
-            except OSError:
-                pass
-    try:
-        yield
-        for proc in procs:
-            try:
-                proc.wait(timeout=900)
-            except subprocess.TimeoutExpired:
-                pass
-    finally:                        # interrupted, failed or hung: no helper outlives this
-        for proc in procs:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
-
-
 def warm_up(nmpc: NmpcConfig | None = None, controllers=("pac", "sota")) -> None:
     """Compile (or load from numba's cache) every compiled kernel before a run, for every
     signature the loop uses: the kernels' own warm-ups, then a few steps of the NMPCs of
@@ -227,11 +171,16 @@ def warm_up(nmpc: NmpcConfig | None = None, controllers=("pac", "sota")) -> None
     run (``tests/test_compile.py`` checks that a run compiles nothing after this).
 
     On a first run (numba's cache cold) the QP solver compiles in a helper process
-    (:data:`HELPER_WARM_UPS`) while this one compiles the rest, then loads it."""
-    with _helpers(HELPER_WARM_UPS):
+    (:func:`apc_drake.threads.start_warm_ups`, started here unless ``apc run`` already
+    started it) while this one compiles the rest, then loads it from the cache."""
+    threads.start_warm_ups()
+    try:
         condensing.warm_up()
         ukf_kernels.warm_up()
         _warm_up_models(nmpc, controllers)
+        threads.join_warm_ups()
+    finally:
+        threads.stop_warm_ups()
     qp_module.warm_up()
     _warm_up_loop(nmpc, controllers)
 
