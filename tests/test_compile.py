@@ -60,3 +60,77 @@ def test_the_check_sees_a_new_signature():
     after = _signatures()
     assert after["apc_drake.sensing.ukf_kernels.imu_step"] != before[
         "apc_drake.sensing.ukf_kernels.imu_step"]
+
+
+def test_each_kernel_is_compiled_once_in_a_run():
+    """At most one numba signature per kernel of the condensing, the UKF and the generated
+    model after a run's warm-up (in a fresh process): a second signature compiles the kernel,
+    and the generated functions it calls, once more (seconds each on a first run)."""
+    import json
+    import subprocess
+    import sys
+
+    code = """
+import json, numba
+from apc_drake import threads
+threads.configure_environment()
+from apc_drake.nmpc import codegen, condensing
+from apc_drake.scenarios.run import warm_up
+from apc_drake.sensing import ukf_kernels
+warm_up(controllers=("pac",))
+counts = {}
+for module in (condensing, ukf_kernels, *codegen.loaded_modules()):
+    for name, obj in vars(module).items():
+        if isinstance(obj, numba.core.registry.CPUDispatcher):
+            counts[module.__name__.split("_")[-1] + "." + name] = len(obj.signatures)
+print(json.dumps(counts))
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, timeout=1200)
+    counts = json.loads(out.stdout.strip().splitlines()[-1])
+    assert len(counts) >= 20
+    # (0: a kernel only called by others, which were loaded from numba's cache whole)
+    assert {k: v for k, v in counts.items() if v > 1} == {}
+
+
+PROBE = '''
+from numba import njit
+
+
+@njit(cache=True)
+def twice(x):
+    return 2.0 * x
+
+
+def warm_up():
+    twice(1.0)
+'''
+
+
+def test_a_cold_cache_compiles_in_a_helper_process(tmp_path, monkeypatch):
+    """threads.start_warm_ups: a module whose numba cache is cold is warmed up in a
+    helper process, and this process then loads its kernels from the cache."""
+    import os
+
+    from apc_drake import threads
+
+    (tmp_path / "apc_warm_up_probe.py").write_text(PROBE)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(
+        [str(tmp_path)] + [p for p in [os.environ.get("PYTHONPATH")] if p]))
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    import apc_warm_up_probe as probe
+
+    assert threads.cache_is_cold(probe)
+    threads.start_warm_ups(("apc_warm_up_probe",))
+    assert "apc_warm_up_probe" in threads._helpers
+    threads.join_warm_ups(timeout=300)
+    assert threads._helpers["apc_warm_up_probe"].returncode == 0
+    threads.stop_warm_ups()
+    assert not threads._helpers
+    assert not threads.cache_is_cold(probe)
+    probe.warm_up()
+    assert sum(probe.twice.stats.cache_hits.values()) == 1
+    assert not probe.twice.stats.cache_misses
+    threads.start_warm_ups(("apc_warm_up_probe",))       # warm: no helper
+    assert not threads._helpers
