@@ -7,7 +7,10 @@ Runs ``apc run SCENARIO --out TMP`` in a child process with ``APC_DRAKE_CACHE`` 
 ``NUMBA_CACHE_DIR`` pointing to empty folders (``--warm``: the same folders again, after
 a first run filled them).  The child marks the moment the simulator starts (the run's
 ``threads.limited()`` block, entered right before ``Simulator.Initialize``) on stderr.
-The numbers depend on the machine's load: ``uptime`` is printed with them.
+The numbers depend on the machine's load: the load averages are printed with them, and
+the CPU time (which includes the compile helper's, apc_drake.threads.start_warm_ups) is
+the less sensitive number.  The child runs in this repository's folder, so it imports
+this checkout's ``apc_drake`` (the current directory comes first on ``sys.path``).
 """
 
 from __future__ import annotations
