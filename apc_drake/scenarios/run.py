@@ -168,10 +168,32 @@ def warm_up(nmpc: NmpcConfig | None = None, controllers=("pac", "sota")) -> None
     signature the loop uses: the kernels' own warm-ups, then a few steps of the NMPCs of
     ``controllers`` (their prediction models generated for the weights of ``nmpc``;
     unconstrained and constrained QPs) and of the UKF through the same code paths as a
-    run (``tests/test_compile.py`` checks that a run compiles nothing after this)."""
-    condensing.warm_up()
+    run (``tests/test_compile.py`` checks that a run compiles nothing after this).
+
+    On a first run (numba's cache cold) the QP solver compiles in a helper process
+    (:func:`apc_drake.threads.start_warm_ups`, started here unless ``apc run`` already
+    started it) while this one compiles the rest, then loads it from the cache."""
+    threads.start_warm_ups()
+    try:
+        condensing.warm_up()
+        ukf_kernels.warm_up()
+        _warm_up_models(nmpc, controllers)
+        threads.join_warm_ups()
+    finally:
+        threads.stop_warm_ups()
     qp_module.warm_up()
-    ukf_kernels.warm_up()
+    _warm_up_loop(nmpc, controllers)
+
+
+def _warm_up_models(nmpc, controllers):
+    robot = RobotConfig()
+    nmpc = dc.replace(nmpc or NmpcConfig(), deadline_fallback=False, solve_time_as_delay=False,
+                      step_budget=None)
+    for use_impedance in sorted({kind == "pac" for kind in controllers}, reverse=True):
+        OcpModel(robot, nmpc, ImpedanceConfig(), use_impedance).model.warm_up()
+
+
+def _warm_up_loop(nmpc, controllers):
     robot = RobotConfig()
     model = RobotModel.from_config(robot)
     # the generated prediction models of these weights (their residual rows)
