@@ -93,6 +93,23 @@ FREE, RATE, THRUST = 0, 1, 2
 
 
 # ---------------------------------------------------------------------------- helpers
+# (element loops instead of slice assignment: numba compiles the error formatting of a
+# slice assignment's shape check for each shape, seconds per process on a cold cache)
+@njit(cache=True, error_model="numpy")
+def _copy1(dst, src):
+    """dst[:] = src for 1-D arrays."""
+    for i in range(src.shape[0]):
+        dst[i] = src[i]
+
+
+@njit(cache=True, error_model="numpy")
+def _copy2(dst, src):
+    """dst[:, :] = src for 2-D arrays."""
+    for i in range(src.shape[0]):
+        for j in range(src.shape[1]):
+            dst[i, j] = src[i, j]
+
+
 @njit(cache=True, error_model="numpy")
 def a_times(x, N, nu, h, out):
     """out = [A_t; I] x: the thrust rows (cumulative sums per rotor), then x."""
@@ -192,7 +209,7 @@ def free_thrust(A, gap, e0, g0, nu, cg):
                 if v != 0.0:
                     acc += v * c[b]
             cn[a] = acc
-        c[:] = cn
+        _copy1(c, cn)
         for i in range(nu):
             cg[k + 1, i] = c[g0 + i]
 
@@ -373,8 +390,8 @@ def eqp(A, B, gap, e0, Q, q, U, rho, h, g0, cg, kind, val, K, kff, dx, du, gu, P
     N, nx, nu = B.shape[0], B.shape[1], B.shape[2]
     if kstart >= N - 1:
         kstart = N - 1
-        Pall[N] = Q[N]
-        pall[N] = q[N]
+        _copy2(Pall[N], Q[N])
+        _copy1(pall[N], q[N])
     P = Pall[kstart + 1].copy()
     p = pall[kstart + 1].copy()
     At = np.empty((nx, nx))
@@ -385,8 +402,8 @@ def eqp(A, B, gap, e0, Q, q, U, rho, h, g0, cg, kind, val, K, kff, dx, du, gu, P
     for k in range(kstart, -1, -1):
         Bk = B[k]
         # the stage with its fixed components substituted
-        At[:, :] = A[k]
-        gt[:] = gap[k]
+        _copy2(At, A[k])
+        _copy1(gt, gap[k])
         nf = 0
         for i in range(nu):
             K[k, i, :] = 0.0
@@ -410,10 +427,12 @@ def eqp(A, B, gap, e0, Q, q, U, rho, h, g0, cg, kind, val, K, kff, dx, du, gu, P
         # Y = P M (its last column + p) and Z = M' Y hold At' P At, At' (P gt + p),
         # Rux = B_free' P At, Ruu = B_free' P B_free and B_free' (P gt + p)
         M = np.empty((nx, nx + nf + 1))
-        M[:, :nx] = At
-        for s in range(nf):
-            M[:, nx + s] = Bk[:, free[s]]
-        M[:, nx + nf] = gt
+        for a in range(nx):
+            for b in range(nx):
+                M[a, b] = At[a, b]
+            for s in range(nf):
+                M[a, nx + s] = Bk[a, free[s]]
+            M[a, nx + nf] = gt[a]
         Y = P @ M
         Y[:, nx + nf] += p
         Z = M.T @ Y
@@ -454,7 +473,7 @@ def eqp(A, B, gap, e0, Q, q, U, rho, h, g0, cg, kind, val, K, kff, dx, du, gu, P
             for s in range(nf):
                 kf[s] = -tmp[s]
                 kff[k, free[s]] = kf[s]
-                K[k, free[s], :] = Kf[s]
+                _copy1(K[k, free[s]], Kf[s])
             Pn += Rux.T @ Kf
             pn += Rux.T @ kf
         for a in range(nx):
@@ -463,9 +482,9 @@ def eqp(A, B, gap, e0, Q, q, U, rho, h, g0, cg, kind, val, K, kff, dx, du, gu, P
                 P[a, b] = v
                 P[b, a] = v
             P[a, a] = Pn[a, a]
-        p[:] = pn
-        Pall[k] = P
-        pall[k] = p
+        _copy1(p, pn)
+        _copy2(Pall[k], P)
+        _copy1(pall[k], p)
     # forward: the original dynamics with the stage feedback
     for a in range(nx):
         dx[0, a] = e0[a]
@@ -517,7 +536,7 @@ def eqp(A, B, gap, e0, Q, q, U, rho, h, g0, cg, kind, val, K, kff, dx, du, gu, P
                     v = A[k, b, a]
                     if v != 0.0:
                         lam_n[a] += v * lb
-        lam[:] = lam_n
+        _copy1(lam, lam_n)
     cond = 1.0
     for k in range(N):
         cond = max(cond, condk[k])
@@ -606,8 +625,8 @@ def _subproblem(A, B, gap, e0, Q, q, U, rho, h, g0, cg, wk):
     ok, cond = eqp(A, B, gap, e0, Q, q, U, rho, h, g0, cg, kind, val, K, kff, dx, du, gu,
                    Pall, pall, condk, kstart)
     if ok:
-        prev_kind[:, :] = kind
-        prev_val[:, :] = val
+        _copy2(prev_kind, kind)
+        _copy2(prev_val, val)
     else:
         prev_kind[:, :] = -1
     return ok, cond
@@ -646,14 +665,14 @@ def solve(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, x0, wside, max_iter, t
             longest = max(longest, now - t_last)
             t_last = now
             if now + longest > deadline:     # the next iteration would end too late
-                du_out[:] = x
+                _copy1(du_out, x)
                 return STATUS_DEADLINE, it - 1, cond, np.nan
         if not stage_equations(wside, lo, hi, N, nu, h, kind, val, origin, final):
-            du_out[:] = x
+            _copy1(du_out, x)
             return STATUS_DEPENDENT, it, cond, np.nan
         ok, cond = _subproblem(A, B, gap, e0, Q, q, U, rho, h, g0, cg, wk)
         if not ok:
-            du_out[:] = x
+            _copy1(du_out, x)
             return STATUS_NOT_CONVEX, it, np.inf, np.nan
         pmax = 0.0
         xmax = 1.0
@@ -735,13 +754,13 @@ def solve(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, x0, wside, max_iter, t
             for r in range(2 * n):
                 if wside[r] != 0 and lam[r] * wside[r] < -tol_d * largest:
                     verified = False
-            du_out[:] = x
+            _copy1(du_out, x)
             return (STATUS_CONVERGED if verified else STATUS_CYCLING), it, cond, \
                 worst_res / scale
         for r in range(2 * n):
             if dropped[r] != 0:
                 wside[r] = 0
-    du_out[:] = x
+    _copy1(du_out, x)
     return STATUS_ITERATION_LIMIT, max_iter, cond, np.nan
 
 
@@ -786,7 +805,7 @@ def solve_step(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, hot, max_iter, to
         return STATUS_NOT_CONVEX, PATH_UNCONSTRAINED, 0, np.inf, np.nan
     start = du.reshape(n).copy()
     if _feasible(start, lo, hi, N, nu, h, tol_p, Av):
-        du_out[:] = start
+        _copy1(du_out, start)
         return STATUS_CONVERGED, PATH_UNCONSTRAINED, 0, cond, 0.0
     nhot = 0
     for r in range(2 * n):
@@ -807,13 +826,13 @@ def solve_step(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, hot, max_iter, to
                     if hot[r] != 0 and lam[r] * hot[r] < -tol_d * largest:
                         right = False
                 if right:
-                    du_out[:] = cand
-                    wside[:] = hot
+                    _copy1(du_out, cand)
+                    _copy1(wside, hot)
                     return STATUS_CONVERGED, PATH_HOT_START, 0, c2, worst_res / scale
             start = cand
     x0, feasible = feasible_point(start, lo, hi, N, nu, h)
     if not feasible:
-        du_out[:] = start
+        _copy1(du_out, start)
         return STATUS_INFEASIBLE, PATH_ACTIVE_SET, 0, cond, np.nan
     # the working set: the bounds tight at x0, hot-start rows first, kept independent
     a_times(x0, N, nu, h, Av)
