@@ -302,12 +302,16 @@ class DaskRunner:
         items = list(items)
         if not items:
             return 0
-        previous = signal.getsignal(signal.SIGTERM)
+        # both signals get their own handler while the runs go on: the default SIGINT
+        # handler is not to be relied on once Dask has started its threads and processes
+        # (a SIGINT was once let through and the sweep ran to its end)
+        previous = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
 
-        def on_term(signum, frame):
-            raise RunsInterrupted("SIGTERM")
+        def on_signal(signum, frame):
+            raise RunsInterrupted(signal.Signals(signum).name)
 
-        signal.signal(signal.SIGTERM, on_term)
+        for sig in previous:
+            signal.signal(sig, on_signal)
         futures = {}
         failures = done = 0
         t0 = time.perf_counter()
@@ -333,7 +337,8 @@ class DaskRunner:
                 self.client.cancel(list(futures), force=True)
             raise RunsInterrupted(name) from None
         finally:
-            signal.signal(signal.SIGTERM, previous)
+            for sig, handler in previous.items():
+                signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
             if self.progress and sys.stderr.isatty():
                 print(file=sys.stderr)
         return failures
