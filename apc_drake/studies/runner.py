@@ -302,9 +302,10 @@ class DaskRunner:
         items = list(items)
         if not items:
             return 0
-        # both signals get their own handler while the runs go on: the default SIGINT
-        # handler is not to be relied on once Dask has started its threads and processes
-        # (a SIGINT was once let through and the sweep ran to its end)
+        # both signals get their own handler while the runs go on: a process started in
+        # the background by a shell without job control (`cmd &` in a script) inherits
+        # SIGINT ignored, and Python then installs no KeyboardInterrupt handler, so a
+        # `kill -INT` would be let through and the study run to its end
         previous = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
 
         def on_signal(signum, frame):
