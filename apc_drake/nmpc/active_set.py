@@ -258,6 +258,26 @@ def eliminate_exogenous(A, B, gap, e0, Q, q, ci, si, Ar, Br, gapr, e0r, Qr, qr, 
         e0r[a] = e0[ci[a]]
 
 
+@njit(cache=True, error_model="numpy", fastmath={"reassoc"})
+def _nan_sum(x):
+    """The sum of ``x - x`` over the entries: 0 when every entry is finite, NaN when one
+    is not (``inf - inf`` is NaN).  Only reassociation is allowed, so that the sum is
+    vectorized; NaN and inf keep their IEEE meaning."""
+    acc = 0.0
+    for i in range(x.size):
+        acc += x[i] - x[i]
+    return acc
+
+
+@njit(cache=True, error_model="numpy")
+def all_finite(A, B, gap, e0, Cw, rw, U):
+    """Whether every entry of the QP's data is finite."""
+    acc = (_nan_sum(A.ravel()) + _nan_sum(B.ravel()) + _nan_sum(Cw.ravel())
+           + _nan_sum(gap.ravel()) + _nan_sum(rw.ravel()) + _nan_sum(U.ravel())
+           + _nan_sum(e0))
+    return acc == 0.0
+
+
 # ---------------------------------------------------------------------- working sets
 @njit(cache=True, error_model="numpy")
 def stage_equations(wside, lo, hi, N, nu, h, kind, val, origin, final):
@@ -399,6 +419,19 @@ def eqp(A, B, gap, e0, Q, q, U, rho, h, g0, cg, kind, val, K, kff, dx, du, gu, P
     L = np.empty((nu, nu))
     free = np.empty(nu, np.int64)
     tmp = np.empty(nu)
+    # the stage's buffers, allocated once (the leading rows of a C-contiguous buffer are
+    # a C-contiguous array, so the BLAS products below write into them in place)
+    mmax = nx + nu + 1
+    MT = np.empty((mmax, nx))
+    YT = np.empty((mmax, nx))
+    Zflat = np.empty(mmax * mmax)
+    Pn = np.empty((nx, nx))
+    pn = np.empty(nx)
+    Ruu = np.empty((nu, nu))
+    Rux = np.empty((nu, nx))
+    ru = np.empty(nu)
+    Kf = np.empty((nu, nx))
+    kf = np.empty(nu)
     for k in range(kstart, -1, -1):
         Bk = B[k]
         # the stage with its fixed components substituted
@@ -406,7 +439,8 @@ def eqp(A, B, gap, e0, Q, q, U, rho, h, g0, cg, kind, val, K, kff, dx, du, gu, P
         _copy1(gt, gap[k])
         nf = 0
         for i in range(nu):
-            K[k, i, :] = 0.0
+            for a in range(nx):
+                K[k, i, a] = 0.0
             if kind[k, i] == FREE:
                 free[nf] = i
                 nf += 1
@@ -423,21 +457,28 @@ def eqp(A, B, gap, e0, Q, q, U, rho, h, g0, cg, kind, val, K, kff, dx, du, gu, P
                     At[a, g0 + i] -= Bk[a, i] / h
                 K[k, i, g0 + i] = -1.0 / h
                 kff[k, i] = d
-        # dense products (BLAS), two for the stage: with M = [At, B_free, gt],
-        # Y = P M (its last column + p) and Z = M' Y hold At' P At, At' (P gt + p),
-        # Rux = B_free' P At, Ruu = B_free' P B_free and B_free' (P gt + p)
-        M = np.empty((nx, nx + nf + 1))
+        # dense products (BLAS), two for the stage: with M = [At, B_free, gt] (its
+        # transpose MT built), YT = M' P = (P M)' (P symmetric; its last row + p) and
+        # Z = M' (P M) hold At' P At, At' (P gt + p), Rux = B_free' P At,
+        # Ruu = B_free' P B_free and B_free' (P gt + p)
+        m = nx + nf + 1
         for a in range(nx):
             for b in range(nx):
-                M[a, b] = At[a, b]
+                MT[b, a] = At[a, b]
             for s in range(nf):
-                M[a, nx + s] = Bk[a, free[s]]
-            M[a, nx + nf] = gt[a]
-        Y = P @ M
-        Y[:, nx + nf] += p
-        Z = M.T @ Y
-        Pn = Q[k] + Z[:nx, :nx]
-        pn = q[k] + Z[:nx, nx + nf]
+                MT[nx + s, a] = Bk[a, free[s]]
+            MT[nx + nf, a] = gt[a]
+        Mv = MT[:m]
+        Yv = YT[:m]
+        Z = Zflat[:m * m].reshape((m, m))
+        np.dot(Mv, P, Yv)
+        for a in range(nx):
+            Yv[m - 1, a] += p[a]
+        np.dot(Mv, Yv.T, Z)
+        for a in range(nx):
+            for b in range(nx):
+                Pn[a, b] = Q[k, a, b] + Z[a, b]
+            pn[a] = q[k, a] + Z[a, m - 1]
         for i in range(nu):
             if kind[k, i] == THRUST:
                 gi = g0 + i
@@ -445,21 +486,17 @@ def eqp(A, B, gap, e0, Q, q, U, rho, h, g0, cg, kind, val, K, kff, dx, du, gu, P
                 pn[gi] -= rho / h * (U[k, i] + kff[k, i])
         condk[k] = 1.0
         if nf > 0:
-            Ruu = np.empty((nf, nf))
-            Rux = np.empty((nf, nx))
-            ru = np.empty(nf)
             for s in range(nf):
                 for t in range(nf):
                     Ruu[s, t] = Z[nx + s, nx + t]
                 Ruu[s, s] += rho
                 for b in range(nx):
                     Rux[s, b] = Z[nx + s, b]
-                ru[s] = Z[nx + s, nx + nf] + rho * U[k, free[s]]
+                ru[s] = Z[nx + s, m - 1] + rho * U[k, free[s]]
             if not _cholesky(Ruu, nf, L):
                 return False, np.inf
             condk[k] = _cond1(Ruu, L, nf, tmp)
             # the feedback of the free components: K = -Ruu^-1 Rux, kff = -Ruu^-1 ru
-            Kf = np.empty((nf, nx))
             for b in range(nx):
                 for s in range(nf):
                     tmp[s] = Rux[s, b]
@@ -469,13 +506,22 @@ def eqp(A, B, gap, e0, Q, q, U, rho, h, g0, cg, kind, val, K, kff, dx, du, gu, P
             for s in range(nf):
                 tmp[s] = ru[s]
             _chol_solve(L, nf, tmp)
-            kf = np.empty(nf)
             for s in range(nf):
                 kf[s] = -tmp[s]
                 kff[k, free[s]] = kf[s]
-                _copy1(K[k, free[s]], Kf[s])
-            Pn += Rux.T @ Kf
-            pn += Rux.T @ kf
+                for b in range(nx):
+                    K[k, free[s], b] = Kf[s, b]
+            # Pn += Rux' Kf, pn += Rux' kf
+            for a in range(nx):
+                acc = 0.0
+                for s in range(nf):
+                    acc += Rux[s, a] * kf[s]
+                pn[a] += acc
+                for b in range(nx):
+                    acc = 0.0
+                    for s in range(nf):
+                        acc += Rux[s, a] * Kf[s, b]
+                    Pn[a, b] += acc
         for a in range(nx):
             for b in range(a + 1, nx):
                 v = 0.5 * (Pn[a, b] + Pn[b, a])
@@ -780,7 +826,7 @@ def _feasible(v, lo, hi, N, nu, h, tol, Av):
 
 @njit(cache=True, error_model="numpy")
 def solve_step(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, hot, max_iter, tol_p,
-               tol_d, tol_s, du_out, wside, deadline):
+               tol_d, tol_s, du_out, wside, deadline, wk):
     """The QP of one RTI step: (1) the unconstrained minimizer (empty working set); if it
     satisfies every bound it is the solution; (2) else the hot start ``hot`` (2n, the
     previous step's working set), accepted if its subproblem's solution is feasible and
@@ -789,17 +835,25 @@ def solve_step(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, hot, max_iter, to
     with the bounds that are tight there (hot-start rows first) as its working set.
     ``cg`` is the free response of the thrusts (:func:`free_thrust`).  Writes
     ``du_out`` (n) and the final working set ``wside`` (2n); ``deadline`` stops stage
-    (3) (see :func:`solve`).  Returns (status, path, iterations, condition number,
-    stationarity residual relative)."""
-    N, nx, nu = B.shape[0], B.shape[1], B.shape[2]
+    (3) (see :func:`solve`); ``wk`` is a workspace of :func:`_workspace` for these
+    sizes (its contents are not used: every stage is recomputed for the new data).
+    Returns (status, path, iterations, condition number, stationarity residual
+    relative)."""
+    N, nu = B.shape[0], B.shape[2]
     n = N * nu
-    wk = _workspace(N, nx, nu)
+    prev_kind = wk[12]
+    for k in range(N):
+        for i in range(nu):
+            prev_kind[k, i] = -1            # new data: the recursion starts at stage N-1
     kind, val, origin, final = wk[0], wk[1], wk[2], wk[3]
     du, gu = wk[7], wk[8]
     Av = np.empty(2 * n)
     lam = np.empty(2 * n)
-    wside[:] = 0
-    kind[:, :] = FREE
+    for r in range(2 * n):
+        wside[r] = 0
+    for k in range(N):
+        for i in range(nu):
+            kind[k, i] = FREE
     ok, cond = _subproblem(A, B, gap, e0, Q, q, U, rho, h, g0, cg, wk)
     if not ok:
         return STATUS_NOT_CONVEX, PATH_UNCONSTRAINED, 0, np.inf, np.nan
@@ -886,4 +940,5 @@ def warm_up() -> None:
                         np.empty((N + 1, 1)))
     solve_step(A, B, gap, e0, Q, q, np.zeros((N, nu)), 1e-6, h, 2, cg, lo, hi,
                np.zeros(2 * n, np.int64), 50, 1e-8, 1e-9, 1e-8, np.zeros(n),
-               np.zeros(2 * n, np.int64), np.inf)
+               np.zeros(2 * n, np.int64), np.inf, _workspace(N, nx, nu))
+    all_finite(A, B, gap, e0, Cw, rw, np.zeros((N, nu)))

@@ -8,6 +8,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from apc_drake.nmpc.active_set import free_thrust
+
 
 @njit(cache=True, error_model="numpy")
 def condense_into(A, B, Fx, Xg, e0, C, r, rows, sw, nu, S2, cfree, M, cvec):
@@ -66,6 +68,45 @@ def condense_into(A, B, Fx, Xg, e0, C, r, rows, sw, nu, S2, cfree, M, cvec):
                 Sn[i, cols + j] = B[k, i, j]
             cfree[k + 1, i] = acc
         cur = 1 - cur
+
+
+@njit(cache=True, error_model="numpy")
+def qp_data_into(A, Fx, Xg, x0, Ug, C, r, rows, sw, g0, tmin, tmax, rate_lo, rate_hi,
+                 gap, e0, Cw, rw, cg, lo, hi):
+    """The data of one RTI step's QP besides its dynamics, in one pass: the gaps
+    ``gap = Fx - Xg[1:]``, ``e0 = x0 - Xg[0]``, the weighted residual rows ``Cw[k, i] =
+    sw_i C[k, rows_i]`` and residuals ``rw``, the thrusts' free response ``cg`` (N+1,
+    nu; :func:`apc_drake.nmpc.active_set.free_thrust`, the thrusts being the states
+    ``g0 ..``), and the bounds on the stacked input deviations, ``lo``, ``hi`` (2 N nu):
+    the thrust rows (eq. 6f, ``tmin - gamma_{k+1} - cg_{k+1}``, relative to the free
+    response) and the rate rows (eq. 6g, ``rate_lo - U``; ``rate_lo``, ``rate_hi`` (N
+    nu) the rate bounds at the guess's thrusts)."""
+    N, nx = A.shape[0], A.shape[1]
+    nu = Ug.shape[1]
+    m = rows.size
+    n = N * nu
+    for k in range(N):
+        for a in range(nx):
+            gap[k, a] = Fx[k, a] - Xg[k + 1, a]
+    for a in range(nx):
+        e0[a] = x0[a] - Xg[0, a]
+    for k in range(N + 1):
+        for i in range(m):
+            ri = rows[i]
+            w = sw[i]
+            rw[k, i] = w * r[k, ri]
+            for a in range(nx):
+                Cw[k, i, a] = w * C[k, ri, a]
+    free_thrust(A, gap, e0, g0, nu, cg)
+    for k in range(N):
+        for i in range(nu):
+            j = k * nu + i
+            gam = Xg[k + 1, g0 + i] + cg[k + 1, i]
+            lo[j] = tmin - gam
+            hi[j] = tmax - gam
+            u = Ug[k, i]
+            lo[n + j] = rate_lo[j] - u
+            hi[n + j] = rate_hi[j] - u
 
 
 @njit(cache=True, error_model="numpy")
@@ -161,3 +202,7 @@ def warm_up() -> None:
         forward_update(A, B, Fx, Xg, Ug, np.zeros(nx), np.zeros(12), 6, np.empty((3, nx)),
                        np.empty((2, 6)))
         shift_into(Xg, Ug, 0.5, Xg[0].copy(), 6, np.empty((3, nx)), np.empty((2, 6)))
+        qp_data_into(A, Fx, Xg, np.zeros(nx), Ug, C, r, rows, sw, 13, 0.0, 1.0,
+                     np.zeros(12), np.ones(12), np.empty((2, nx)), np.empty(nx),
+                     np.empty((3, 12, nx)), np.empty((3, 12)), np.empty((3, 6)),
+                     np.empty(24), np.empty(24))

@@ -256,6 +256,7 @@ class MultipleShootingQpSolver:
         self._du = np.zeros(self.n)
         self._wside = np.zeros(2 * self.n, np.int64)
         self._hot = np.zeros(2 * self.n, np.int64)
+        self._wk = active_set._workspace(self.N, nc, self.nu)
         self._program = None          # the MathematicalProgram of stage 4, made when needed
         self.stats = {"unconstrained": 0, "hot_start": 0, "active_set": 0, "osqp": 0,
                       "failed": 0, "inaccurate": 0, "deadline": 0, "iterations": 0}
@@ -282,13 +283,19 @@ class MultipleShootingQpSolver:
         ``time.monotonic()``, stops the active-set method when the clock passes it
         (``QpStatus.DEADLINE``; the default ``inf``: never).  Never raises on numerical
         trouble: the status says what happened."""
-        lo = np.concatenate((lo_t, lo_u))
-        hi = np.concatenate((hi_t, hi_u))
+        return self.solve_stacked(A, B, gap, e0, Cw, rw, U, np.concatenate((lo_t, lo_u)),
+                                  np.concatenate((hi_t, hi_u)), working, cg, deadline)
+
+    def solve_stacked(self, A, B, gap, e0, Cw, rw, U, lo, hi, working=(), cg=None,
+                      deadline: float = np.inf) -> QpSolution:
+        """:meth:`solve` with the bounds stacked: ``lo``, ``hi`` (2 N nu) hold the thrust
+        rows, then the rate rows (as the RTI step builds them)."""
+        n = self.n
+        lo_t, lo_u, hi_t, hi_u = lo[:n], lo[n:], hi[:n], hi[n:]
         if not (lo <= hi + PRIMAL_TOL).all():      # crossed bounds, or NaN
             self.stats["failed"] += 1
             return QpSolution(None, QpStatus.INFEASIBLE)
-        data = (A, B, gap, e0, Cw, rw, U)
-        if not all(np.isfinite(v).all() for v in data):
+        if not active_set.all_finite(A, B, gap, e0, Cw, rw, U):
             self.stats["failed"] += 1
             return QpSolution(None, QpStatus.NON_FINITE)
         active_set.stage_costs(Cw, rw, self._Q, self._q)
@@ -360,7 +367,7 @@ class MultipleShootingQpSolver:
         status, path, its, cond, _ = active_set.solve_step(
             A, B, gap, e0, Q, q, U, self.rho, self.h, g0, cg, lo, hi, hot,
             self.max_iterations, PRIMAL_TOL, DUAL_TOL, STATIONARITY_TOL, self._du, self._wside,
-            float(deadline))
+            float(deadline), self._wk)
         return status, path, its, cond
 
 

@@ -100,6 +100,11 @@ class RtiSolver:
         self._sw = np.ascontiguousarray(np.sqrt(ocp.weights[rows]))
         self._Cw = np.zeros((N + 1, rows.size, ocp.nx))
         self._rw = np.zeros((N + 1, rows.size))
+        self._gap = np.zeros((N, ocp.nx))
+        self._e0 = np.zeros(ocp.nx)
+        self._cg = np.zeros((N + 1, nu))
+        self._lo = np.zeros(2 * self.nU)
+        self._hi = np.zeros(2 * self.nU)
         robot = ocp.robot
         self._constant_rates = not robot.config.rotor_acceleration_limits
         if self._constant_rates:
@@ -115,23 +120,21 @@ class RtiSolver:
 
     def _qp_data(self, x0, Xg, Ug, Fx, A, r, C):
         """The QP data of the step besides the dynamics: (gaps, e0, Cw, rw, thrusts'
-        free response, bounds lo_t, hi_t, lo_u, hi_u).  Buffers of this solver, valid
-        until the next step."""
+        free response, bounds lo, hi on the stacked input deviations: the thrust rows,
+        then the rate rows), by :func:`apc_drake.nmpc.condensing.qp_data_into`.
+        Buffers of this solver, valid until the next step."""
         ocp = self.ocp
-        gap = Fx - Xg[1:]
-        e0 = x0 - Xg[0]
-        rows = self._rows
-        np.multiply(C[:, rows, :], self._sw[None, :, None], out=self._Cw)
-        np.multiply(r[:, rows], self._sw[None, :], out=self._rw)
-        cg = self.qp.free_thrust(A, gap, e0)
         tmin, tmax = ocp.thrust_bounds()
-        gam = (Xg[1:, X.gamma] + cg[1:]).reshape(-1)
         if self._constant_rates:
-            lo, hi = self._rate_lo, self._rate_hi
+            rlo, rhi = self._rate_lo, self._rate_hi
         else:
-            lo, hi = (b.reshape(-1) for b in ocp.rate_bounds(Xg[:-1, X.gamma]))
-        u = Ug.reshape(-1)
-        return gap, e0, self._Cw, self._rw, cg, tmin - gam, tmax - gam, lo - u, hi - u
+            rlo, rhi = (np.ascontiguousarray(b.reshape(-1))
+                        for b in ocp.rate_bounds(Xg[:-1, X.gamma]))
+        gap, e0, cg, lo, hi = self._gap, self._e0, self._cg, self._lo, self._hi
+        condensing.qp_data_into(A, Fx, Xg, x0, Ug, C, r, self._rows, self._sw, X.gamma.start,
+                                float(tmin), float(tmax), rlo, rhi, gap, e0, self._Cw,
+                                self._rw, cg, lo, hi)
+        return gap, e0, self._Cw, self._rw, cg, lo, hi
 
     def condensed(self, x0, Xg, Ug, Fx, A, B, C, r):
         """The step's QP in condensed form, (M, c) with objective ``||M du + c||^2``
@@ -162,16 +165,16 @@ class RtiSolver:
         r, C = ocp.residuals(Xg, refs, jacobian=True, C_out=self._C)
         t1 = time.perf_counter()
         # --- the QP's data: gaps, weighted residual rows, bounds
-        gap, e0, Cw, rw, cg, lo_t, hi_t, lo_u, hi_u = self._qp_data(x0, Xg, Ug, Fx, A, r, C)
+        gap, e0, Cw, rw, cg, lo, hi = self._qp_data(x0, Xg, Ug, Fx, A, r, C)
         t2 = time.perf_counter()
         # --- QP
-        sol = self.qp.solve(A, B, gap, e0, Cw, rw, Ug, lo_t, hi_t, lo_u, hi_u, working, cg,
-                            deadline)
+        sol = self.qp.solve_stacked(A, B, gap, e0, Cw, rw, Ug, lo, hi, working, cg, deadline)
         t3 = time.perf_counter()
         if self.qp_observer is not None:
             M, c_ls = self.condensed(x0, Xg, Ug, Fx, A, B, C, r)
-            self.qp_observer(dict(M=M, c=c_ls, lo_t=lo_t.copy(), hi_t=hi_t.copy(),
-                                  lo_u=lo_u.copy(), hi_u=hi_u.copy(),
+            n = self.nU
+            self.qp_observer(dict(M=M, c=c_ls, lo_t=lo[:n].copy(), hi_t=hi[:n].copy(),
+                                  lo_u=lo[n:].copy(), hi_u=hi[n:].copy(),
                                   du=None if sol.du is None else sol.du.copy(),
                                   status=int(sol.status), U=Ug.copy(), path=sol.path,
                                   iterations=sol.iterations, cond=sol.cond,
