@@ -888,6 +888,34 @@ def solve_step(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, hot, max_iter, to
     if not feasible:
         _copy1(du_out, start)
         return STATUS_INFEASIBLE, PATH_ACTIVE_SET, 0, cond, np.nan
+    if nhot > 0:
+        # a start on which the hot-start bounds are tight, where the bounds allow it: the
+        # point nearest the candidate with those bounds pinned, rotor by rotor (the
+        # rotors' bounds are independent; a rotor whose pinned bounds leave no feasible
+        # point keeps its own), so that the working set below begins with the hot start
+        # (the nearest feasible point alone leaves bounds of it slack, and the method
+        # added them back one step each: 21 iterations instead of 10 on a QP of the
+        # saturated cell)
+        lo_p = lo.copy()
+        hi_p = hi.copy()
+        x0p = x0
+        for i in range(nu):
+            for k in range(N):
+                for r in (k * nu + i, n + k * nu + i):
+                    if hot[r] > 0 and np.isfinite(hi[r]):
+                        lo_p[r] = hi[r]
+                    elif hot[r] < 0 and np.isfinite(lo[r]):
+                        hi_p[r] = lo[r]
+            cand_p, pinned = feasible_point(start, lo_p, hi_p, N, nu, h)
+            if pinned:
+                x0p = cand_p
+            else:
+                for k in range(N):
+                    for r in (k * nu + i, n + k * nu + i):
+                        lo_p[r] = lo[r]
+                        hi_p[r] = hi[r]
+        if _feasible(x0p, lo, hi, N, nu, h, tol_p, Av):
+            x0 = x0p
     # the working set: the bounds tight at x0, hot-start rows first, kept independent
     a_times(x0, N, nu, h, Av)
     for sweep in range(2):
