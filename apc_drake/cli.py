@@ -76,6 +76,17 @@ def cmd_run(args) -> int:
     return 0
 
 
+def cmd_compile(args) -> int:
+    from apc_drake.scenarios.run import check_scenario, compile_kernels
+
+    scenarios = [load_scenario(path, overrides=args.set, checks=check_scenario)
+                 for path in args.scenarios]
+    seconds = compile_kernels(scenarios, progress=not args.quiet)
+    print(f"compiled in {seconds:.0f} s (cached: later runs of these scenarios start "
+          f"simulating within seconds)")
+    return 0
+
+
 def _add_dask_args(p, keep_signals: bool = True) -> None:
     """The options of the commands that run on Dask (sweep, montecarlo, grid)."""
     from apc_drake.studies.runner import RECYCLE_AFTER
@@ -339,6 +350,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--record", type=Path, metavar="FILE.html",
                    help="save a self-contained Meshcat recording of the run")
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("compile", help="compile the kernels runs of these scenarios use, for "
+                                       "both controllers, into the caches (the set-up "
+                                       "step: a first run then starts at once)")
+    p.add_argument("scenarios", type=Path, nargs="*", metavar="SCENARIO",
+                   help="scenario YAML files (none: the package's defaults)")
+    p.add_argument("--set", action="append", default=[], metavar="YAML",
+                   help="override as a YAML snippet (repeatable), as for apc run")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.set_defaults(func=cmd_compile)
 
     p = sub.add_parser("sweep", help="the Fig. 5 impedance sweep (apparent mass x damping "
                                      "ratio) for both controllers, on Dask")

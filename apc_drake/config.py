@@ -356,7 +356,9 @@ class NmpcConfig:
     (the estimated relaxation time ``d / k`` kept), because one RK4 step per interval
     diverges on a contact oscillation with ``h omega`` beyond 2.83.  At 1 (default) RK4's
     amplitude and phase errors on the contact oscillation are below 1 % per interval:
-    280 N/m for the shipped robot and horizon, where the tool tip is 2e4 N/m."""
+    280 N/m for the shipped robot and horizon, where the tool tip is 2e4 N/m.  The
+    damping is capped alike, at ``m contact_omega_h / h`` (28 N s/m; an overdamped
+    contact decays at ``d / m``, which RK4 amplifies beyond ``h d / m`` = 2.79)."""
     contact_smoothing: float = ranged(0.3, 1e-4, 100.0, "N")
     """``environment``: the largest departure of the predicted (smooth) contact force from
     the exact Kelvin-Voigt force, ``k eps ln 2`` (N), which sets the smoothing width

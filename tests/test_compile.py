@@ -2,7 +2,10 @@
 any compiled kernel (numba's dispatchers), whatever the controller, the sensors or the
 active bounds."""
 
+import json
+
 import numba
+import pytest
 
 from apc_drake.config import load_scenario
 from apc_drake.nmpc import active_set, codegen, condensing
@@ -134,3 +137,64 @@ def test_a_cold_cache_compiles_in_a_helper_process(tmp_path, monkeypatch):
     assert not probe.twice.stats.cache_misses
     threads.start_warm_ups(("apc_warm_up_probe",))       # warm: no helper
     assert not threads._helpers
+
+
+COUNT_COMPILES = """
+import json, sys
+from numba.core import event
+from apc_drake import threads
+threads.configure_environment()
+compiled = []
+class Listener(event.Listener):
+    def on_start(self, ev):
+        d = ev.data.get("dispatcher")
+        compiled.append(getattr(d, "__qualname__", "?") + " " + getattr(d, "__module__", "?"))
+    def on_end(self, ev):
+        pass
+event.register("numba:compile", Listener())
+# the listener sees a compile (a new kernel, before the runs)
+from numba import njit
+njit(lambda v: 2.0 * v)(1.0)
+probe = len(compiled)
+del compiled[:]
+from apc_drake.cli import main
+for controller in ("pac", "sota"):
+    code = main(["run", sys.argv[1], "--quiet", "--out", sys.argv[2] + "/" + controller,
+                 "--set", "{controller: %s, simulation: {duration: 0.3}}" % controller])
+    assert code == 0, code
+print(json.dumps({"runs": compiled, "probe": probe}))
+"""
+
+
+@pytest.mark.slow
+def test_apc_compile_leaves_nothing_for_the_first_run_to_compile(tmp_path):
+    """``apc compile SCENARIO`` in empty caches (the README's set-up order), then a run
+    of that scenario with each controller compiles no numba kernel: the generated
+    prediction model (here the rotational impedance's) and every kernel come from the
+    caches."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, APC_DRAKE_CACHE=str(tmp_path / "apc"),
+               NUMBA_CACHE_DIR=str(tmp_path / "numba"))
+    scenario = str(ROOT / "diagrams" / "torque_pulse.yaml")
+    done = subprocess.run([sys.executable, "-m", "apc_drake.cli", "compile", scenario],
+                          env=env, capture_output=True, text=True, timeout=1800)
+    assert done.returncode == 0, done.stderr
+    assert "compiled in" in done.stdout and "apc compile: torque_pulse" in done.stderr
+    out = subprocess.run([sys.executable, "-c", COUNT_COMPILES, scenario, str(tmp_path)],
+                         env=env, capture_output=True, text=True, timeout=1800)
+    assert out.returncode == 0, out.stderr
+    counts = json.loads(out.stdout.strip().splitlines()[-1])
+    assert counts["runs"] == []
+    assert counts["probe"] >= 1
+
+
+def test_apc_compile_names_a_bad_field(capsys):
+    from apc_drake.cli import main
+
+    code = main(["compile", str(ROOT / "diagrams" / "hover.yaml"), "--set",
+                 "{nmpc: {horizn: 1.0}}"])
+    assert code == 2
+    assert "nmpc.horizn" in capsys.readouterr().err

@@ -145,13 +145,25 @@ def test_the_environment_force_is_the_estimators_kelvin_voigt_force():
         np.testing.assert_allclose(xdot[X.v], ref[X.v], rtol=1e-11, atol=1e-11)
 
 
-def test_environment_parameters_cap_the_stiffness_and_refuse_a_degenerate_surface():
+def test_environment_parameters_cap_the_stiffness_and_damping_and_refuse_a_degenerate_surface():
     s = np.r_[[0.0, 2.0, 0.0], [0.1, 0.2, 0.3], [100.0, 4.0]]
     p = environment_parameters(s, mass=2.0, h=0.1, omega_h=1.0, smoothing=0.3)
     np.testing.assert_allclose(p[0:3], [0, 1, 0])              # normalized
     np.testing.assert_allclose(p[6:8], [100.0, 4.0])           # below the cap: as given
     p = environment_parameters(np.r_[s[:6], 1e4, 40.0], 2.0, 0.1, 1.0, 0.3)
     np.testing.assert_allclose(p[6:9], [200.0, 0.8, 0.3 / (200.0 * np.log(2))])
+    # an estimate at a stiffness floor with a large damping (seen in a wall Monte Carlo):
+    # the damping capped at m omega_h / h, where RK4 follows the contact's decay
+    p = environment_parameters(np.r_[s[:6], 1.0, 238.0], 2.0, 0.1, 1.0, 0.3)
+    np.testing.assert_allclose(p[6:8], [1.0, 20.0])
+
+    def rk4_growth(k, d, m=2.0, h=0.1):
+        """The largest |R(h lambda)| of RK4 over the eigenvalues of m x'' + d x' + k x."""
+        z = h * np.roots([m, d, k]).astype(complex)
+        return np.abs(1 + z + z ** 2 / 2 + z ** 3 / 6 + z ** 4 / 24).max()
+
+    assert rk4_growth(1.0, 238.0) > 10.0            # uncapped: one step amplifies
+    assert rk4_growth(*p[6:8]) < 1.0                 # capped: it decays, as the contact
     for bad in (np.r_[[0.0, 0, 0], s[3:]], np.r_[s[:6], 0.0, 1.0], np.full(8, np.nan)):
         np.testing.assert_array_equal(environment_parameters(bad, 2.0, 0.1, 1.0, 0.3)[:6],
                                       NO_SURFACE[:6])

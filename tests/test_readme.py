@@ -37,7 +37,9 @@ def test_ci_runs_the_readmes_commands():
     blocks = re.findall(r"```bash\n(.*?)```", README, flags=re.S)
     setup, tests = blocks[0].strip(), blocks[1].strip()
     assert "pip install -e '.[test]'" in setup and "install --quiet -e '.[test]'" in ci
+    assert "apc compile diagrams/free_flight_pulse.yaml && " in setup
     assert "apc run diagrams/free_flight_pulse.yaml" in setup
+    assert 'apc" compile "$ROOT/diagrams/free_flight_pulse.yaml"' in ci
     assert 'apc" run "$ROOT/diagrams/free_flight_pulse.yaml"' in ci
     assert tests == ".venv/bin/python -m pytest -q -n auto"
     assert '"$VENV/bin/python" -m pytest -q -n auto' in ci

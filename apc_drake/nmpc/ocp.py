@@ -82,9 +82,11 @@ def environment_parameters(surface, mass: float, h: float, omega_h: float,
     """The ``environment`` force model's parameters [n, point, k, d, eps] from a
     ``surface`` (:data:`apc_drake.sensing.surface.SURFACE_FIELDS`, or its first 8
     entries): the stiffness capped at ``mass (omega_h / h)^2`` and the damping scaled
-    with it (``nmpc.contact_omega_h``), the width ``eps = smoothing / (k ln 2)``
-    (``nmpc.contact_smoothing``).  A normal that is not finite or zero, or a stiffness
-    that is not positive, gives :data:`NO_SURFACE`."""
+    with it, then capped at ``mass omega_h / h`` (``nmpc.contact_omega_h``: the contact's
+    eigenvalues, ``h omega`` of its oscillation and ``h d / m`` of an overdamped one,
+    within what one RK4 step per interval follows), the width ``eps = smoothing / (k
+    ln 2)`` (``nmpc.contact_smoothing``).  A normal that is not finite or zero, or a
+    stiffness that is not positive, gives :data:`NO_SURFACE`."""
     s = np.asarray(surface, float)[:8]
     n, k, d = s[0:3], s[6], s[7]
     norm = float(np.linalg.norm(n)) if np.all(np.isfinite(s)) else 0.0
@@ -92,7 +94,10 @@ def environment_parameters(surface, mass: float, h: float, omega_h: float,
         s = NO_SURFACE
         n, k, d, norm = s[0:3], s[6], s[7], 1.0
     k_pred = min(k, mass * (omega_h / h) ** 2)
-    d_pred = max(d, 0.0) * k_pred / k
+    # (without the damping cap, an estimate at its stiffness floor with a large damping
+    # made the predicted contact a fast decay RK4 amplified, h d / m up to 8.5: the
+    # cost-to-go exploded and stage Hessians lost definiteness; docs/force_models.md)
+    d_pred = min(max(d, 0.0) * k_pred / k, mass * omega_h / h)
     eps = smoothing / (k_pred * np.log(2.0))
     return np.concatenate((n / norm, s[3:6], [k_pred, d_pred, eps]))
 

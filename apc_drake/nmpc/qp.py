@@ -95,8 +95,11 @@ class QpStatus(enum.IntEnum):
     ``solver_status`` port."""
     INFEASIBLE = 4
     NOT_CONVEX = 5
-    """A stage Hessian is not numerically positive definite (only possible with
-    ``nmpc.input_weight: 0``)."""
+    """A stage Hessian ``rho I + B' P B`` is not numerically positive definite: with
+    ``nmpc.input_weight: 0``, or when the cost-to-go ``P`` grows so large that the
+    rounding of ``B' P B`` exceeds ``rho`` (a prediction that diverges over the horizon:
+    seen with the ``environment`` force model before its damping was capped,
+    docs/force_models.md)."""
     NON_FINITE = 6
     DEADLINE = 7
     """Stopped at the solve's deadline (``deadline`` of

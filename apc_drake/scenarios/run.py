@@ -163,12 +163,15 @@ AIRFRAME_RADIUS = 0.22
 hub box of ``models/hexarotor.sdf`` (0.3 x 0.3 m, half-diagonal 0.212 m) with a margin."""
 
 
-def warm_up(nmpc: NmpcConfig | None = None, controllers=("pac", "sota")) -> None:
+def warm_up(nmpc: NmpcConfig | None = None, controllers=("pac", "sota"),
+            impedance: ImpedanceConfig | None = None) -> None:
     """Compile (or load from numba's cache) every compiled kernel before a run, for every
     signature the loop uses: the kernels' own warm-ups, then a few steps of the NMPCs of
     ``controllers`` (their prediction models generated for the weights of ``nmpc``;
     unconstrained and constrained QPs) and of the UKF through the same code paths as a
     run (``tests/test_compile.py`` checks that a run compiles nothing after this).
+    ``impedance`` (default: the package's) decides PAC's generated model as well (the
+    rotational impedance adds its states).
 
     On a first run (numba's cache cold) the QP solver compiles in a helper process
     (:func:`apc_drake.threads.start_warm_ups`, started here unless ``apc run`` already
@@ -177,7 +180,7 @@ def warm_up(nmpc: NmpcConfig | None = None, controllers=("pac", "sota")) -> None
     try:
         condensing.warm_up()
         ukf_kernels.warm_up()
-        _warm_up_models(nmpc, controllers)
+        _warm_up_models(nmpc, controllers, impedance)
         threads.join_warm_ups()
     finally:
         threads.stop_warm_ups()
@@ -185,12 +188,35 @@ def warm_up(nmpc: NmpcConfig | None = None, controllers=("pac", "sota")) -> None
     _warm_up_loop(nmpc, controllers)
 
 
-def _warm_up_models(nmpc, controllers):
+def _warm_up_models(nmpc, controllers, impedance=None):
     robot = RobotConfig()
     nmpc = dc.replace(nmpc or NmpcConfig(), deadline_fallback=False, solve_time_as_delay=False,
                       step_budget=None)
     for use_impedance in sorted({kind == "pac" for kind in controllers}, reverse=True):
-        OcpModel(robot, nmpc, ImpedanceConfig(), use_impedance).model.warm_up()
+        OcpModel(robot, nmpc, impedance or ImpedanceConfig(), use_impedance).model.warm_up()
+
+
+def compile_kernels(scenarios, progress: bool = True) -> float:
+    """Compile (or find in the caches) every kernel that runs of ``scenarios`` (a list
+    of :class:`Scenario`; empty: the package's defaults) use, for both controllers: the
+    generated prediction models (cached in ``APC_DRAKE_CACHE``) and numba's kernels
+    (its on-disk cache), so that a later ``apc run`` of them starts simulating within
+    seconds.  What ``apc compile`` runs; returns the seconds it took."""
+    t0 = time.perf_counter()
+    threads.start_warm_ups()         # the QP solver in a helper process, if its cache is cold
+    for scenario in scenarios or [None]:
+        name = "the defaults" if scenario is None else scenario.name
+        if progress:
+            print(f"apc compile: the kernels of {name}...", file=sys.stderr, flush=True)
+        t1 = time.perf_counter()
+        if scenario is None:
+            warm_up(None, ("pac", "sota"))
+        else:
+            warm_up(scenario.nmpc, ("pac", "sota"), scenario.impedance)
+        if progress:
+            print(f"apc compile: {name} in {time.perf_counter() - t1:.0f} s", file=sys.stderr,
+                  flush=True)
+    return time.perf_counter() - t0
 
 
 def _warm_up_loop(nmpc, controllers):
