@@ -417,6 +417,31 @@ def test_wall_impact_qps_are_solved_exactly(tag):
     np.testing.assert_allclose(sol.du[:NU], x[:NU], rtol=1e-6, atol=1e-8)
 
 
+def test_a_hot_start_one_bound_short_of_the_optimum_finds_it_in_few_iterations():
+    """From a hot start that is the optimum's working set less one bound (every third
+    bound of each recorded wall QP in turn), the method reaches the stored optimum, and
+    in few iterations: it starts where the hot start's bounds are tight and from those
+    bounds alone (active_set.solve_step).  Measured: 474 iterations over the 64 starts;
+    901 when every bound tight at the start went into the working set as well."""
+    data = np.load(WALL_QPS)
+    total = starts = 0
+    for tag in WALL_QP_COND:
+        q = {k: data[f"{tag}_{k}"] for k in LQ_KEYS}
+        optimum = data[f"{tag}_optimum"]
+        solver = MultipleShootingQpSolver(N, q["A"].shape[1], NU, H_INT, 13,
+                                          float(data["rho"]), exogenous=range(19, 28))
+        args = [q[k] for k in LQ_KEYS]
+        working = list(solver.solve(*args, tuple(map(tuple, data[f"{tag}_working"]))).working)
+        for j in range(0, len(working), 3):
+            sol = solver.solve(*args, tuple(working[:j] + working[j + 1:]))
+            assert sol.status == QpStatus.OK_CONSTRAINED, sol.status
+            np.testing.assert_allclose(sol.du[:NU], optimum[:NU], rtol=1e-6, atol=1e-8)
+            total += sol.iterations
+            starts += 1
+    assert starts == 64
+    assert total <= 650, total
+
+
 @pytest.mark.parametrize("use_impedance, force_model, exogenous", [
     (True, "constant", range(19, 28)), (False, "constant", range(19, 22)),
     (True, "decaying", range(19, 28)), (True, "environment", range(19, 22))])

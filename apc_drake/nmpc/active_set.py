@@ -831,8 +831,10 @@ def solve_step(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, hot, max_iter, to
     satisfies every bound it is the solution; (2) else the hot start ``hot`` (2n, the
     previous step's working set), accepted if its subproblem's solution is feasible and
     its multipliers have the right signs; (3) else the active-set method of
-    :func:`solve` from the hot start's (or the unconstrained) solution made feasible,
-    with the bounds that are tight there (hot-start rows first) as its working set.
+    :func:`solve` from the hot start's (or the unconstrained) solution made feasible
+    (the nearest point with the hot start's bounds pinned, rotor by rotor, where the
+    bounds allow it), with the hot-start bounds that are tight there (without a hot start, every bound
+    tight there) as its working set.
     ``cg`` is the free response of the thrusts (:func:`free_thrust`).  Writes
     ``du_out`` (n) and the final working set ``wside`` (2n); ``deadline`` stops stage
     (3) (see :func:`solve`); ``wk`` is a workspace of :func:`_workspace` for these
@@ -916,9 +918,15 @@ def solve_step(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, hot, max_iter, to
                         hi_p[r] = hi[r]
         if _feasible(x0p, lo, hi, N, nu, h, tol_p, Av):
             x0 = x0p
-    # the working set: the bounds tight at x0, hot-start rows first, kept independent
+    # the working set, kept independent: the hot-start rows tight at x0; without a hot
+    # start, every bound tight at x0.  (The other bounds tight at x0 need not be in it:
+    # one the step would cross blocks it at once and is added then.  Adding them all
+    # up front cost more iterations to drop them again: 901 against 474 over the
+    # recorded wall QPs each started from its solution's working set less one bound,
+    # 628 against 557 over those and the saturated cell's hardest QPs; without a hot
+    # start, 153 against 170 the other way.)
     a_times(x0, N, nu, h, Av)
-    for sweep in range(2):
+    for sweep in range(1 if nhot > 0 else 2):
         for r in range(2 * n):
             if wside[r] != 0 or (sweep == 0 and hot[r] == 0):
                 continue
