@@ -79,6 +79,10 @@ def cmd_run(args) -> int:
 def cmd_compile(args) -> int:
     from apc_drake.scenarios.run import check_scenario, compile_kernels
 
+    if args.set and not args.scenarios:
+        print("apc compile: --set needs a SCENARIO to apply to (without one the package's "
+              "defaults are compiled)", file=sys.stderr)
+        return 2
     scenarios = [load_scenario(path, overrides=args.set, checks=check_scenario)
                  for path in args.scenarios]
     seconds = compile_kernels(scenarios, progress=not args.quiet)

@@ -194,6 +194,9 @@ def test_apc_compile_leaves_nothing_for_the_first_run_to_compile(tmp_path):
 def test_apc_compile_names_a_bad_field(capsys):
     from apc_drake.cli import main
 
+    assert main(["compile", "--set", "{nmpc: {horizon: 1.0}}"]) == 2   # --set, no scenario
+    assert "--set needs a SCENARIO" in capsys.readouterr().err
+
     code = main(["compile", str(ROOT / "diagrams" / "hover.yaml"), "--set",
                  "{nmpc: {horizn: 1.0}}"])
     assert code == 2

@@ -98,7 +98,7 @@ class QpStatus(enum.IntEnum):
     """A stage Hessian ``rho I + B' P B`` is not numerically positive definite: with
     ``nmpc.input_weight: 0``, or when the cost-to-go ``P`` grows so large that the
     rounding of ``B' P B`` exceeds ``rho`` (a prediction that diverges over the horizon:
-    seen with the ``environment`` force model before its damping was capped,
+    seen with the ``environment`` force model when its surface estimate collapsed,
     docs/force_models.md)."""
     NON_FINITE = 6
     DEADLINE = 7

@@ -419,7 +419,8 @@ def _simulate(scenario: Scenario, progress: bool, meshcat, record) -> RunResult:
     if progress and any(threads.cache_is_cold(m) for m in (condensing, qp_module, ukf_kernels)):
         print(f"[{scenario.name}] compiling the model kernels (the first run only: about "
               f"a minute on 2 cores, then cached)...", file=sys.stderr, flush=True)
-    warm_up(scenario.nmpc, () if scenario.controller == "none" else (scenario.controller,))
+    warm_up(scenario.nmpc, () if scenario.controller == "none" else (scenario.controller,),
+            scenario.impedance)
     if progress and time.perf_counter() - t_compile > 1.0:
         print(f"[{scenario.name}] compiled the model kernels in "
               f"{time.perf_counter() - t_compile:.0f} s (cached for later runs)",
