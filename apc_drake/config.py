@@ -342,7 +342,10 @@ class NmpcConfig:
     ``decaying`` (the measured force relaxing to zero with ``force_time_constant``) or
     ``environment`` (the force of the Kelvin-Voigt surface estimated by the
     ``surface_estimator`` at the predicted tool state; the estimator is then part of
-    the loop whatever ``surface_estimator.enabled`` says)."""
+    the loop whatever ``surface_estimator.enabled`` says).  ``environment`` is not safe
+    on a robot the model does not match: in the wall Monte Carlo 7 of 30 PAC runs with
+    it crashed or strayed, where the surface estimate collapsed (docs/force_models.md);
+    ``decaying`` had the lowest steady force std there and no failure."""
     force_time_constant: float = ranged(0.1, 1e-3, 1e3, "s")
     """``decaying``: the time constant tau of ``f(t) = f_0 exp(-t / tau)`` (s).  The
     default is one shooting interval of the shipped NMPC (1.5 s / 15): the fastest
