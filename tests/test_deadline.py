@@ -280,9 +280,10 @@ def test_qp_cond_is_the_conditioning_of_the_stage_hessians():
 
 
 def test_a_qp_past_its_deadline_stops_with_a_point_within_every_bound():
-    """The active-set method checks the clock (``time.monotonic``) before each
-    iteration: a deadline already past stops it at once with a feasible point, status
-    DEADLINE; without a deadline the same QP is solved exactly."""
+    """The interior-point stage and the active-set method check the clock
+    (``time.monotonic``) before each iteration: a deadline already past stops both at
+    once with a feasible point, status DEADLINE; without a deadline the same QP is
+    solved exactly (through the interior-point stage: no hot start)."""
     import time
     from apc_drake.nmpc.qp import QpStatus
     data = np.load(Path(__file__).parent / "data" / "wall_impact_qps.npz")
@@ -293,7 +294,7 @@ def test_a_qp_past_its_deadline_stops_with_a_point_within_every_bound():
     late = solver.solve(*q, deadline=time.monotonic() - 1.0)
     assert late.status == QpStatus.DEADLINE and late.iterations == 0
     exact = solver.solve(*q)
-    assert exact.status == QpStatus.OK_CONSTRAINED and exact.iterations > 10
+    assert exact.status == QpStatus.OK_CONSTRAINED and exact.path == "interior"
     lo, hi = np.r_[q[7], q[9]], np.r_[q[8], q[10]]
     for sol in (late, exact):
         rows = np.empty(180)

@@ -241,9 +241,9 @@ def _bounds(rng, M, c, n_active_target):
             -np.full(n, width), np.full(n, width))
 
 
-def _solver(lq, max_iterations=500):
+def _solver(lq, max_iterations=500, **options):
     nx = lq["A"].shape[1]
-    return MultipleShootingQpSolver(N, nx, NU, H_INT, NZ, lq["rho"], max_iterations)
+    return MultipleShootingQpSolver(N, nx, NU, H_INT, NZ, lq["rho"], max_iterations, **options)
 
 
 def _solve(solver, lq, bounds, working=()):
@@ -304,7 +304,7 @@ def test_a_capped_active_set_method_is_finished_from_osqps_working_set():
     lq = _random_lq(rng)
     M, c = _condensed(lq)
     bounds = _bounds(rng, M, c, 20)
-    capped = _solver(lq, max_iterations=1)
+    capped = _solver(lq, max_iterations=1, ipm_iterations=0)     # the active set alone
     sol = _solve(capped, lq, bounds)
     assert sol.status == QpStatus.OK_CONSTRAINED and sol.path == "osqp", (sol.status, sol.path)
     assert capped.stats["osqp"] == 1
@@ -422,14 +422,16 @@ def test_a_hot_start_one_bound_short_of_the_optimum_finds_it_in_few_iterations()
     bound of each recorded wall QP in turn), the method reaches the stored optimum, and
     in few iterations: it starts where the hot start's bounds are tight and from those
     bounds alone (active_set.solve_step).  Measured: 474 iterations over the 64 starts;
-    901 when every bound tight at the start went into the working set as well."""
+    901 when every bound tight at the start went into the working set as well.  (The
+    interior-point stage off: it is the active-set method's start that is tested.)"""
     data = np.load(WALL_QPS)
     total = starts = 0
     for tag in WALL_QP_COND:
         q = {k: data[f"{tag}_{k}"] for k in LQ_KEYS}
         optimum = data[f"{tag}_optimum"]
         solver = MultipleShootingQpSolver(N, q["A"].shape[1], NU, H_INT, 13,
-                                          float(data["rho"]), exogenous=range(19, 28))
+                                          float(data["rho"]), exogenous=range(19, 28),
+                                          ipm_iterations=0)
         args = [q[k] for k in LQ_KEYS]
         working = list(solver.solve(*args, tuple(map(tuple, data[f"{tag}_working"]))).working)
         for j in range(0, len(working), 3):

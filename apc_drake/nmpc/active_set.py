@@ -270,6 +270,11 @@ def _nan_sum(x):
 
 
 @njit(cache=True, error_model="numpy")
+def _all_finite1(x):
+    return _nan_sum(x) == 0.0
+
+
+@njit(cache=True, error_model="numpy")
 def all_finite(A, B, gap, e0, Cw, rw, U):
     """Whether every entry of the QP's data is finite."""
     acc = (_nan_sum(A.ravel()) + _nan_sum(B.ravel()) + _nan_sum(Cw.ravel())
@@ -810,7 +815,7 @@ def solve(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, x0, wside, max_iter, t
     return STATUS_ITERATION_LIMIT, max_iter, cond, np.nan
 
 
-PATH_UNCONSTRAINED, PATH_HOT_START, PATH_ACTIVE_SET = 0, 1, 2
+PATH_UNCONSTRAINED, PATH_HOT_START, PATH_ACTIVE_SET, PATH_INTERIOR = 0, 1, 2, 3
 
 
 @njit(cache=True, error_model="numpy")
@@ -826,7 +831,7 @@ def _feasible(v, lo, hi, N, nu, h, tol, Av):
 
 @njit(cache=True, error_model="numpy")
 def solve_step(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, hot, max_iter, tol_p,
-               tol_d, tol_s, du_out, wside, deadline, wk):
+               tol_d, tol_s, du_out, wside, deadline, wk, ipm_iter, ipm_after, iwk):
     """The QP of one RTI step: (1) the unconstrained minimizer (empty working set); if it
     satisfies every bound it is the solution; (2) else the hot start ``hot`` (2n, the
     previous step's working set), accepted if its subproblem's solution is feasible and
@@ -886,10 +891,78 @@ def solve_step(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, hot, max_iter, to
                     _copy1(wside, hot)
                     return STATUS_CONVERGED, PATH_HOT_START, 0, c2, worst_res / scale
             start = cand
+    path = PATH_ACTIVE_SET
+    first_cap = max_iter
+    hot_ipm = np.zeros(2 * n, np.int64)
+    start_ipm = np.empty(n)
+    if ipm_iter > 0:
+        if ipm_after <= 0:
+            # the interior-point stage at once: its working set replaces the hot start
+            path = PATH_INTERIOR
+            nhot = _interior_guess(A, B, gap, e0, Q, q, U, rho, h, g0, lo, hi, start,
+                                   ipm_iter, deadline, iwk, hot_ipm, start_ipm)
+            if nhot >= 0:
+                hot, start = hot_ipm, start_ipm
+            else:
+                nhot = 0
+                for r in range(2 * n):
+                    if hot[r] != 0:
+                        nhot += 1
+        else:
+            first_cap = min(ipm_after, max_iter)
+    status, its, cond, res = _from_start(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi,
+                                         start, hot, nhot, first_cap, tol_p, tol_d, tol_s,
+                                         du_out, wside, deadline, wk)
+    if status == STATUS_ITERATION_LIMIT and first_cap < max_iter:
+        # the active-set method did not finish within ipm_after iterations: the
+        # interior-point stage from its last point (which satisfies every bound), then
+        # the active-set method from the working set it suggests
+        path = PATH_INTERIOR
+        start = du_out.copy()
+        nhot = _interior_guess(A, B, gap, e0, Q, q, U, rho, h, g0, lo, hi, start,
+                               ipm_iter, deadline, iwk, hot_ipm, start_ipm)
+        if nhot >= 0:
+            status, more, cond, res = _from_start(
+                A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, start_ipm, hot_ipm, nhot,
+                max_iter - its, tol_p, tol_d, tol_s, du_out, wside, deadline, wk)
+            its += more
+    return status, path, its, cond, res
+
+
+@njit(cache=True, error_model="numpy")
+def _interior_guess(A, B, gap, e0, Q, q, U, rho, h, g0, lo, hi, start, ipm_iter, deadline,
+                    iwk, guess, du_ipm):
+    """The interior-point stage (:func:`apc_drake.nmpc.interior.solve`) from ``start``:
+    writes the working set it suggests to ``guess`` and its last point to ``du_ipm``;
+    returns the number of bounds in the guess (-1: its point is not finite)."""
+    interior.solve(A, B, gap, e0, Q, q, U, rho, h, g0, lo, hi, start, ipm_iter, IPM_TOL,
+                   du_ipm, guess, iwk, deadline, interior.GUESS_STABLE)
+    if not _all_finite1(du_ipm):
+        return -1
+    count = 0
+    for r in range(guess.size):
+        if guess[r] != 0:
+            count += 1
+    return count
+
+
+@njit(cache=True, error_model="numpy")
+def _from_start(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, start, hot, nhot, max_iter,
+                tol_p, tol_d, tol_s, du_out, wside, deadline, wk):
+    """The active-set method of :func:`solve` from ``start`` made feasible (the nearest
+    point with the bounds of ``hot`` pinned, rotor by rotor, where the bounds allow it),
+    with the bounds of ``hot`` tight there (``nhot`` of them; none: every bound tight
+    there) as its working set.  Returns (status, iterations, cond, residual)."""
+    N, nu = B.shape[0], B.shape[2]
+    n = N * nu
+    kind, val, origin, final = wk[0], wk[1], wk[2], wk[3]
+    Av = np.empty(2 * n)
+    for r in range(2 * n):
+        wside[r] = 0
     x0, feasible = feasible_point(start, lo, hi, N, nu, h)
     if not feasible:
         _copy1(du_out, start)
-        return STATUS_INFEASIBLE, PATH_ACTIVE_SET, 0, cond, np.nan
+        return STATUS_INFEASIBLE, 0, np.nan, np.nan
     if nhot > 0:
         # a start on which the hot-start bounds are tight, where the bounds allow it: the
         # point nearest the candidate with those bounds pinned, rotor by rotor (the
@@ -942,10 +1015,8 @@ def solve_step(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, hot, max_iter, to
             wside[r] = side
             if not stage_equations(wside, lo, hi, N, nu, h, kind, val, origin, final):
                 wside[r] = 0
-    status, its, cond, res = solve(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, x0,
-                                   wside, max_iter, tol_p, tol_d, tol_s, du_out, wk,
-                                   deadline)
-    return status, PATH_ACTIVE_SET, its, cond, res
+    return solve(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, x0, wside, max_iter, tol_p,
+                 tol_d, tol_s, du_out, wk, deadline)
 
 
 def warm_up() -> None:
@@ -976,5 +1047,18 @@ def warm_up() -> None:
                         np.empty((N + 1, 1)))
     solve_step(A, B, gap, e0, Q, q, np.zeros((N, nu)), 1e-6, h, 2, cg, lo, hi,
                np.zeros(2 * n, np.int64), 50, 1e-8, 1e-9, 1e-8, np.zeros(n),
-               np.zeros(2 * n, np.int64), np.inf, _workspace(N, nx, nu))
+               np.zeros(2 * n, np.int64), np.inf, _workspace(N, nx, nu), 30, 0,
+               interior.workspace(N, nx, nu))
+    solve_step(A, B, gap, e0, Q, q, np.zeros((N, nu)), 1e-6, h, 2, cg, lo, hi,
+               np.zeros(2 * n, np.int64), 50, 1e-8, 1e-9, 1e-8, np.zeros(n),
+               np.zeros(2 * n, np.int64), np.inf, _workspace(N, nx, nu), 30, 4,
+               interior.workspace(N, nx, nu))
     all_finite(A, B, gap, e0, Cw, rw, np.zeros((N, nu)))
+
+
+IPM_TOL = 1e-12
+"""Convergence tolerance of the interior-point stage (:func:`apc_drake.nmpc.interior.solve`):
+only its working set is used, the active-set method makes it exact."""
+
+# (imported last: the interior-point kernels use this module's Cholesky helpers)
+from apc_drake.nmpc import interior  # noqa: E402

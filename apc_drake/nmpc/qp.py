@@ -64,7 +64,7 @@ import enum
 import numpy as np
 from pydrake.solvers import MathematicalProgram, OsqpSolver, SolutionResult, SolverOptions
 
-from apc_drake.nmpc import active_set
+from apc_drake.nmpc import active_set, interior
 
 PRIMAL_TOL = 1e-8
 """Allowed bound violation of an accepted solution (N or N/s, relative above 1)."""
@@ -73,6 +73,11 @@ DUAL_TOL = 1e-9
 STATIONARITY_TOL = 1e-6
 """Allowed stationarity residual of an accepted solution, relative to the largest
 gradient entry (or 1)."""
+IPM_ITERATIONS = 12
+"""Iteration cap of the interior-point stage (0: no such stage)."""
+IPM_AFTER = 0
+"""Active-set iterations from the hot start before the interior-point stage (0: the
+interior-point stage as soon as the hot start fails)."""
 MAX_ITERATIONS = 500
 """Default iteration cap of the active-set method (``nmpc.qp_max_iter``; each iteration
 adds or drops bounds; the recorded wall-impact QPs take up to 120 from their hot
@@ -130,7 +135,7 @@ class QpSolution:
 
 
 _PATHS = {active_set.PATH_UNCONSTRAINED: "unconstrained", active_set.PATH_HOT_START: "hot_start",
-          active_set.PATH_ACTIVE_SET: "active_set"}
+          active_set.PATH_ACTIVE_SET: "active_set", active_set.PATH_INTERIOR: "interior"}
 
 OSQP_SETTINGS = {"eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 2000, "polishing": 1,
                  "verbose": 0}
@@ -229,7 +234,8 @@ class MultipleShootingQpSolver:
 
     def __init__(self, num_intervals: int, num_states: int, num_inputs: int, interval: float,
                  thrust_start: int, input_weight: float, max_iterations: int = MAX_ITERATIONS,
-                 exogenous=()):
+                 exogenous=(), ipm_iterations: int = IPM_ITERATIONS,
+                 ipm_after: int = IPM_AFTER):
         self.N, self.nx, self.nu = int(num_intervals), int(num_states), int(num_inputs)
         self.h = float(interval)
         self.g0 = int(thrust_start)
@@ -260,8 +266,11 @@ class MultipleShootingQpSolver:
         self._wside = np.zeros(2 * self.n, np.int64)
         self._hot = np.zeros(2 * self.n, np.int64)
         self._wk = active_set._workspace(self.N, nc, self.nu)
+        self._iwk = interior.workspace(self.N, nc, self.nu)
+        self.ipm_iterations = int(ipm_iterations)
+        self.ipm_after = int(ipm_after)
         self._program = None          # the MathematicalProgram of stage 4, made when needed
-        self.stats = {"unconstrained": 0, "hot_start": 0, "active_set": 0, "osqp": 0,
+        self.stats = {"unconstrained": 0, "hot_start": 0, "active_set": 0, "interior": 0, "osqp": 0,
                       "failed": 0, "inaccurate": 0, "deadline": 0, "iterations": 0}
         """Counts of solves by path (``unconstrained``, ``hot_start``: the previous
         working set verified, ``active_set``, ``osqp``: verified after the OSQP stage),
@@ -370,7 +379,7 @@ class MultipleShootingQpSolver:
         status, path, its, cond, _ = active_set.solve_step(
             A, B, gap, e0, Q, q, U, self.rho, self.h, g0, cg, lo, hi, hot,
             self.max_iterations, PRIMAL_TOL, DUAL_TOL, STATIONARITY_TOL, self._du, self._wside,
-            float(deadline), self._wk)
+            float(deadline), self._wk, self.ipm_iterations, self.ipm_after, self._iwk)
         return status, path, its, cond
 
 
