@@ -498,3 +498,85 @@ def test_eliminating_the_exogenous_states_keeps_the_solution():
         MultipleShootingQpSolver(N, 28, NU, H_INT, 13, 1e-6, exogenous=[13, 20])
     with pytest.raises(ValueError, match="exogenous"):
         MultipleShootingQpSolver(N, 28, NU, H_INT, 13, 1e-6, exogenous=[28])
+
+
+# ------------------------------------------------------------- the interior-point stage
+def test_the_interior_point_method_converges_to_the_exact_solution():
+    """Run to convergence (no early stop), the interior-point method's iterate is the
+    exact solution (the active-set method's, itself checked independently) and the
+    working set it suggests is that solution's, on random unstable QPs."""
+    from apc_drake.nmpc import interior
+    for seed in range(3):
+        rng = np.random.default_rng(seed)
+        lq = _random_lq(rng)
+        M, c = _condensed(lq)
+        exact_solver = _solver(lq, ipm_iterations=0)
+        nx = lq["A"].shape[1]
+        Q, q = np.zeros((N + 1, nx, nx)), np.zeros((N + 1, nx))
+        active_set.stage_costs(lq["Cw"], lq["rw"], Q, q)
+        for n_active in (5, 45):
+            bounds = _bounds(rng, M, c, n_active)
+            exact = _solve(exact_solver, lq, bounds)
+            _check(dict(M=M, c=c, lo_t=bounds[0], hi_t=bounds[1], lo_u=bounds[2],
+                        hi_u=bounds[3], du=exact.du))
+            lo, hi = np.r_[bounds[0], bounds[2]], np.r_[bounds[1], bounds[3]]
+            du, side = np.zeros(N * NU), np.zeros(2 * N * NU, np.int64)
+            status, its = interior.solve(lq["A"], lq["B"], lq["gap"], lq["e0"], Q, q, lq["U"],
+                                         lq["rho"], H_INT, NZ, lo, hi, np.zeros(N * NU), 40,
+                                         1e-10, du, side, interior.workspace(N, nx, NU),
+                                         np.inf)
+            assert status == interior.IPM_CONVERGED and its < 40, (status, its)
+            np.testing.assert_allclose(du, exact.du, rtol=0, atol=1e-6 * np.abs(exact.du).max())
+            expected = np.zeros(2 * N * NU, np.int64)
+            for row, s in exact.working:
+                expected[row] = s
+            np.testing.assert_array_equal(side, expected)
+
+
+def test_without_a_hot_start_the_interior_point_stage_leaves_the_active_set_one_step():
+    """A constrained QP with no hot start goes through the interior-point stage; the
+    working set it suggests leaves the active-set method one iteration (its subproblem
+    and the check of its multipliers) on each of 18 random unstable QPs, where from the
+    unconstrained solution alone the method took 1177 iterations in all (measured); the
+    solutions are exact (checked independently)."""
+    on_total = off_total = 0
+    for seed in range(6):
+        rng = np.random.default_rng(seed)
+        lq = _random_lq(rng)
+        M, c = _condensed(lq)
+        on, off = _solver(lq), _solver(lq, ipm_iterations=0)
+        for n_active in (5, 20, 45):
+            bounds = _bounds(rng, M, c, n_active)
+            sol, alone = _solve(on, lq, bounds), _solve(off, lq, bounds)
+            assert sol.status == QpStatus.OK_CONSTRAINED and sol.path == "interior"
+            assert alone.status == QpStatus.OK_CONSTRAINED and alone.path == "active_set"
+            _check(dict(M=M, c=c, lo_t=bounds[0], hi_t=bounds[1], lo_u=bounds[2],
+                        hi_u=bounds[3], du=sol.du))
+            np.testing.assert_allclose(sol.du, alone.du, rtol=0,
+                                       atol=1e-8 * np.abs(alone.du).max())
+            on_total += sol.iterations
+            off_total += alone.iterations
+    assert on_total <= 24, on_total
+    assert off_total >= 20 * on_total, (on_total, off_total)
+    assert on.stats["interior"] == 3 and on.stats["active_set"] == 0
+
+
+def test_the_wall_impact_qps_without_hot_start_take_few_active_set_iterations():
+    """The recorded wall-impact QPs solved cold: 149, 88 and 80 active-set iterations
+    from the unconstrained solution (measured), a few from the interior-point stage's
+    working set, to the same optimum."""
+    data = np.load(WALL_QPS)
+    for tag in WALL_QP_COND:
+        q = {k: data[f"{tag}_{k}"] for k in LQ_KEYS}
+        optimum = data[f"{tag}_optimum"]
+        args = [q[k] for k in LQ_KEYS]
+        its = {}
+        for ipm in (0, qp_module.IPM_ITERATIONS):
+            solver = MultipleShootingQpSolver(N, q["A"].shape[1], NU, H_INT, 13,
+                                              float(data["rho"]), exogenous=range(19, 28),
+                                              ipm_iterations=ipm)
+            sol = solver.solve(*args)
+            assert sol.status == QpStatus.OK_CONSTRAINED, sol.status
+            np.testing.assert_allclose(sol.du[:NU], optimum[:NU], rtol=1e-6, atol=1e-8)
+            its[ipm] = sol.iterations
+        assert its[0] >= 50 and its[qp_module.IPM_ITERATIONS] <= 6, its

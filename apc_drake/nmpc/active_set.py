@@ -936,7 +936,7 @@ def _interior_guess(A, B, gap, e0, Q, q, U, rho, h, g0, lo, hi, start, ipm_iter,
     writes the working set it suggests to ``guess`` and its last point to ``du_ipm``;
     returns the number of bounds in the guess (-1: its point is not finite)."""
     interior.solve(A, B, gap, e0, Q, q, U, rho, h, g0, lo, hi, start, ipm_iter, IPM_TOL,
-                   du_ipm, guess, iwk, deadline, interior.GUESS_STABLE)
+                   du_ipm, guess, iwk, deadline)
     if not _all_finite1(du_ipm):
         return -1
     count = 0

@@ -34,13 +34,6 @@ IPM_CONVERGED = 0
 IPM_ITERATION_LIMIT = 1
 IPM_NOT_CONVEX = 2
 IPM_DEADLINE = 3
-IPM_STABLE = 4
-
-GUESS_STABLE = 2
-"""The method stops when the working set it suggests has not changed for this many
-iterations and complementarity has fallen by :data:`MU_DROP` (0: run to convergence
-or the cap)."""
-MU_DROP = 1e-4
 
 STEP_TO_BOUNDARY = 0.995
 """Fraction of the step to the boundary of the positive orthant taken (slacks and
@@ -259,16 +252,14 @@ def _row_terms(s_l, s_u, lam_l, lam_u, cl, cu, r_l, r_u, v):
 
 @njit(cache=True, error_model="numpy")
 def solve(A, B, gap, e0, Q, q, U, rho, h, g0, lo, hi, du0, max_iter, tol, du_out,
-          side_out, wk, deadline, stable_stop):
+          side_out, wk, deadline):
     """Mehrotra's predictor-corrector method for the QP (module docstring) from the
     inputs ``du0`` (n; need not satisfy the bounds); ``wk`` from :func:`workspace`.
     Writes the last iterate to ``du_out`` and the working set it suggests to
     ``side_out`` (2n: +1 upper, -1 lower, 0 neither: a bound whose multiplier exceeds
     its slack).  Converged (:data:`IPM_CONVERGED`): complementarity, the slack
     residuals and the reduced stationarity each below ``tol`` relative to their scale.
-    ``stable_stop`` > 0: it stops earlier (:data:`IPM_STABLE`) once the suggested working
-    set has stayed the same for that many iterations and complementarity has fallen by
-    :data:`MU_DROP` (the working set is all the active-set method needs).  When one more
+    When one more
     iteration, as long as the longest so far, would end past ``deadline`` (the clock of
     :func:`apc_drake.nmpc.active_set.monotonic`; ``inf``: none), it stops
     (:data:`IPM_DEADLINE`).  A stage Hessian that is not numerically positive definite
@@ -325,10 +316,6 @@ def solve(A, B, gap, e0, Q, q, U, rho, h, g0, lo, hi, du0, max_iter, tol, du_out
             zscale = max(zscale, abs(hi[r]))
     status = IPM_ITERATION_LIMIT
     it = 0
-    stable = 0
-    mu_start = 1.0
-    for r in range(m2):
-        side_out[r] = 0
     timed = deadline < np.inf
     t_last = monotonic() if timed else 0.0
     longest = 0.0
@@ -367,24 +354,6 @@ def solve(A, B, gap, e0, Q, q, U, rho, h, g0, lo, hi, du0, max_iter, tol, du_out
             lscale = max(lscale, lam_l[r], lam_u[r])
         if mu <= tol * lscale * zscale and rp <= tol * zscale and rd <= tol * lscale:
             status = IPM_CONVERGED
-            it -= 1
-            break
-        # the working set it suggests, and how long it has stayed the same
-        changed = False
-        for r in range(m2):
-            sd = 0
-            if s_u[r] > 0.0 and lam_u[r] > s_u[r]:
-                sd = 1
-            elif s_l[r] > 0.0 and lam_l[r] > s_l[r]:
-                sd = -1
-            if sd != side_out[r]:
-                changed = True
-                side_out[r] = sd
-        if it == 1:
-            mu_start = mu
-        stable = 0 if changed else stable + 1
-        if stable_stop > 0 and stable >= stable_stop and mu <= MU_DROP * mu_start:
-            status = IPM_STABLE
             it -= 1
             break
         # Newton matrix: the barrier diagonal

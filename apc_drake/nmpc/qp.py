@@ -73,7 +73,7 @@ DUAL_TOL = 1e-9
 STATIONARITY_TOL = 1e-6
 """Allowed stationarity residual of an accepted solution, relative to the largest
 gradient entry (or 1)."""
-IPM_ITERATIONS = 12
+IPM_ITERATIONS = 14
 """Iteration cap of the interior-point stage (0: no such stage)."""
 IPM_AFTER = 0
 """Active-set iterations from the hot start before the interior-point stage (0: the
