@@ -314,6 +314,15 @@ class NmpcConfig:
     """Iteration cap of the QP's active-set method (apc_drake.nmpc.qp; each iteration adds
     or drops one bound).  A step that reaches it applies its last iterate, which
     satisfies every bound, and is counted as inaccurate."""
+    qp_interior_iterations: int = 14
+    """Iterations of the QP's interior-point stage (apc_drake.nmpc.interior), run when the
+    previous step's working set is not the solution: a Mehrotra predictor-corrector
+    method on the same Riccati recursion whose suggested working set (the bounds whose
+    multiplier exceeds their slack) starts the active-set method, which makes the
+    solution exact.  It bounds the work of a step whose active set changed a lot (on
+    the 1475 such QPs of a saturated-cell and a wall-push run: at most 4 active-set
+    iterations after it, against up to 152 from the hot start alone).  0: no such
+    stage (the active-set method from the hot start alone, as before round 8)."""
     max_consecutive_failures: int = 5
     """After this many failed QPs in a row the warm start is reset."""
     step_budget: typing.Optional[float] = None
@@ -398,6 +407,9 @@ class NmpcConfig:
         if not 1 <= self.qp_max_iter <= 100000:
             raise ConfigError(f"nmpc.qp_max_iter: must be in [1, 100000], got {self.qp_max_iter}",
                               "nmpc.qp_max_iter")
+        if not 0 <= self.qp_interior_iterations <= 1000:
+            raise ConfigError(f"nmpc.qp_interior_iterations: must be in [0, 1000], got "
+                              f"{self.qp_interior_iterations}", "nmpc.qp_interior_iterations")
         _at_least("nmpc.max_consecutive_failures", self.max_consecutive_failures, 1)
         if self.step_budget is not None:
             _positive("nmpc.step_budget", self.step_budget)

@@ -24,8 +24,18 @@ so the recursion carries 19 of PAC's 28 states (its cost grows with their cube);
    twenty-fifth of a shooting interval per control period, so it rarely changes) is held:
    if its subproblem's solution is feasible and every multiplier has the right sign, it
    is the solution.
-3. **Active set.**  Otherwise the active-set method runs from that point made feasible,
-   adding and dropping bounds until the KKT conditions hold.
+3. **Interior point, then active set.**  Otherwise a primal-dual interior-point method
+   (:mod:`apc_drake.nmpc.interior`: Mehrotra's predictor-corrector on the same
+   Riccati recursion, ``nmpc.qp_interior_iterations`` iterations) finds the new active
+   set in a number of iterations that does not grow with how much it changed, and the
+   active-set method runs from its point made feasible, with the bounds whose
+   multiplier exceeds their slack as its working set, adding and dropping bounds until
+   the KKT conditions hold.  Measured on the 1475 QPs of a saturated-cell run and a
+   wall-push run that reached this stage: at most 4 active-set iterations after the
+   interior-point stage (median 1), up to 152 (median 13) from the hot start alone,
+   each iteration of either a Riccati factorization; the slowest QP 3.5 ms against
+   17.5 ms (best of two solves each, one process, the machine at a load of 3.7).  With ``nmpc.qp_interior_iterations: 0`` the active-set method runs from the
+   hot start alone.
 4. **OSQP, when the active-set method stops unverified** (its iteration cap
    ``nmpc.qp_max_iter``, or a wrong sign it had already taken back): the same QP, in
    this sparse form, is a Drake ``MathematicalProgram`` (built once, its coefficients
@@ -45,9 +55,10 @@ cond 1e10-1e12 and double precision could no longer decide the multipliers' sign
 without extended-precision refinement.  The recursion factorizes only the 6 x 6 stage
 Hessians ``rho I + B' P B``, whose condition number is the ``cond`` reported here.
 
-A deadline (``time.monotonic()``) stops stage 3 between two iterations with its
-current point, which satisfies every bound (``QpStatus.DEADLINE``): the controller's
-``nmpc.deadline_fallback`` sets it so that a step ends within its budget.
+A deadline (``time.monotonic()``) stops stage 3 between two iterations (of either
+method) with its current point made feasible, which satisfies every bound
+(``QpStatus.DEADLINE``): the controller's ``nmpc.deadline_fallback`` sets it so that a
+step ends within its budget.
 
 Every solve reports a :class:`QpStatus`; "inaccurate" (the method stopped without
 verifying the KKT conditions: iteration cap, or a multiplier of the wrong sign it had

@@ -91,7 +91,8 @@ class RtiSolver:
         self.nU = N * nu
         self.qp = MultipleShootingQpSolver(N, ocp.nx, nu, ocp.h, X.gamma.start,
                                            cfg.input_weight, cfg.qp_max_iter,
-                                           exogenous=ocp.exogenous_states())
+                                           exogenous=ocp.exogenous_states(),
+                                           ipm_iterations=cfg.qp_interior_iterations)
         self.input_weight = float(cfg.input_weight)
         self._buffers = ocp.jacobian_buffers()
         self._C = ocp.residual_buffer(N + 1)
