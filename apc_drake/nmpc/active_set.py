@@ -831,21 +831,23 @@ def _feasible(v, lo, hi, N, nu, h, tol, Av):
 
 @njit(cache=True, error_model="numpy")
 def solve_step(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, hot, max_iter, tol_p,
-               tol_d, tol_s, du_out, wside, deadline, wk, ipm_iter, ipm_after, iwk):
+               tol_d, tol_s, du_out, wside, deadline, wk, ipm_iter, iwk):
     """The QP of one RTI step: (1) the unconstrained minimizer (empty working set); if it
     satisfies every bound it is the solution; (2) else the hot start ``hot`` (2n, the
     previous step's working set), accepted if its subproblem's solution is feasible and
-    its multipliers have the right signs; (3) else the active-set method of
-    :func:`solve` from the hot start's (or the unconstrained) solution made feasible
-    (the nearest point with the hot start's bounds pinned, rotor by rotor, where the
-    bounds allow it), with the hot-start bounds that are tight there (without a hot start, every bound
-    tight there) as its working set.
-    ``cg`` is the free response of the thrusts (:func:`free_thrust`).  Writes
+    its multipliers have the right signs; (3) else, with ``ipm_iter`` > 0, the
+    interior-point method (:mod:`apc_drake.nmpc.interior`, at most ``ipm_iter``
+    iterations, workspace ``iwk``) from the hot start's (or the unconstrained) solution,
+    whose working set replaces the hot start, and then the active-set method of
+    :func:`solve` from that point made feasible (the nearest point with the hot start's
+    bounds pinned, rotor by rotor, where the bounds allow it), with the hot-start bounds
+    that are tight there (without a hot start, every bound tight there) as its working
+    set.  ``cg`` is the free response of the thrusts (:func:`free_thrust`).  Writes
     ``du_out`` (n) and the final working set ``wside`` (2n); ``deadline`` stops stage
     (3) (see :func:`solve`); ``wk`` is a workspace of :func:`_workspace` for these
     sizes (its contents are not used: every stage is recomputed for the new data).
-    Returns (status, path, iterations, condition number, stationarity residual
-    relative)."""
+    Returns (status, path, iterations of the active-set method, condition number,
+    stationarity residual     relative)."""
     N, nu = B.shape[0], B.shape[2]
     n = N * nu
     prev_kind = wk[12]
@@ -892,40 +894,20 @@ def solve_step(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, hot, max_iter, to
                     return STATUS_CONVERGED, PATH_HOT_START, 0, c2, worst_res / scale
             start = cand
     path = PATH_ACTIVE_SET
-    first_cap = max_iter
     hot_ipm = np.zeros(2 * n, np.int64)
     start_ipm = np.empty(n)
     if ipm_iter > 0:
-        if ipm_after <= 0:
-            # the interior-point stage at once: its working set replaces the hot start
+        # the interior-point stage: its working set replaces the hot start (the
+        # active-set method from the hot start first, for a few iterations, then this
+        # stage cost more on every measure: docs/nmpc.md)
+        count = _interior_guess(A, B, gap, e0, Q, q, U, rho, h, g0, lo, hi, start,
+                                ipm_iter, deadline, iwk, hot_ipm, start_ipm)
+        if count >= 0:
             path = PATH_INTERIOR
-            nhot = _interior_guess(A, B, gap, e0, Q, q, U, rho, h, g0, lo, hi, start,
-                                   ipm_iter, deadline, iwk, hot_ipm, start_ipm)
-            if nhot >= 0:
-                hot, start = hot_ipm, start_ipm
-            else:
-                nhot = 0
-                for r in range(2 * n):
-                    if hot[r] != 0:
-                        nhot += 1
-        else:
-            first_cap = min(ipm_after, max_iter)
+            hot, start, nhot = hot_ipm, start_ipm, count
     status, its, cond, res = _from_start(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi,
-                                         start, hot, nhot, first_cap, tol_p, tol_d, tol_s,
+                                         start, hot, nhot, max_iter, tol_p, tol_d, tol_s,
                                          du_out, wside, deadline, wk)
-    if status == STATUS_ITERATION_LIMIT and first_cap < max_iter:
-        # the active-set method did not finish within ipm_after iterations: the
-        # interior-point stage from its last point (which satisfies every bound), then
-        # the active-set method from the working set it suggests
-        path = PATH_INTERIOR
-        start = du_out.copy()
-        nhot = _interior_guess(A, B, gap, e0, Q, q, U, rho, h, g0, lo, hi, start,
-                               ipm_iter, deadline, iwk, hot_ipm, start_ipm)
-        if nhot >= 0:
-            status, more, cond, res = _from_start(
-                A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, start_ipm, hot_ipm, nhot,
-                max_iter - its, tol_p, tol_d, tol_s, du_out, wside, deadline, wk)
-            its += more
     return status, path, its, cond, res
 
 
@@ -1047,11 +1029,7 @@ def warm_up() -> None:
                         np.empty((N + 1, 1)))
     solve_step(A, B, gap, e0, Q, q, np.zeros((N, nu)), 1e-6, h, 2, cg, lo, hi,
                np.zeros(2 * n, np.int64), 50, 1e-8, 1e-9, 1e-8, np.zeros(n),
-               np.zeros(2 * n, np.int64), np.inf, _workspace(N, nx, nu), 30, 0,
-               interior.workspace(N, nx, nu))
-    solve_step(A, B, gap, e0, Q, q, np.zeros((N, nu)), 1e-6, h, 2, cg, lo, hi,
-               np.zeros(2 * n, np.int64), 50, 1e-8, 1e-9, 1e-8, np.zeros(n),
-               np.zeros(2 * n, np.int64), np.inf, _workspace(N, nx, nu), 30, 4,
+               np.zeros(2 * n, np.int64), np.inf, _workspace(N, nx, nu), 30,
                interior.workspace(N, nx, nu))
     all_finite(A, B, gap, e0, Cw, rw, np.zeros((N, nu)))
 

@@ -86,9 +86,6 @@ STATIONARITY_TOL = 1e-6
 gradient entry (or 1)."""
 IPM_ITERATIONS = 14
 """Iteration cap of the interior-point stage (0: no such stage)."""
-IPM_AFTER = 0
-"""Active-set iterations from the hot start before the interior-point stage (0: the
-interior-point stage as soon as the hot start fails)."""
 MAX_ITERATIONS = 500
 """Default iteration cap of the active-set method (``nmpc.qp_max_iter``; each iteration
 adds or drops bounds; the recorded wall-impact QPs take up to 120 from their hot
@@ -245,8 +242,7 @@ class MultipleShootingQpSolver:
 
     def __init__(self, num_intervals: int, num_states: int, num_inputs: int, interval: float,
                  thrust_start: int, input_weight: float, max_iterations: int = MAX_ITERATIONS,
-                 exogenous=(), ipm_iterations: int = IPM_ITERATIONS,
-                 ipm_after: int = IPM_AFTER):
+                 exogenous=(), ipm_iterations: int = IPM_ITERATIONS):
         self.N, self.nx, self.nu = int(num_intervals), int(num_states), int(num_inputs)
         self.h = float(interval)
         self.g0 = int(thrust_start)
@@ -279,7 +275,6 @@ class MultipleShootingQpSolver:
         self._wk = active_set._workspace(self.N, nc, self.nu)
         self._iwk = interior.workspace(self.N, nc, self.nu)
         self.ipm_iterations = int(ipm_iterations)
-        self.ipm_after = int(ipm_after)
         self._program = None          # the MathematicalProgram of stage 4, made when needed
         self.stats = {"unconstrained": 0, "hot_start": 0, "active_set": 0, "interior": 0, "osqp": 0,
                       "failed": 0, "inaccurate": 0, "deadline": 0, "iterations": 0}
@@ -390,7 +385,7 @@ class MultipleShootingQpSolver:
         status, path, its, cond, _ = active_set.solve_step(
             A, B, gap, e0, Q, q, U, self.rho, self.h, g0, cg, lo, hi, hot,
             self.max_iterations, PRIMAL_TOL, DUAL_TOL, STATIONARITY_TOL, self._du, self._wside,
-            float(deadline), self._wk, self.ipm_iterations, self.ipm_after, self._iwk)
+            float(deadline), self._wk, self.ipm_iterations, self._iwk)
         return status, path, its, cond
 
 
