@@ -45,13 +45,11 @@ within the rounding (Thm. 16.5), so it is kept and never dropped again.
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
-from llvmlite import ir
-from numba import njit, types
-from numba.core import cgutils
-from numba.extending import intrinsic
+from numba import njit
+
+from apc_drake.nmpc import interior
+from apc_drake.nmpc.qp_kernels import _chol_solve, _cholesky, a_times, monotonic  # noqa: F401
 
 STATUS_CONVERGED = 0
 STATUS_ITERATION_LIMIT = 1
@@ -66,28 +64,6 @@ STATUS_CYCLING = 5
 STATUS_DEADLINE = 6
 """The wall clock passed the solve's deadline: the point satisfies every bound (the
 iterates stay feasible) but its KKT conditions are not verified."""
-
-_CLOCK_MONOTONIC = time.CLOCK_MONOTONIC
-
-
-@intrinsic
-def monotonic(typingctx):
-    """``time.monotonic()`` inside compiled code (libc's ``clock_gettime`` on
-    ``CLOCK_MONOTONIC``, the clock of Python's ``time.monotonic``), declared as an
-    external symbol so that numba can cache the functions that call it."""
-    def codegen(context, builder, signature, args):
-        i32, i64, f64 = ir.IntType(32), ir.IntType(64), ir.DoubleType()
-        timespec = ir.ArrayType(i64, 2)       # struct timespec {time_t; long} on LP64
-        ts = cgutils.alloca_once(builder, timespec)
-        fn = cgutils.get_or_insert_function(
-            builder.module, ir.FunctionType(i32, [i32, timespec.as_pointer()]),
-            "clock_gettime")
-        builder.call(fn, [ir.Constant(i32, _CLOCK_MONOTONIC), ts])
-        sec = builder.load(cgutils.gep_inbounds(builder, ts, 0, 0))
-        nsec = builder.load(cgutils.gep_inbounds(builder, ts, 0, 1))
-        return builder.fadd(builder.sitofp(sec, f64),
-                            builder.fmul(builder.sitofp(nsec, f64), ir.Constant(f64, 1e-9)))
-    return types.float64(), codegen
 
 FREE, RATE, THRUST = 0, 1, 2
 
@@ -108,19 +84,6 @@ def _copy2(dst, src):
     for i in range(src.shape[0]):
         for j in range(src.shape[1]):
             dst[i, j] = src[i, j]
-
-
-@njit(cache=True, error_model="numpy")
-def a_times(x, N, nu, h, out):
-    """out = [A_t; I] x: the thrust rows (cumulative sums per rotor), then x."""
-    n = N * nu
-    for i in range(nu):
-        acc = 0.0
-        for k in range(N):
-            acc += h * x[k * nu + i]
-            out[k * nu + i] = acc
-    for j in range(n):
-        out[n + j] = x[j]
 
 
 @njit(cache=True, error_model="numpy")
@@ -341,41 +304,6 @@ def stage_equations(wside, lo, hi, N, nu, h, kind, val, origin, final):
 
 
 # ---------------------------------------------------------------------------- Riccati
-@njit(cache=True, error_model="numpy")
-def _cholesky(S, n, L):
-    """Lower Cholesky factor of the leading n x n block of S into L; False if not PD."""
-    for j in range(n):
-        s = S[j, j]
-        for p in range(j):
-            s -= L[j, p] * L[j, p]
-        if not s > 0.0:
-            return False
-        L[j, j] = np.sqrt(s)
-        for i in range(j + 1, n):
-            s = S[i, j]
-            for p in range(j):
-                s -= L[i, p] * L[j, p]
-            L[i, j] = s / L[j, j]
-        for i in range(j):
-            L[i, j] = 0.0
-    return True
-
-
-@njit(cache=True, error_model="numpy")
-def _chol_solve(L, n, b):
-    """Solve (L L') y = b in place (first n entries of b)."""
-    for i in range(n):
-        s = b[i]
-        for p in range(i):
-            s -= L[i, p] * b[p]
-        b[i] = s / L[i, i]
-    for i in range(n - 1, -1, -1):
-        s = b[i]
-        for p in range(i + 1, n):
-            s -= L[p, i] * b[p]
-        b[i] = s / L[i, i]
-
-
 @njit(cache=True, error_model="numpy")
 def _cond1(S, L, n, tmp):
     """The 1-norm condition number of the leading n x n block of the SPD ``S`` from its
@@ -1037,6 +965,3 @@ def warm_up() -> None:
 IPM_TOL = 1e-12
 """Convergence tolerance of the interior-point stage (:func:`apc_drake.nmpc.interior.solve`):
 only its working set is used, the active-set method makes it exact."""
-
-# (imported last: the interior-point kernels use this module's Cholesky helpers)
-from apc_drake.nmpc import interior  # noqa: E402

@@ -28,7 +28,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from apc_drake.nmpc.active_set import _chol_solve, _cholesky, a_times, monotonic
+from apc_drake.nmpc.qp_kernels import _chol_solve, _cholesky, a_times, monotonic
 
 IPM_CONVERGED = 0
 IPM_ITERATION_LIMIT = 1
@@ -261,7 +261,7 @@ def solve(A, B, gap, e0, Q, q, U, rho, h, g0, lo, hi, du0, max_iter, tol, du_out
     residuals and the reduced stationarity each below ``tol`` relative to their scale.
     When one more
     iteration, as long as the longest so far, would end past ``deadline`` (the clock of
-    :func:`apc_drake.nmpc.active_set.monotonic`; ``inf``: none), it stops
+    :func:`apc_drake.nmpc.qp_kernels.monotonic`; ``inf``: none), it stops
     (:data:`IPM_DEADLINE`).  A stage Hessian that is not numerically positive definite
     (the barrier terms of bounds met exactly grow without limit) stops it with the last
     iterate (:data:`IPM_NOT_CONVEX`).  Returns (status, iterations)."""
