@@ -259,9 +259,8 @@ def solve(A, B, gap, e0, Q, q, U, rho, h, g0, lo, hi, du0, max_iter, tol, du_out
     ``side_out`` (2n: +1 upper, -1 lower, 0 neither: a bound whose multiplier exceeds
     its slack).  Converged (:data:`IPM_CONVERGED`): complementarity, the slack
     residuals and the reduced stationarity each below ``tol`` relative to their scale.
-    When one more
-    iteration, as long as the longest so far, would end past ``deadline`` (the clock of
-    :func:`apc_drake.nmpc.qp_kernels.monotonic`; ``inf``: none), it stops
+    When one more iteration, as long as the longest so far, would end past ``deadline``
+    (the clock of :func:`apc_drake.nmpc.qp_kernels.monotonic`; ``inf``: none), it stops
     (:data:`IPM_DEADLINE`).  A stage Hessian that is not numerically positive definite
     (the barrier terms of bounds met exactly grow without limit) stops it with the last
     iterate (:data:`IPM_NOT_CONVEX`).  Returns (status, iterations)."""
@@ -290,7 +289,7 @@ def solve(A, B, gap, e0, Q, q, U, rho, h, g0, lo, hi, du0, max_iter, tol, du_out
     _stage_matrices(A, B, MT)
     _rollout(A, B, gap, e0, du, dx)
     a_times(du, N, nu, h, z)
-    # start: slacks at least a tenth of the box's width (or 1 for a one-sided bound),
+    # start: slacks at least a tenth of the box's width (of 1 for a one-sided bound),
     # multipliers 1 (in the units of the cost's gradient per unit of the row)
     nb = 0
     for r in range(m2):
