@@ -171,6 +171,47 @@ def test_environment_parameters_cap_the_stiffness_and_damping_and_refuse_a_degen
         _ocp("constant", True).set_surface(SURFACE)
 
 
+def test_a_surface_that_is_not_credible_gives_the_held_force_and_a_credible_one_is_used():
+    """The guard's fallback: an estimate the estimator marks not credible (the Monte
+    Carlo's collapsed one: k at 1 N/m, the surface 11 m before the face) is not used;
+    the prediction holds the measured force (``constant``'s prediction) at the tool,
+    within the smoothing, and over +-5 cm of motion; a credible estimate is used as
+    given; without the tool and the force, no contact is predicted."""
+    from apc_drake.nmpc import ocp as ocp_module
+    from apc_drake.nmpc.ocp import held_force_surface
+
+    assert ocp_module._CREDIBLE == SURFACE_FIELDS.index("credible")
+    col = {name: i for i, name in enumerate(SURFACE_FIELDS)}
+    good = np.zeros(len(SURFACE_FIELDS))
+    good[0:8] = [1.0, 0.0, 0.0, 0.4473, 0.0, 1.0, 2.0e4, 80.0]
+    good[col["credible"]] = 1.0
+    collapsed = good.copy()
+    collapsed[3], collapsed[col["k"]], collapsed[col["d"]] = -10.78, 1.0, 489.7
+    collapsed[col["credible"]] = 0.0
+    tool, measured = np.array([0.4556, 0.01, 1.0]), np.array([-1.05, 0.02, 0.0])
+    for use_impedance in (True, False):
+        ocp = _ocp("environment", use_impedance, surface=None)
+        ocp.set_surface(good, tool, measured)
+        np.testing.assert_allclose(ocp.params[ocp._force], environment_parameters(
+            good[:8], ocp.P.mass, ocp.h, 1.0, 0.3))            # credible: used as given
+        ocp.set_surface(collapsed, tool, measured)
+        np.testing.assert_allclose(ocp.params[ocp._force], environment_parameters(
+            held_force_surface(tool, measured), ocp.P.mass, ocp.h, 1.0, 0.3))
+        Xs = np.zeros((3, ocp.nx))
+        Xs[:, X.p] = tool + np.outer([0.0, -0.05, 0.05], [1.0, 0.0, 0.0])
+        f = ocp.predicted_force(Xs)
+        np.testing.assert_allclose(f[0], measured, atol=0.3)       # the smoothing, 0.3 N
+        np.testing.assert_allclose(f[1:], f[[0, 0]], atol=0.06)    # held over 10 cm
+        # the collapsed estimate itself would predict 489.7 N s/m (capped) against any
+        # motion, and a force 11 m from the face: what the fallback removes
+        ocp.set_surface(collapsed, None, None)
+        np.testing.assert_array_equal(ocp.params[ocp._force][:6], NO_SURFACE[:6])
+    # a surface vector without the flag (the first 8 or 14 entries) is used as given
+    np.testing.assert_allclose(environment_parameters(collapsed[:14], 2.0, 0.1, 1.0, 0.3)[3],
+                               -10.78)
+    np.testing.assert_array_equal(held_force_surface(tool, np.zeros(3)), NO_SURFACE)
+
+
 CASES = [(fm, imp) for fm in ("decaying", "environment") for imp in (True, False)]
 
 

@@ -212,3 +212,104 @@ def test_surface_metrics_against_the_true_wall():
     assert m["surface_offset_error"] == pytest.approx(0.0005)
     assert m["surface_normal_error_deg"] == pytest.approx(10.0)
     assert m["surface_within_1mm_from"] == 2.0
+
+
+def _pressed_with_a_lagging_position(seed=0, lag=0.05, frequency=5.0, duration=4.0):
+    """The condition of the wall Monte Carlo's collapsed estimates, by hand: a tool that
+    approaches the surface (k 2e4 N/m at x = 0.45 m) in free flight, then presses on it
+    with 3 +- 2 N at ``frequency``, its estimated position ``lag`` behind the truth (a
+    quarter period: the position regressor carries none of the force's variation, the
+    velocity all of it; in sample 7 of the Monte Carlo the estimated position's
+    correlation with the measured force was 0.08) with the UKF's noise.  Returns the
+    ``surface`` rows of every update and the estimator state at the end."""
+    from apc_drake.sensing.surface import judge, surface_from_state, update
+
+    config = SurfaceEstimatorConfig(enabled=True)
+    noise = (2e-4, 2e-3)
+    est = SurfaceEstimator(config, np.array([0.45, 0.0, 0.0]), state_noise=noise)
+    z = est._initial()[:-2]
+    rng = np.random.default_rng(seed)
+    k, d, face, dt = 2.0e4, 80.0, 0.45, est.period
+
+    def truth(t):
+        if t < 0.5:
+            return -0.01 + 0.02 * t, 0.02                   # free, 1 cm short, 2 cm/s
+        w = 2 * np.pi * frequency
+        return 3.0 / k + 2.0 / k * np.sin(w * t), 2.0 / k * w * np.cos(w * t)
+
+    rows = []
+    for i in range(int(round(duration / dt))):
+        t = i * dt
+        delta, rate = truth(t)
+        phi = max(0.0, k * delta + d * rate) if delta > 0 else 0.0
+        f = np.array([-phi, 0.0, 0.0]) + rng.normal(0.0, 0.05, 3)
+        lagged, lagged_rate = truth(t - lag)
+        p = np.array([face + lagged + rng.normal(0.0, noise[0]), 0.0, 1.0])
+        v = np.array([lagged_rate + rng.normal(0.0, noise[1]), 0.0, 0.0])
+        z = judge(update(z, p, v, f, config, est.point, dt, est.P0, noise), config, noise)
+        rows.append(surface_from_state(z))
+    return np.array(rows)
+
+
+def test_without_the_bound_a_fit_blind_to_position_collapses_and_is_refused(monkeypatch):
+    """The collapse: with the surface free to go anywhere (the bound switched off), the
+    fit of a push whose estimated position carries none of the force slides along
+    ``k (n.p - s) = const`` to a soft surface far on the tool's side (the Monte Carlo's
+    runs: 1 N/m and metres to kilometres); the guard marks those updates not
+    credible."""
+    from apc_drake.sensing import surface as surface_module
+
+    monkeypatch.setattr(surface_module, "bound_offset", lambda z, *args, **kwargs: z)
+    z = _pressed_with_a_lagging_position()
+    contact = np.arange(len(z)) * 0.004 >= 0.6
+    offset = z[:, COL["point_x"]] - 0.45
+    k = z[:, COL["k"]]
+    print(f"\nunbounded: smallest k {k[contact].min():.1f} N/m, farthest surface "
+          f"{1e3 * offset[contact].min():.0f} mm, not credible at "
+          f"{z[-1, COL['not_credible']]:.0f} updates")
+    assert k[contact].min() < 100.0                  # collapsed from the tip's 2e4 N/m
+    assert offset[contact].min() < -0.1              # the surface 10 cm+ before the face
+    far = contact & (offset < -0.01)
+    assert far.sum() > 10 and np.all(z[far, COL["credible"]] == 0.0)
+    assert z[-1, COL["not_credible"]] >= far.sum()
+    assert z[-1, COL["bounded"]] == 0
+
+
+def test_the_bound_keeps_that_fit_at_the_wall_and_credible():
+    """The same push with the bound: the surface stays where the tool's motion puts it
+    (within 1 mm of the face), the stiffness above 1e3 N/m, the estimate credible at
+    every update from 0.1 s after the first contact (the first updates in contact, with
+    the prior's covariance, may be refused: at most 5), the bound applied (counted)."""
+    z = _pressed_with_a_lagging_position()
+    contact = np.arange(len(z)) * 0.004 >= 0.6
+    offset = z[:, COL["point_x"]] - 0.45
+    print(f"\nbounded: offset {1e3 * offset[contact].min():.2f} to "
+          f"{1e3 * offset[contact].max():.2f} mm, k {z[contact, COL['k']].min():.0f} N/m or "
+          f"more, bounded at {z[-1, COL['bounded']]:.0f} updates")
+    assert np.all(np.abs(offset[contact]) < 1e-3)
+    assert z[contact, COL["k"]].min() > 1e3
+    assert np.all(z[contact, COL["credible"]] == 1.0) and z[-1, COL["not_credible"]] <= 5
+    assert z[-1, COL["bounded"]] > 0
+
+
+def test_the_guard_refuses_each_sign_of_a_collapsed_estimate():
+    """:func:`credible` on the estimate of the Monte Carlo's sample 7 at 1.9 s (k at the
+    1 N/m floor, the surface 11 m before the face, std_offset 1.7e4 m), on each of its
+    three signs alone, and on a good estimate."""
+    from apc_drake.sensing.surface import credible
+
+    config = SurfaceEstimatorConfig(enabled=True)
+    good = np.zeros(len(SURFACE_FIELDS))
+    good[0:3] = [1.0, 0.0, 0.0]
+    good[3:6] = [0.4473, 0.0, 1.0]
+    good[COL["k"]], good[COL["d"]], good[COL["std_offset"]] = 2.0e4, 80.0, 1.8e-4
+    bound = 0.4473 - 1e-3                           # the tool free 1 mm short of the face
+    assert credible(good, bound, config)
+    collapsed = good.copy()
+    collapsed[3], collapsed[COL["k"]], collapsed[COL["std_offset"]] = -10.78, 1.0, 1.74e4
+    assert not credible(collapsed, bound, config)
+    for field, value in (("k", 1.0), ("std_offset", 2 * config.position_std),
+                         ("point_x", bound - 1e-4), ("point_x", np.nan)):
+        bad = good.copy()
+        bad[COL[field]] = value
+        assert not credible(bad, bound, config), field

@@ -313,8 +313,10 @@ def surface_metrics(scenario: Scenario, signals: dict) -> dict:
     """The contact-surface estimate (``surface_estimate``) against the true wall: at the
     end of the run the offset error of the estimated surface point along the true normal
     (m), the angle between the normals (deg), the stiffness and damping, the accepted
-    and refused samples, and the first time after which the offset error stays below
-    1 mm (None if it never does)."""
+    and refused samples, the updates at which the estimate was not credible (the
+    ``environment`` prediction then held the measured force instead) and at which the
+    surface was moved back to the bound the tool's motion sets, and the first time after
+    which the offset error stays below 1 mm (None if it never does)."""
     from apc_drake.config import wall_normal
     from apc_drake.sensing.surface import SURFACE_FIELDS
 
@@ -335,6 +337,8 @@ def surface_metrics(scenario: Scenario, signals: dict) -> dict:
             "surface_damping": float(final[col["d"]]),
             "surface_updates": int(final[col["updates"]]),
             "surface_refused": int(final[col["refused"]]),
+            "surface_not_credible": int(final[col["not_credible"]]),
+            "surface_bounded": int(final[col["bounded"]]),
             "surface_within_1mm_from": settled}
 
 

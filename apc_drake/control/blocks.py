@@ -193,7 +193,8 @@ class NmpcSystem(LeafSystem):
         if self._surface is not None:
             # the parameters are a function of this input alone, so the Context still
             # determines the step
-            self.ocp.set_surface(self._surface.Eval(context))
+            # (a surface the estimator does not find credible: the measured force held)
+            self.ocp.set_surface(self._surface.Eval(context), x[X.p], x[X.f])
         _, new, info = self.controller.control(m, x, refs)
         new = hold_torque(ocp, new, x)
         state.get_mutable_abstract_state(self._mem).set_value(new)

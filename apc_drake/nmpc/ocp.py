@@ -77,8 +77,34 @@ NO_SURFACE = np.array([1.0, 0.0, 0.0, 1e3, 0.0, 0.0, 2.0e4, 80.0])
 1 km away, i.e. no contact predicted."""
 
 
+HELD_FORCE_STIFFNESS = 1.0
+"""The stiffness (N/m) of the plane :func:`held_force_surface` puts behind the tool: the
+surface estimator's stiffness floor, 1 mN per mm of predicted motion, below what the FT
+sensor resolves over any motion of a horizon (the ``constant`` model's held force)."""
+
+_CREDIBLE = 14      # the "credible" entry of SURFACE_FIELDS (apc_drake.sensing.surface)
+
+
+def held_force_surface(tool, force) -> np.ndarray:
+    """A surface (the first 8 entries of :data:`apc_drake.sensing.surface.SURFACE_FIELDS`)
+    whose force at the tool position ``tool`` is the measured ``force`` and stays it over
+    the horizon: normal ``-force / |force|``, stiffness :data:`HELD_FORCE_STIFFNESS`, no
+    damping, its point ``|force| / k`` behind the tool.  The ``environment`` prediction's
+    fallback when the estimate is not credible: the ``constant`` model's held force
+    (within ``nmpc.contact_smoothing``, the smooth force's departure).  No force, or a
+    non-finite one, gives :data:`NO_SURFACE`."""
+    f = np.asarray(force, float)
+    p = np.asarray(tool, float)
+    magnitude = float(np.linalg.norm(f)) if np.all(np.isfinite(f)) else 0.0
+    if not (magnitude > 0.0 and np.all(np.isfinite(p))):
+        return NO_SURFACE.copy()
+    n = -f / magnitude
+    k = HELD_FORCE_STIFFNESS
+    return np.concatenate((n, p - n * magnitude / k, [k, 0.0]))
+
+
 def environment_parameters(surface, mass: float, h: float, omega_h: float,
-                           smoothing: float) -> np.ndarray:
+                           smoothing: float, tool=None, force=None) -> np.ndarray:
     """The ``environment`` force model's parameters [n, point, k, d, eps] from a
     ``surface`` (:data:`apc_drake.sensing.surface.SURFACE_FIELDS`, or its first 8
     entries): the stiffness capped at ``mass (omega_h / h)^2`` and the damping scaled
@@ -86,8 +112,18 @@ def environment_parameters(surface, mass: float, h: float, omega_h: float,
     eigenvalues, ``h omega`` of its oscillation and ``h d / m`` of an overdamped one,
     within what one RK4 step per interval follows), the width ``eps = smoothing / (k
     ln 2)`` (``nmpc.contact_smoothing``).  A normal that is not finite or zero, or a
-    stiffness that is not positive, gives :data:`NO_SURFACE`."""
-    s = np.asarray(surface, float)[:8]
+    stiffness that is not positive, gives :data:`NO_SURFACE`.
+
+    A surface the estimator marks not credible (its ``credible`` entry 0, see
+    :func:`apc_drake.sensing.surface.credible`) is not used: the parameters are those of
+    :func:`held_force_surface` at the controller's tool position ``tool`` with the
+    measured ``force`` (the held force, ``constant``'s prediction), or
+    :data:`NO_SURFACE` without them."""
+    s = np.asarray(surface, float)
+    if s.size > _CREDIBLE and not s[_CREDIBLE] == 1.0:
+        s = held_force_surface(np.full(3, np.nan) if tool is None else tool,
+                               np.zeros(3) if force is None else force)
+    s = s[:8]
     n, k, d = s[0:3], s[6], s[7]
     norm = float(np.linalg.norm(n)) if np.all(np.isfinite(s)) else 0.0
     if not (norm > 0.0 and k > 0.0):
@@ -103,23 +139,26 @@ def environment_parameters(surface, mass: float, h: float, omega_h: float,
 
 
 FORCE_PARAMETERS = {
-    "constant": lambda nmpc, P, surface: np.zeros(0),
-    "decaying": lambda nmpc, P, surface: np.array([1.0 / nmpc.force_time_constant]),
-    "environment": lambda nmpc, P, surface: environment_parameters(
+    "constant": lambda nmpc, P, surface, tool, force: np.zeros(0),
+    "decaying": lambda nmpc, P, surface, tool, force: np.array(
+        [1.0 / nmpc.force_time_constant]),
+    "environment": lambda nmpc, P, surface, tool, force: environment_parameters(
         NO_SURFACE if surface is None else surface, P.mass, nmpc.interval,
-        nmpc.contact_omega_h, nmpc.contact_smoothing),
+        nmpc.contact_omega_h, nmpc.contact_smoothing, tool, force),
 }
 """The parameters of each force model (:data:`apc_drake.nmpc.models.force.FORCE_MODELS`,
 in its ``parameters`` order) from the config, the model's parameters and, for
-``environment``, the surface (None: :data:`NO_SURFACE`)."""
+``environment``, the surface (None: :data:`NO_SURFACE`) with the tool position and the
+measured force for its fallback (:func:`environment_parameters`)."""
 
 
-def force_parameters(nmpc: NmpcConfig, P: ModelParams, surface=None) -> np.ndarray:
+def force_parameters(nmpc: NmpcConfig, P: ModelParams, surface=None, tool=None,
+                     force=None) -> np.ndarray:
     """The parameters of the force model ``nmpc.force_model`` (:data:`FORCE_PARAMETERS`)."""
     if nmpc.force_model not in FORCE_PARAMETERS:
         raise ValueError(f"nmpc.force_model: no force model {nmpc.force_model!r}; choose one "
                          f"of {sorted(FORCE_PARAMETERS)}")
-    return FORCE_PARAMETERS[nmpc.force_model](nmpc, P, surface)
+    return FORCE_PARAMETERS[nmpc.force_model](nmpc, P, surface, tool, force)
 
 
 def model_parameters(P: ModelParams, use_impedance: bool, force=(),
@@ -225,15 +264,16 @@ class OcpModel:
         """Whether the prediction needs the estimated surface (:meth:`set_surface`)."""
         return self.force_model == "environment"
 
-    def set_surface(self, surface) -> None:
+    def set_surface(self, surface, tool=None, force=None) -> None:
         """Give the ``environment`` force model the estimated surface (the
-        :class:`apc_drake.sensing.surface.SurfaceEstimator`'s ``surface`` output):
-        its parameters are written into :attr:`params` in place (see
-        :func:`environment_parameters`)."""
+        :class:`apc_drake.sensing.surface.SurfaceEstimator`'s ``surface`` output),
+        with the tool position and the measured force for the fallback on an estimate
+        that is not credible (the held force): its parameters are written into
+        :attr:`params` in place (see :func:`environment_parameters`)."""
         if not self.uses_surface:
             raise ValueError(f"set_surface: nmpc.force_model is {self.force_model!r}, "
                              "not environment")
-        self.params[self._force] = force_parameters(self.nmpc, self.P, surface)
+        self.params[self._force] = force_parameters(self.nmpc, self.P, surface, tool, force)
 
     def predicted_force(self, Xs: np.ndarray) -> np.ndarray:
         """The contact force the prediction applies at each state (n, nx) -> (n, 3):

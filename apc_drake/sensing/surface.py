@@ -62,10 +62,15 @@ from apc_drake.config import Scenario, SurfaceEstimatorConfig
 from apc_drake.hexarotor.tool import ESTIMATED_STATE_SIZE
 
 SURFACE_FIELDS = ("n_x", "n_y", "n_z", "point_x", "point_y", "point_z", "k", "d",
-                  "std_offset", "std_k", "std_d", "in_contact", "updates", "refused")
+                  "std_offset", "std_k", "std_d", "in_contact", "updates", "refused",
+                  "credible", "not_credible", "bounded")
 """The columns of the ``surface`` output port: the normal ``n``, a point of the estimated
 surface near the contact (``a + (s - n.a) n``), stiffness, damping, the standard
-deviations of the offset along ``n``, of ``k`` and of ``d``, and the counters."""
+deviations of the offset along ``n``, of ``k`` and of ``d``, and the counters; then
+whether the estimate is credible (:func:`credible`; 1 or 0: the ``environment``
+prediction uses it only when 1), the number of updates at which it was not, and the
+number of updates at which the surface was moved back to the bound the tool's motion
+sets (:func:`bound_offset`)."""
 
 # discrete state layout
 _THETA = slice(0, 3)
@@ -74,7 +79,13 @@ _N = slice(12, 15)    # the low-passed force on the tool, -n |f|
 _LAST = 15            # n.p at the last accepted update
 _UPDATES, _REFUSED, _CONTACT, _HAVE_LAST = 16, 17, 18, 19
 _ANCHOR = slice(20, 23)  # the point a of the regressor n.(p - a)
-_SIZE = 23
+_FREE = slice(23, 26)    # the tool's position at the last sample out of contact
+_FREE_STEP = 26          # how far the tool moved along n over that sample's step, |n.v| dt
+_CREDIBLE, _NOT_CREDIBLE, _BOUNDED = 27, 28, 29
+_SIZE = 30
+
+STIFFNESS_FLOOR = 1.0
+"""The fit's smallest stiffness (N/m): an estimate there has been clamped, not fitted."""
 
 
 def prior_point(config: SurfaceEstimatorConfig, scenario: Scenario | None = None) -> np.ndarray:
@@ -123,6 +134,10 @@ class SurfaceEstimator(LeafSystem):
         z[_P] = self.P0.ravel()
         z[_N] = -self.n0 * max(self.config.contact_force, 1e-3)
         z[_ANCHOR] = self.point
+        # before the tool is seen out of contact: the prior surface, 3 standard deviations
+        # short of it, bounds the surface on the tool's side
+        z[_FREE] = self.point - 3.0 * self.config.position_std * self.n0
+        z[_CREDIBLE] = 1.0
         # the filter's state for the 6 channels of [p, v] (started at rest at the first
         # sample), and the number of updates in contact in a row
         return np.concatenate([z, np.zeros(6 * self._nf + 2)])
@@ -149,10 +164,10 @@ class SurfaceEstimator(LeafSystem):
         if in_contact and z[-1] <= self.settle_steps:      # the filter has not settled
             z[_CONTACT] = 1.0
             z[_REFUSED] += 1
-            discrete_state.get_mutable_vector(self._state).SetFromVector(z)
-            return
-        z[:_SIZE] = update(z[:_SIZE], p, v, f, self.config, self.point, self.period, self.P0,
-                           self.state_noise)
+        else:
+            z[:_SIZE] = update(z[:_SIZE], p, v, f, self.config, self.point, self.period,
+                               self.P0, self.state_noise)
+        z[:_SIZE] = judge(z[:_SIZE], self.config, self.state_noise)
         discrete_state.get_mutable_vector(self._state).SetFromVector(z)
 
     def _output(self, context, output: BasicVector):
@@ -173,7 +188,11 @@ def update(z: np.ndarray, p: np.ndarray, v: np.ndarray, f: np.ndarray,
     magnitude = float(np.linalg.norm(f))
     z[_CONTACT] = 1.0 if magnitude > config.contact_force else 0.0
     if not z[_CONTACT]:
-        return z
+        # free of contact here: the surface is not on the tool's side of this point
+        n = _normal(z)
+        z[_FREE] = p
+        z[_FREE_STEP] = abs(float(n @ v)) * dt
+        return bound_offset(z, p, config, state_noise[0], keep_force=False)
     # the normal: the direction of the low-passed force on the tool, reversed (the force
     # vector is averaged, not its direction, so that weak, noisy samples weigh little)
     a = dt / (config.normal_time_constant + dt)
@@ -208,7 +227,7 @@ def update(z: np.ndarray, p: np.ndarray, v: np.ndarray, f: np.ndarray,
     # cap the covariance at the prior (no wind-up while excitation is poor)
     scale = max(1.0, float(np.max(np.diag(P) / np.diag(P0))))
     P /= scale
-    theta[0] = max(theta[0], 1.0)             # a stiffness stays positive
+    theta[0] = max(theta[0], STIFFNESS_FLOOR)  # a stiffness stays positive
     theta[1] = max(theta[1], 0.0)
     z[_THETA] = theta
     z[_P] = P.ravel()
@@ -218,6 +237,84 @@ def update(z: np.ndarray, p: np.ndarray, v: np.ndarray, f: np.ndarray,
         z[_UPDATES] += 1
     else:
         z[_REFUSED] += 1
+    return bound_offset(z, p, config, sigma_p, keep_force=True)
+
+
+def offset_bound(z: np.ndarray, config: SurfaceEstimatorConfig, sigma_p: float) -> float:
+    """The smallest offset ``s`` (along the current normal) the tool's motion allows:
+    the tool was free of contact at its last sample out of contact ``p_free``, so the
+    surface is not on the tool's side of it by more than ``3 sigma_p`` (the tool
+    position's noise) plus that sample's step ``|n.v| dt`` plus ``contact_force /
+    stiffness`` (the penetration at which the prior surface reaches the contact
+    threshold): ``s >= n.p_free - margin``."""
+    n = _normal(z)
+    margin = 3.0 * sigma_p + z[_FREE_STEP] + config.contact_force / config.stiffness
+    return float(n @ z[_FREE]) - margin
+
+
+def bound_offset(z: np.ndarray, p: np.ndarray, config: SurfaceEstimatorConfig,
+                 sigma_p: float, keep_force: bool) -> np.ndarray:
+    """Move an estimated surface that lies beyond :func:`offset_bound` (on the tool's
+    side of where the tool was last free) back to the bound (counted in ``bounded``).
+
+    ``phi = k n.(p - a) + d n.v + c`` is bilinear in the stiffness and the offset
+    ``s = n.a - c / k``: a small motion of the tool in contact is explained as well by a
+    stiff surface near the tool as by a soft one far from it (``k (n.p - s)`` the same),
+    and a fit whose position regressor carries little of the force (noise, or a lag
+    behind the force) slides along that curve to the stiffness floor and a surface
+    metres away.  In contact (``keep_force``) the estimate is moved along that curve:
+    the offset to the bound and the stiffness such that the static force at the tool,
+    ``k (n.p - s)``, stays what it was; out of contact only the offset moves.  In
+    contact the surface is also not beyond the tool (``s <= n.p + 3 sigma_p``: the tool
+    that measures a force has reached it); there only the offset moves."""
+    n = _normal(z)
+    k, d, c = z[_THETA]
+    na = float(n @ z[_ANCHOR])
+    s = na - c / k
+    s_lo = offset_bound(z, config, sigma_p)
+    s_hi = float(n @ p) + 3.0 * sigma_p if keep_force else np.inf
+    if s_lo <= s <= s_hi or not s_lo < s_hi:
+        return z
+    z = z.copy()
+    if s > s_hi:
+        s_new = s_hi
+    else:
+        s_new = s_lo
+        depth = float(n @ p) - s_lo
+        static = k * (float(n @ p) - s)
+        if keep_force and depth > 0.0 and static > 0.0:
+            k = max(static / depth, STIFFNESS_FLOOR)
+    z[_THETA] = [k, d, -k * (s_new - na)]
+    z[_BOUNDED] += 1
+    return z
+
+
+def credible(surface: np.ndarray, free_offset_bound: float,
+             config: SurfaceEstimatorConfig) -> bool:
+    """Whether an estimated surface (:data:`SURFACE_FIELDS`) may be used by the
+    prediction: its stiffness above the floor (at the floor the fit was clamped, and the
+    offset ``-c / k`` is the static force over 1 N/m: metres), its offset no less certain
+    than the prior's (``std_offset <= position_std``: otherwise it says less about where
+    the surface is than the prior did), and the surface not on the tool's side of where
+    the tool was last free of contact (``n.point >= free_offset_bound``,
+    :func:`offset_bound`: otherwise it predicts a contact force where the tool has
+    measured none)."""
+    s = np.asarray(surface, float)
+    if not np.all(np.isfinite(s[:11])):
+        return False
+    n, point, k, std_offset = s[0:3], s[3:6], s[6], s[8]
+    return bool(k > STIFFNESS_FLOOR and std_offset <= config.position_std
+                and float(n @ point) >= free_offset_bound - 1e-9)
+
+
+def judge(z: np.ndarray, config: SurfaceEstimatorConfig, state_noise=(0.0, 0.0)) -> np.ndarray:
+    """Set ``credible`` (:func:`credible`) of the state ``z`` and count the updates at
+    which the estimate was not."""
+    z = z.copy()
+    ok = credible(surface_from_state(z), offset_bound(z, config, state_noise[0]), config)
+    z[_CREDIBLE] = 1.0 if ok else 0.0
+    if not ok:
+        z[_NOT_CREDIBLE] += 1
     return z
 
 
@@ -236,7 +333,7 @@ def surface_from_state(z: np.ndarray, point: np.ndarray | None = None) -> np.nda
     return np.concatenate([n, z[_ANCHOR] + offset * n,
                            [k, d, std, math.sqrt(max(P[0, 0], 0.0)),
                             math.sqrt(max(P[1, 1], 0.0)), z[_CONTACT], z[_UPDATES],
-                            z[_REFUSED]]])
+                            z[_REFUSED], z[_CREDIBLE], z[_NOT_CREDIBLE], z[_BOUNDED]]])
 
 
 def predicted_force(surface: np.ndarray, p: np.ndarray, v: np.ndarray) -> np.ndarray:
