@@ -44,8 +44,26 @@ the regressor, and a sample is used only once contact has lasted ``settle_time``
 filter's memory), because across a contact loss the filtered force mixes contact and
 free flight, which no plane explains (an impact's filtered force outlasts the contact).
 
+The fit is bilinear in the stiffness and the offset: ``k (n.p - s)`` is the same for a
+stiff surface near the tool and a soft one far from it, and a fit whose position
+regressor carries little of the force (the estimated tool position's noise and lag are
+comparable to the sub-millimetre penetrations) slides along that curve, to the 1 N/m
+stiffness floor and a surface metres to kilometres on the tool's side (the wall Monte
+Carlo's crashed runs; docs/force_models.md).  The tool's motion bounds the surface: it
+is not on the tool's side of where the tool was last free of contact (by more than three
+standard deviations of the tool position, that sample's step and the prior stiffness's
+penetration at the contact threshold), nor, in contact, beyond the tool.  An estimate
+outside is moved back to the bound (:func:`bound_offset`; counted in ``bounded``), in
+contact along the curve of equal static force at the tool.
+
+The guard (:func:`credible`, at every update): an estimate with its stiffness at the
+floor, an offset less certain than the prior's, or the surface beyond that bound is not
+credible (``credible`` 0, counted in ``not_credible``); the ``environment`` prediction
+then holds the measured force instead (:func:`apc_drake.nmpc.ocp.environment_parameters`).
+
 Non-finite inputs are skipped (counted as refused).  ``surface`` (:data:`SURFACE_FIELDS`) is
-``[n (3), point (3), k, d, std_offset, std_k, std_d, in_contact, updates, refused]``;
+``[n (3), point (3), k, d, std_offset, std_k, std_d, in_contact, updates, refused,
+credible, not_credible, bounded]``;
 :func:`predicted_force` evaluates the model at a tool state (no force outside contact,
 and a force as soon as the predicted tool reaches the estimated surface).
 """
@@ -264,9 +282,11 @@ def bound_offset(z: np.ndarray, p: np.ndarray, config: SurfaceEstimatorConfig,
     behind the force) slides along that curve to the stiffness floor and a surface
     metres away.  In contact (``keep_force``) the estimate is moved along that curve:
     the offset to the bound and the stiffness such that the static force at the tool,
-    ``k (n.p - s)``, stays what it was; out of contact only the offset moves.  In
-    contact the surface is also not beyond the tool (``s <= n.p + 3 sigma_p``: the tool
-    that measures a force has reached it); there only the offset moves."""
+    ``k (n.p - s)``, stays what it was, but the stiffness not raised beyond the prior's
+    upper three standard deviations (``stiffness + 3 stiffness_std``; a tool barely past
+    the bound would give any stiffness); out of contact only the offset moves.  In contact the surface is also not beyond the tool
+    (``s <= n.p + 3 sigma_p``: the tool that measures a force has reached it); there
+    only the offset moves."""
     n = _normal(z)
     k, d, c = z[_THETA]
     na = float(n @ z[_ANCHOR])
@@ -283,7 +303,10 @@ def bound_offset(z: np.ndarray, p: np.ndarray, config: SurfaceEstimatorConfig,
         depth = float(n @ p) - s_lo
         static = k * (float(n @ p) - s)
         if keep_force and depth > 0.0 and static > 0.0:
-            k = max(static / depth, STIFFNESS_FLOOR)
+            # no stiffer than the prior's upper 3 standard deviations, unless it already
+            # was (repeated moves multiplied it up to 1e11 N/m in a wall Monte Carlo run)
+            k_max = config.stiffness + 3.0 * config.stiffness_std
+            k = max(min(static / depth, max(k, k_max)), STIFFNESS_FLOOR)
     z[_THETA] = [k, d, -k * (s_new - na)]
     z[_BOUNDED] += 1
     return z
