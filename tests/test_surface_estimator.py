@@ -313,3 +313,41 @@ def test_the_guard_refuses_each_sign_of_a_collapsed_estimate():
         bad = good.copy()
         bad[COL[field]] = value
         assert not credible(bad, bound, config), field
+
+
+def test_the_bound_moves_the_surface_along_equal_static_force_and_caps_the_stiffness():
+    """:func:`bound_offset` on hand-made states: a soft surface far on the tool's side is
+    moved to the bound with the static force at the tool kept; a move that would need a
+    stiffness beyond the prior's upper 3 std stops there; out of contact only the offset
+    moves; a surface within the bound is left alone."""
+    from apc_drake.sensing import surface as sm
+
+    config = SurfaceEstimatorConfig(enabled=True)
+    est = SurfaceEstimator(config, np.array([0.45, 0.0, 0.0]))
+    z0 = est._initial()[:sm._SIZE]
+    z0[sm._FREE] = [0.455, 0.0, 1.0]                     # last free 5 mm past the prior
+    z0[sm._FREE_STEP] = 0.0
+    p = np.array([0.4555, 0.0, 1.0])                     # in contact, 0.5 mm further
+    bound = sm.offset_bound(z0, config, 0.0)
+    assert bound == pytest.approx(0.455 - config.contact_force / config.stiffness)
+
+    def state(k, s):
+        z = z0.copy()
+        z[sm._THETA] = [k, 80.0, -k * (s - 0.45)]        # anchor at the prior point
+        return z
+
+    def offset(z):
+        k, _, c = z[sm._THETA]
+        return 0.45 - c / k
+
+    z = sm.bound_offset(state(2.0, -1.0), p, config, 0.0, keep_force=True)   # 2.91 N
+    assert offset(z) == pytest.approx(bound)
+    assert z[sm._THETA][0] * (p[0] - offset(z)) == pytest.approx(2.0 * (p[0] + 1.0))
+    assert z[sm._BOUNDED] == 1
+    z = sm.bound_offset(state(2.0e3, -1.0), p, config, 0.0, keep_force=True)  # 2.9e3 N
+    assert offset(z) == pytest.approx(bound)
+    assert z[sm._THETA][0] == pytest.approx(config.stiffness + 3 * config.stiffness_std)
+    z = sm.bound_offset(state(2.0, -1.0), p, config, 0.0, keep_force=False)
+    assert offset(z) == pytest.approx(bound) and z[sm._THETA][0] == 2.0
+    z = state(2.0e4, 0.4552)
+    np.testing.assert_array_equal(sm.bound_offset(z, p, config, 0.0, keep_force=True), z)
