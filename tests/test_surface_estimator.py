@@ -338,7 +338,7 @@ def test_the_bound_moves_the_surface_along_equal_static_force_and_caps_the_stiff
 
     def offset(z):
         k, _, c = z[sm._THETA]
-        return 0.45 - c / k
+        return z[sm._ANCHOR][0] - c / k
 
     z = sm.bound_offset(state(2.0, -1.0), p, config, 0.0, keep_force=True)   # 2.91 N
     assert offset(z) == pytest.approx(bound)
@@ -349,5 +349,10 @@ def test_the_bound_moves_the_surface_along_equal_static_force_and_caps_the_stiff
     assert z[sm._THETA][0] == pytest.approx(config.stiffness + 3 * config.stiffness_std)
     z = sm.bound_offset(state(2.0, -1.0), p, config, 0.0, keep_force=False)
     assert offset(z) == pytest.approx(bound) and z[sm._THETA][0] == 2.0
+    # before any contact the prior is moved there whole: its offset keeps the prior std
+    assert z[sm._ANCHOR][0] == pytest.approx(bound)
+    z = sm.bound_offset(state(config.stiffness, 0.43), p, config, 0.0, keep_force=False)
+    assert offset(z) == pytest.approx(bound)
+    assert sm.surface_from_state(z)[COL["std_offset"]] == pytest.approx(config.position_std)
     z = state(2.0e4, 0.4552)
     np.testing.assert_array_equal(sm.bound_offset(z, p, config, 0.0, keep_force=True), z)

@@ -308,6 +308,13 @@ def bound_offset(z: np.ndarray, p: np.ndarray, config: SurfaceEstimatorConfig,
             k_max = config.stiffness + 3.0 * config.stiffness_std
             k = max(min(static / depth, max(k, k_max)), STIFFNESS_FLOOR)
     z[_THETA] = [k, d, -k * (s_new - na)]
+    if not keep_force and not z[_HAVE_LAST]:
+        # before the first contact (the covariance still the prior's): the prior, moved
+        # to where the tool's motion puts the surface (anchored there, so that its
+        # offset keeps the prior's std instead of taking the stiffness's std times the
+        # distance moved)
+        z[_ANCHOR] = z[_ANCHOR] + (s_new - na) * n
+        z[_THETA][2] = 0.0
     z[_BOUNDED] += 1
     return z
 
