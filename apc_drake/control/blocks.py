@@ -31,7 +31,9 @@ Both present, from the outside:
 * ``surface`` (only with ``nmpc.force_model: environment``): the estimated contact
   surface (:data:`apc_drake.sensing.surface.SURFACE_FIELDS`, the
   :class:`apc_drake.sensing.surface.SurfaceEstimator`'s output), read at every update
-  into the prediction model's parameters (:meth:`apc_drake.nmpc.ocp.OcpModel.set_surface`).
+  into the prediction model's parameters (:meth:`apc_drake.nmpc.ocp.OcpModel.set_surface`);
+  an estimate the estimator marks not credible is not used: the prediction holds the
+  measured force at the tool instead (counted in the surface's ``not_credible``).
 * ``thrust_rate_command`` (6, N/s), held between the 250 Hz updates (with
   ``nmpc.solve_time_as_delay``, the previous command until the step's measured solve
   time has passed).
