@@ -31,7 +31,9 @@ Both present, from the outside:
 * ``surface`` (only with ``nmpc.force_model: environment``): the estimated contact
   surface (:data:`apc_drake.sensing.surface.SURFACE_FIELDS`, the
   :class:`apc_drake.sensing.surface.SurfaceEstimator`'s output), read at every update
-  into the prediction model's parameters (:meth:`apc_drake.nmpc.ocp.OcpModel.set_surface`).
+  into the prediction model's parameters (:meth:`apc_drake.nmpc.ocp.OcpModel.set_surface`);
+  an estimate the estimator marks not credible is not used: the prediction holds the
+  measured force at the tool instead (counted in the surface's ``not_credible``).
 * ``thrust_rate_command`` (6, N/s), held between the 250 Hz updates (with
   ``nmpc.solve_time_as_delay``, the previous command until the step's measured solve
   time has passed).
@@ -193,7 +195,8 @@ class NmpcSystem(LeafSystem):
         if self._surface is not None:
             # the parameters are a function of this input alone, so the Context still
             # determines the step
-            self.ocp.set_surface(self._surface.Eval(context))
+            # (a surface the estimator does not find credible: the measured force held)
+            self.ocp.set_surface(self._surface.Eval(context), x[X.p], x[X.f])
         _, new, info = self.controller.control(m, x, refs)
         new = hold_torque(ocp, new, x)
         state.get_mutable_abstract_state(self._mem).set_value(new)
