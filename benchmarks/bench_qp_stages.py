@@ -1,9 +1,9 @@
 """QP stage benchmark: the QPs whose hot start fails, solved with and without the
 interior-point stage, side by side.
 
-Records, from the saturated cell (the free-flight pulse with mbar = 0.28 kg, zeta = 1.5:
-the thrust bounds active for most of the pulse, the case where most steps reach the
-QP's third stage) run in bench_rti's closed loop (NumPy plant), every PAC QP that the
+Records, from the saturated cell (the free-flight pulse with mbar = 0.1 m = 0.28 kg,
+zeta = 1.5: the thrust bounds active for most of the pulse, the case where most steps
+reach the QP's third stage) run in bench_rti's closed loop (NumPy plant), every PAC QP that the
 unconstrained solution and the hot start did not solve, plus the three QPs recorded at
 the wall push's first impact (``tests/data``).  Each is then solved by two
 ``MultipleShootingQpSolver`` objects, ``nmpc.qp_interior_iterations`` 0 (the
@@ -132,7 +132,8 @@ def main():
     print(f"recorded {len(qps)} QPs past the hot start in {args.seconds:g} s of the "
           f"saturated cell ({time.perf_counter() - t0:.0f} s)", flush=True)
     res, dev = side_by_side(qps, dims, args.repeats)
-    table("Saturated cell (mbar = 0.28 kg, zeta = 1.5), PAC QPs past the hot start", res)
+    table("Saturated cell (mbar = 0.1 m = 0.28 kg, zeta = 1.5), PAC QPs past the hot "
+          "start", res)
     print(f"largest difference of the two solutions: {dev:.1e} relative")
     res, dev = side_by_side(wall_qps(), dims, args.repeats)     # PAC's QPs too
     table("Wall push: the three QPs recorded at the first impact, from their hot start", res)

@@ -34,8 +34,9 @@ so the recursion carries 19 of PAC's 28 states (its cost grows with their cube);
    wall-push run that reached this stage: at most 4 active-set iterations after the
    interior-point stage (median 1), up to 152 (median 13) from the hot start alone,
    each iteration of either a Riccati factorization; the slowest QP 3.5 ms against
-   17.5 ms (best of two solves each, one process, the machine at a load of 3.7).  With ``nmpc.qp_interior_iterations: 0`` the active-set method runs from the
-   hot start alone.
+   17.5 ms (best of two solves each, one process, the machine at a load of 3.7).  With
+   ``nmpc.qp_interior_iterations: 0`` the active-set method runs from the hot start
+   alone.
 4. **OSQP, when the active-set method stops unverified** (its iteration cap
    ``nmpc.qp_max_iter``, or a wrong sign it had already taken back): the same QP, in
    this sparse form, is a Drake ``MathematicalProgram`` (built once, its coefficients
