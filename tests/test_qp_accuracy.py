@@ -559,6 +559,7 @@ def test_without_a_hot_start_the_interior_point_stage_leaves_the_active_set_one_
     assert on_total <= 24, on_total
     assert off_total >= 20 * on_total, (on_total, off_total)
     assert on.stats["interior"] == 3 and on.stats["active_set"] == 0
+    assert 3 <= on.stats["interior_iterations"] <= 3 * qp_module.IPM_ITERATIONS
 
 
 def test_the_wall_impact_qps_without_hot_start_take_few_active_set_iterations():

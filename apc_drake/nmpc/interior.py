@@ -45,11 +45,13 @@ def workspace(N, nx, nu):
     """The arrays of :func:`solve` for N stages of nx states and nu inputs: (P (N+1, nx,
     nx), L (N, nu, nu) the Cholesky factors of the stage Hessians, K (N, nu, nx) the
     feedback, S (N, nu, nx) = B' P A, p (N+1, nx), kf (N, nu), ddx (N+1, nx), ddu (N,
-    nu), dx (N+1, nx), gx (N+1, nx), gu (N, nu), MT (N, nx + nu, nx))."""
+    nu), dx (N+1, nx), gx (N+1, nx), gu (N, nu), MT (N, nx + nu, nx), count (1,): the
+    iterations of the last solve)."""
     return (np.zeros((N + 1, nx, nx)), np.zeros((N, nu, nu)), np.zeros((N, nu, nx)),
             np.zeros((N, nu, nx)), np.zeros((N + 1, nx)), np.zeros((N, nu)),
             np.zeros((N + 1, nx)), np.zeros((N, nu)), np.zeros((N + 1, nx)),
-            np.zeros((N + 1, nx)), np.zeros((N, nu)), np.zeros((N, nx + nu, nx)))
+            np.zeros((N + 1, nx)), np.zeros((N, nu)), np.zeros((N, nx + nu, nx)),
+            np.zeros(1, np.int64))
 
 
 @njit(cache=True, error_model="numpy")
@@ -264,7 +266,7 @@ def solve(A, B, gap, e0, Q, q, U, rho, h, g0, lo, hi, du0, max_iter, tol, du_out
     (:data:`IPM_DEADLINE`).  A stage Hessian that is not numerically positive definite
     (the barrier terms of bounds met exactly grow without limit) stops it with the last
     iterate (:data:`IPM_NOT_CONVEX`).  Returns (status, iterations)."""
-    P, L, K, S, p, kf, ddx, ddu, dx, gx, gu, MT = wk
+    P, L, K, S, p, kf, ddx, ddu, dx, gx, gu, MT, count = wk
     N, nu = B.shape[0], B.shape[2]
     n = N * nu
     m2 = 2 * n
@@ -420,6 +422,7 @@ def solve(A, B, gap, e0, Q, q, U, rho, h, g0, lo, hi, du0, max_iter, tol, du_out
             side_out[r] = 1
         elif s_l[r] > 0.0 and lam_l[r] > s_l[r]:
             side_out[r] = -1
+    count[0] = it
     return status, it
 
 

@@ -277,12 +277,14 @@ class MultipleShootingQpSolver:
         self._iwk = interior.workspace(self.N, nc, self.nu)
         self.ipm_iterations = int(ipm_iterations)
         self._program = None          # the MathematicalProgram of stage 4, made when needed
-        self.stats = {"unconstrained": 0, "hot_start": 0, "active_set": 0, "interior": 0, "osqp": 0,
-                      "failed": 0, "inaccurate": 0, "deadline": 0, "iterations": 0}
+        self.stats = {"unconstrained": 0, "hot_start": 0, "active_set": 0, "interior": 0,
+                      "osqp": 0, "failed": 0, "inaccurate": 0, "deadline": 0, "iterations": 0,
+                      "interior_iterations": 0}
         """Counts of solves by path (``unconstrained``, ``hot_start``: the previous
-        working set verified, ``active_set``, ``osqp``: verified after the OSQP stage),
-        of ``failed`` and ``inaccurate`` ones, of those stopped at their ``deadline``,
-        and the total active-set ``iterations``."""
+        working set verified, ``active_set``: from the hot start alone, ``interior``:
+        through the interior-point stage, ``osqp``: verified after the OSQP stage), of
+        ``failed`` and ``inaccurate`` ones, of those stopped at their ``deadline``, and
+        the total active-set ``iterations`` and ``interior_iterations``."""
 
     def free_thrust(self, A, gap, e0) -> np.ndarray:
         """The thrusts' free response (du = 0) at the nodes, (N+1, nu) deviations; the
@@ -330,6 +332,8 @@ class MultipleShootingQpSolver:
         status, path, its, cond = self._active_set(reduced, U, cg, lo, hi, working,
                                                    deadline)
         name = _PATHS[path]
+        if path == active_set.PATH_INTERIOR:
+            self.stats["interior_iterations"] += int(self._iwk[-1][0])
         if status in (active_set.STATUS_ITERATION_LIMIT, active_set.STATUS_CYCLING,
                       active_set.STATUS_DEPENDENT):
             # stage 4: OSQP's working set starts the method once more
