@@ -220,21 +220,34 @@ def _reduced_gradient(A, B, gx, gu, out):
 
 
 @njit(cache=True, error_model="numpy")
-def _stage_gradients(Q, q, U, rho, g0, dx, du, v, gx, gu, N, nu):
-    """Stage gradients: the cost's at (dx, du), plus ``v`` (2n, one entry per bound
-    row) on the component each row bounds (the thrust rows on the thrust states of
-    nodes 1..N, the rate rows on the inputs)."""
+def _base_gradients(Q, q, U, rho, dx, du, gx0, gu0):
+    """The cost's stage gradients at (dx, du): ``gx0 = q + Q dx`` (N+1, nx), ``gu0 =
+    rho (U + du)`` (N, nu)."""
     n1, nx = q.shape
-    n = N * nu
+    N, nu = gu0.shape
     for k in range(n1):
         for a in range(nx):
             acc = q[k, a]
             for b in range(nx):
                 acc += Q[k, a, b] * dx[k, b]
-            gx[k, a] = acc
+            gx0[k, a] = acc
     for k in range(N):
         for s in range(nu):
-            gu[k, s] = rho * (U[k, s] + du[k * nu + s]) + v[n + k * nu + s]
+            gu0[k, s] = rho * (U[k, s] + du[k * nu + s])
+
+
+@njit(cache=True, error_model="numpy")
+def _add_rows(gx0, gu0, v, g0, gx, gu, N, nu):
+    """Stage gradients ``gx``, ``gu``: the cost's (:func:`_base_gradients`) plus ``v``
+    (2n, one entry per bound row) on the component each row bounds (the thrust rows on
+    the thrust states of nodes 1..N, the rate rows on the inputs)."""
+    n = N * nu
+    for k in range(gx0.shape[0]):
+        for a in range(gx0.shape[1]):
+            gx[k, a] = gx0[k, a]
+    for k in range(N):
+        for s in range(nu):
+            gu[k, s] = gu0[k, s] + v[n + k * nu + s]
     for r in range(n):
         gx[r // nu + 1, g0 + r % nu] += v[r]
 
@@ -288,11 +301,15 @@ def solve(A, B, gap, e0, Q, q, U, rho, h, g0, lo, hi, du0, max_iter, tol, du_out
     dl_u = np.zeros(m2)
     g = np.empty(n)
     v = np.zeros(m2)
+    gx0 = np.empty_like(gx)
+    gu0 = np.empty_like(gu)
     _stage_matrices(A, B, MT)
     _rollout(A, B, gap, e0, du, dx)
     a_times(du, N, nu, h, z)
     # start: slacks at least a tenth of the box's width (of 1 for a one-sided bound),
-    # multipliers 1 (in the units of the cost's gradient per unit of the row)
+    # multipliers 1 (in the units of the cost's gradient per unit of the row; a start
+    # centred on s lam = 10 left the active-set method more iterations on the recorded
+    # wall QPs solved cold: 5 against 2 after 14 iterations, docs/nmpc.md)
     nb = 0
     for r in range(m2):
         fl, fu = np.isfinite(lo[r]), np.isfinite(hi[r])
@@ -341,22 +358,27 @@ def solve(A, B, gap, e0, Q, q, U, rho, h, g0, lo, hi, du0, max_iter, tol, du_out
                 mu += s_u[r] * lam_u[r]
                 rp = max(rp, abs(r_u[r]))
         mu /= nb
-        # the reduced stationarity of the Lagrangian: the cost's gradient, -lam_l + lam_u
-        # on the rows
-        for r in range(m2):
-            v[r] = (lam_u[r] if s_u[r] > 0.0 else 0.0) - (lam_l[r] if s_l[r] > 0.0 else 0.0)
-        _stage_gradients(Q, q, U, rho, g0, dx, du, v, gx, gu, N, nu)
-        _reduced_gradient(A, B, gx, gu, g)
-        rd = 0.0
-        for j in range(n):
-            rd = max(rd, abs(g[j]))
+        # the cost's stage gradients at the iterate, for the convergence test and both
+        # Newton steps
+        _base_gradients(Q, q, U, rho, dx, du, gx0, gu0)
         lscale = 1.0
         for r in range(m2):
             lscale = max(lscale, lam_l[r], lam_u[r])
-        if mu <= tol * lscale * zscale and rp <= tol * zscale and rd <= tol * lscale:
-            status = IPM_CONVERGED
-            it -= 1
-            break
+        if mu <= tol * lscale * zscale and rp <= tol * zscale:
+            # the reduced stationarity of the Lagrangian (the cost's gradient, -lam_l +
+            # lam_u on the rows), computed only when the cheaper tests pass
+            for r in range(m2):
+                v[r] = (lam_u[r] if s_u[r] > 0.0 else 0.0) - (lam_l[r] if s_l[r] > 0.0
+                                                                 else 0.0)
+            _add_rows(gx0, gu0, v, g0, gx, gu, N, nu)
+            _reduced_gradient(A, B, gx, gu, g)
+            rd = 0.0
+            for j in range(n):
+                rd = max(rd, abs(g[j]))
+            if rd <= tol * lscale:
+                status = IPM_CONVERGED
+                it -= 1
+                break
         # Newton matrix: the barrier diagonal
         for r in range(m2):
             d = 0.0
@@ -373,7 +395,7 @@ def solve(A, B, gap, e0, Q, q, U, rho, h, g0, lo, hi, du0, max_iter, tol, du_out
             cl[r] = -s_l[r] * lam_l[r]
             cu[r] = -s_u[r] * lam_u[r]
         _row_terms(s_l, s_u, lam_l, lam_u, cl, cu, r_l, r_u, v)
-        _stage_gradients(Q, q, U, rho, g0, dx, du, v, gx, gu, N, nu)
+        _add_rows(gx0, gu0, v, g0, gx, gu, N, nu)
         _lq_solve(A, B, L, K, S, gx, gu, p, kf, ddx, ddu)
         a_times(ddu.reshape(n), N, nu, h, dz)
         alpha = _directions(dz, s_l, s_u, lam_l, lam_u, r_l, r_u, cl, cu, ds_l, ds_u,
@@ -394,7 +416,7 @@ def solve(A, B, gap, e0, Q, q, U, rho, h, g0, lo, hi, du0, max_iter, tol, du_out
             if s_u[r] > 0.0:
                 cu[r] = sigma * mu - s_u[r] * lam_u[r] - ds_u[r] * dl_u[r]
         _row_terms(s_l, s_u, lam_l, lam_u, cl, cu, r_l, r_u, v)
-        _stage_gradients(Q, q, U, rho, g0, dx, du, v, gx, gu, N, nu)
+        _add_rows(gx0, gu0, v, g0, gx, gu, N, nu)
         _lq_solve(A, B, L, K, S, gx, gu, p, kf, ddx, ddu)
         a_times(ddu.reshape(n), N, nu, h, dz)
         alpha = _directions(dz, s_l, s_u, lam_l, lam_u, r_l, r_u, cl, cu, ds_l, ds_u,
