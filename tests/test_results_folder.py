@@ -4,6 +4,7 @@ kills during the write phase and interrupted sweeps leave nothing behind."""
 import json
 import os
 import random
+import shutil
 import signal
 import subprocess
 import sys
@@ -152,6 +153,11 @@ def test_sigkill_during_the_write_phase_leaves_the_old_run_or_the_new(tmp_path):
     new = ["run", HOVER, "--set", "{simulation: {duration: 0.3}}", "--out", target]
     subprocess.run(_apc(*old), check=True, capture_output=True, env=_env())
     assert _state(target) == "old"
+    # a copy of that complete run puts the folder back before each kill (the copy holds
+    # the same files, so their hashes in the manifest hold: apc's folder still; running
+    # the old run again each time cost a process start-up per kill)
+    pristine = tmp_path / "old_copy"
+    shutil.copytree(target, pristine)
     # how long the write phase takes: from the "done" line to the exit
     proc = subprocess.Popen(_apc(*new), stderr=subprocess.PIPE, stdout=subprocess.DEVNULL,
                             text=True, env=_env())
@@ -166,7 +172,9 @@ def test_sigkill_during_the_write_phase_leaves_the_old_run_or_the_new(tmp_path):
     outcomes = []
     for k in range(6):
         # back to the old run, then kill a new one somewhere in its write phase
-        subprocess.run(_apc(*old), check=True, capture_output=True, env=_env())
+        shutil.rmtree(target)
+        shutil.copytree(pristine, target)
+        assert _state(target) == "old"
         proc = subprocess.Popen(_apc(*new), stderr=subprocess.PIPE,
                                 stdout=subprocess.DEVNULL, text=True, env=_env())
         for line in proc.stderr:
