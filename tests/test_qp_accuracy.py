@@ -554,12 +554,20 @@ def test_without_a_hot_start_the_interior_point_stage_leaves_the_active_set_one_
                         hi_u=bounds[3], du=sol.du))
             np.testing.assert_allclose(sol.du, alone.du, rtol=0,
                                        atol=1e-8 * np.abs(alone.du).max())
+            assert sol.iterations == 1, (seed, n_active, sol.iterations)
             on_total += sol.iterations
             off_total += alone.iterations
-    assert on_total <= 24, on_total
     assert off_total >= 20 * on_total, (on_total, off_total)
     assert on.stats["interior"] == 3 and on.stats["active_set"] == 0
     assert 3 <= on.stats["interior_iterations"] <= 3 * qp_module.IPM_ITERATIONS
+
+
+def test_the_scenario_defaults_are_the_solvers_defaults():
+    """``nmpc.qp_interior_iterations`` and ``nmpc.qp_max_iter`` default to the QP
+    solver's own defaults (config.py does not import the solver)."""
+    from apc_drake.config import NmpcConfig
+    assert NmpcConfig().qp_interior_iterations == qp_module.IPM_ITERATIONS
+    assert NmpcConfig().qp_max_iter == qp_module.MAX_ITERATIONS
 
 
 def test_the_wall_impact_qps_without_hot_start_take_few_active_set_iterations():

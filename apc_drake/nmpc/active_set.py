@@ -745,6 +745,10 @@ def solve(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, x0, wside, max_iter, t
 
 PATH_UNCONSTRAINED, PATH_HOT_START, PATH_ACTIVE_SET, PATH_INTERIOR = 0, 1, 2, 3
 
+IPM_TOL = 1e-12
+"""Convergence tolerance of the interior-point stage (:func:`apc_drake.nmpc.interior.solve`):
+only its working set is used, the active-set method makes it exact."""
+
 
 @njit(cache=True, error_model="numpy")
 def _feasible(v, lo, hi, N, nu, h, tol, Av):
@@ -775,7 +779,7 @@ def solve_step(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, hot, max_iter, to
     (3) (see :func:`solve`); ``wk`` is a workspace of :func:`_workspace` for these
     sizes (its contents are not used: every stage is recomputed for the new data).
     Returns (status, path, iterations of the active-set method, condition number,
-    stationarity residual     relative)."""
+    stationarity residual relative)."""
     N, nu = B.shape[0], B.shape[2]
     n = N * nu
     prev_kind = wk[12]
@@ -961,7 +965,3 @@ def warm_up() -> None:
                interior.workspace(N, nx, nu))
     all_finite(A, B, gap, e0, Cw, rw, np.zeros((N, nu)))
 
-
-IPM_TOL = 1e-12
-"""Convergence tolerance of the interior-point stage (:func:`apc_drake.nmpc.interior.solve`):
-only its working set is used, the active-set method makes it exact."""

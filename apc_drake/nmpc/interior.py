@@ -145,6 +145,7 @@ def _lq_solve(A, B, L, K, S, gx, gu, p, kf, ddx, ddu):
     ``ddx_0 = 0``.  Writes ``ddx`` and ``ddu``."""
     N, nx, nu = B.shape[0], B.shape[1], B.shape[2]
     tmp = np.empty(nu)
+    zero = np.zeros(nx)
     for a in range(nx):
         p[N, a] = gx[N, a]
     for k in range(N - 1, -1, -1):
@@ -172,28 +173,30 @@ def _lq_solve(A, B, L, K, S, gx, gu, p, kf, ddx, ddu):
             for a in range(nx):
                 acc += K[k, s, a] * ddx[k, a]
             ddu[k, s] = acc
-        for a in range(nx):
-            acc = 0.0
-            for b in range(nx):
-                acc += A[k, a, b] * ddx[k, b]
-            for s in range(nu):
-                acc += B[k, a, s] * ddu[k, s]
-            ddx[k + 1, a] = acc
+        _next_state(A, B, k, zero, ddx, ddu[k], ddx)
+
+
+@njit(cache=True, error_model="numpy")
+def _next_state(A, B, k, c, x, u, out):
+    """``out[k + 1] = A_k x[k] + B_k u + c`` (``c``: the stage's gap, or zeros)."""
+    nx, nu = B.shape[1], B.shape[2]
+    for a in range(nx):
+        acc = c[a]
+        for b in range(nx):
+            acc += A[k, a, b] * x[k, b]
+        for s in range(nu):
+            acc += B[k, a, s] * u[s]
+        out[k + 1, a] = acc
 
 
 @njit(cache=True, error_model="numpy")
 def _rollout(A, B, gap, e0, du, dx):
+    """The states ``dx`` (N+1, nx) of the inputs ``du`` (N nu) from ``dx_0 = e0``."""
     N, nx, nu = B.shape[0], B.shape[1], B.shape[2]
     for a in range(nx):
         dx[0, a] = e0[a]
     for k in range(N):
-        for a in range(nx):
-            acc = gap[k, a]
-            for b in range(nx):
-                acc += A[k, a, b] * dx[k, b]
-            for s in range(nu):
-                acc += B[k, a, s] * du[k * nu + s]
-            dx[k + 1, a] = acc
+        _next_state(A, B, k, gap[k], dx, du[k * nu:(k + 1) * nu], dx)
 
 
 @njit(cache=True, error_model="numpy")
