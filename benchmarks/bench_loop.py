@@ -25,7 +25,8 @@ from pydrake.systems.analysis import Simulator  # noqa: E402
 
 from apc_drake.config import load_scenario  # noqa: E402
 from apc_drake.control.blocks import NmpcSystem  # noqa: E402
-from apc_drake.hexarotor.plant import RotorActuators  # noqa: E402
+from apc_drake.hexarotor.plant import (FtSensorWrench, RotorActuators,  # noqa: E402
+                                       ToolWrenchApplier)
 from apc_drake.scenarios.build import build_closed_loop  # noqa: E402
 from apc_drake.scenarios.contact import ToolContactForce  # noqa: E402
 from apc_drake.scenarios.run import warm_up  # noqa: E402
@@ -38,22 +39,24 @@ from apc_drake.sensing.mocap import MocapSampler  # noqa: E402
 SCENARIO = "diagrams/free_flight_pulse.yaml"
 TIMERS = collections.defaultdict(float)
 _STACK = []          # [label, start] of the timed callbacks now running (innermost last)
-PYTHON_BLOCKS = {
-    "controller (NMPC update)": (NmpcSystem, ["_update", "_calc_command", "_calc_prediction",
-                                              "_calc_status", "_calc_chi"]),
-    "UKF": (UkfEstimator, ["_update", "_calc_estimate"]),
-    "mocap sampler": (MocapSampler, ["_update"]),
-    "force path": (ForcePath, ["_calc"]),
-    "reference source": (ReferenceSource, ["_calc"]),
-    "true state / true force": (TrueState, ["_calc"]),
-    "rotor actuators": (RotorActuators, ["_update"]),
+PYTHON_BLOCKS = {     # label: the (class, callbacks) whose time it is charged
+    "controller (NMPC update)": [(NmpcSystem, ["_update", "_calc_command", "_calc_prediction",
+                                               "_calc_status", "_calc_chi"])],
+    "UKF": [(UkfEstimator, ["_update", "_calc_estimate"])],
+    "mocap sampler": [(MocapSampler, ["_update"])],
+    "force path": [(ForcePath, ["_calc"])],
+    "reference source": [(ReferenceSource, ["_calc"])],
+    "true state / true force": [(TrueState, ["_calc"])],
+    "rotor actuators": [(RotorActuators, ["_update"])],
+    "tool wrench applier, FT readout": [(ToolWrenchApplier, ["_calc"]),
+                                        (FtSensorWrench, ["_calc"])],
 }
 ToolContactForce_calc = ToolContactForce._calc
 
 
 def _instrument():
-    for label, (cls, methods) in PYTHON_BLOCKS.items():
-        for name in methods:
+    for label, parts in PYTHON_BLOCKS.items():
+        for cls, name in ((cls, name) for cls, names in parts for name in names):
             original = getattr(cls, name)
 
             def timed(self, *args, _f=original, _label=label):

@@ -103,8 +103,8 @@ def test_multibody_plant_matches_prediction_model(rng):
         plant.SetVelocities(pc, np.r_[R @ w_B, rng.normal(size=3)])
         hx.propeller.get_command_input_port().FixValue(
             hx.propeller.GetMyContextFromRoot(context), gamma)
-        hx.force_applier.get_input_port().FixValue(
-            hx.force_applier.GetMyContextFromRoot(context), f)
+        hx.applier.GetInputPort("force").FixValue(
+            hx.applier.GetMyContextFromRoot(context), f)
         vdot = diagram.EvalTimeDerivatives(context).get_generalized_velocity().CopyToVector()
         alpha_W, a_WB = vdot[:3], vdot[3:]
         o_W = R @ P.o_BE

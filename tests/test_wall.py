@@ -41,7 +41,7 @@ def _static_push(push_force: float, gap: float = 0.002, duration: float = 3.0,
     simulator = Simulator(diagram)
     ctx = simulator.get_mutable_context()
     hx.actuators.get_input_port().FixValue(hx.actuators.GetMyContextFromRoot(ctx), np.zeros(6))
-    hx.force_applier.get_input_port().FixValue(hx.force_applier.GetMyContextFromRoot(ctx),
+    hx.applier.GetInputPort("force").FixValue(hx.applier.GetMyContextFromRoot(ctx),
                                                np.zeros(3))
     contact.get_input_port(1).FixValue(contact.GetMyContextFromRoot(ctx), np.zeros(3))
     rows = []
@@ -230,7 +230,7 @@ def test_tool_hits_the_wall_as_a_spring_damper_says(tip):
     simulator = Simulator(builder.Build())
     ctx = simulator.get_mutable_context()
     hx.actuators.get_input_port().FixValue(hx.actuators.GetMyContextFromRoot(ctx), np.zeros(6))
-    hx.force_applier.get_input_port().FixValue(hx.force_applier.GetMyContextFromRoot(ctx),
+    hx.applier.GetInputPort("force").FixValue(hx.applier.GetMyContextFromRoot(ctx),
                                                np.zeros(3))
     contact.get_input_port(1).FixValue(contact.GetMyContextFromRoot(ctx), np.zeros(3))
     pc = hx.plant.GetMyMutableContextFromRoot(ctx)

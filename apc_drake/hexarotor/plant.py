@@ -160,21 +160,30 @@ class RotorActuators(LeafSystem):
         self._robot = model
         self._period = float(period)
         gamma0 = model.hover_thrust if initial_thrust is None else np.asarray(initial_thrust)
-        self.DeclareVectorInputPort("thrust_rate_command", NUM_ROTORS)
+        self._command = self.DeclareVectorInputPort("thrust_rate_command", NUM_ROTORS)
         self._gamma = self.DeclareDiscreteState(np.clip(gamma0, model.thrust_min,
                                                         model.thrust_max))
         self.DeclarePeriodicDiscreteUpdateEvent(self._period, 0.0, self._update)
         self.DeclareStateOutputPort("thrust", self._gamma)
+        # constant rate bounds are computed once (the update runs at the plant's rate)
+        self._constant_bounds = (None if model.config.rotor_acceleration_limits else
+                                 model.thrust_rate_bounds(np.zeros(NUM_ROTORS)))
 
     def _update(self, context, discrete_state):
+        # np.maximum / np.minimum in place of np.clip (the same values, a third of the
+        # time on 6-vectors)
         gamma = context.get_discrete_state(self._gamma).get_value()
-        u = np.array(self.get_input_port(0).Eval(context), dtype=float)
-        u[~np.isfinite(u)] = 0.0
-        lo, hi = self._robot.thrust_rate_bounds(gamma)
-        u = np.clip(u, lo, hi)
-        gamma_next = np.clip(gamma + self._period * u, self._robot.thrust_min,
-                             self._robot.thrust_max)
-        discrete_state.get_mutable_vector(self._gamma).SetFromVector(gamma_next)
+        u = np.array(self._command.Eval(context), dtype=float)
+        bad = ~np.isfinite(u)
+        if bad.any():
+            u[bad] = 0.0
+        lo, hi = self._constant_bounds or self._robot.thrust_rate_bounds(gamma)
+        np.minimum(np.maximum(u, lo, out=u), hi, out=u)
+        u *= self._period
+        u += gamma
+        np.minimum(np.maximum(u, self._robot.thrust_min, out=u), self._robot.thrust_max,
+                   out=u)
+        discrete_state.get_mutable_vector(self._gamma).SetFromVector(u)
 
 
 def make_rotor_actuators(robot: RobotConfig | RobotModel, period: float, initial_thrust=None,
@@ -215,61 +224,34 @@ def make_rotor_lag(time_constant: float, period: float, initial_thrust) -> Linea
     return lag
 
 
-class ToolForceApplier(LeafSystem):
-    """A force at the tool tip E, given in W, as an ``ExternallyAppliedSpatialForce``.
+class ToolWrenchApplier(LeafSystem):
+    """A force and a torque at the tool tip E as one ``ExternallyAppliedSpatialForce``.
 
     .. pydrake_system::
 
-        name: ToolForceApplier
+        name: ToolWrenchApplier
         input_ports:
         - force
-        output_ports:
-        - spatial_forces
-
-    ``force`` (3, N) is the force *on* the tool tip, in W, applied at E.
-    """
-
-    def __init__(self, tool_body_index):
-        super().__init__()
-        self._force_port = self.DeclareVectorInputPort("force", 3)
-        self._applied = ExternallyAppliedSpatialForce()   # reused: set_value copies it
-        self._applied.body_index = tool_body_index
-        self._applied.p_BoBq_B = _ZERO3
-        self.DeclareAbstractOutputPort(
-            "spatial_forces", lambda: Value([ExternallyAppliedSpatialForce()]), self._calc)
-
-    def _calc(self, context, output):
-        self._applied.F_Bq_W = SpatialForce(_ZERO3, self._force_port.Eval(context))
-        output.set_value([self._applied])
-
-
-_ZERO3 = np.zeros(3)
-
-
-class ToolTorqueApplier(LeafSystem):
-    """A torque on the tool tip about E, given in E, as an ``ExternallyAppliedSpatialForce``.
-
-    .. pydrake_system::
-
-        name: ToolTorqueApplier
-        input_ports:
         - torque
         - body_poses
         output_ports:
         - spatial_forces
 
-    ``torque`` (3, N m) is the torque *on* the tool tip about E, in E (the tool frame is
-    the tip body's frame); unconnected, none.  ``body_poses`` (the plant's) gives R_WE; it
-    is read only while the torque is not zero.
+    ``force`` (3, N) is the force *on* the tool tip, in W, applied at E.  ``torque`` (3,
+    N m) is the torque *on* the tool tip about E, in E (the tool frame is the tip body's
+    frame); unconnected, none.  ``body_poses`` (the plant's) gives R_WE; it is read only
+    while the torque is not zero.  (One system for both: its Python callback runs at
+    every plant step, and one costs half of two; ``benchmarks/bench_loop.py``.)
     """
 
     def __init__(self, tool_body_index):
         super().__init__()
+        self._force_port = self.DeclareVectorInputPort("force", 3)
         self._torque_port = self.DeclareVectorInputPort("torque", 3)
         self._poses_port = self.DeclareAbstractInputPort("body_poses",
                                                          Value([RigidTransform()]))
         self._tool = int(tool_body_index)
-        self._applied = ExternallyAppliedSpatialForce()
+        self._applied = ExternallyAppliedSpatialForce()   # reused: set_value copies it
         self._applied.body_index = tool_body_index
         self._applied.p_BoBq_B = _ZERO3
         self.DeclareAbstractOutputPort(
@@ -279,11 +261,14 @@ class ToolTorqueApplier(LeafSystem):
         torque_W = _ZERO3
         if self._torque_port.HasValue(context):
             tau_E = self._torque_port.Eval(context)
-            if np.any(tau_E != 0.0):
+            if tau_E.any():
                 R_WE = self._poses_port.Eval(context)[self._tool].rotation().matrix()
                 torque_W = R_WE @ tau_E
-        self._applied.F_Bq_W = SpatialForce(torque_W, _ZERO3)
+        self._applied.F_Bq_W = SpatialForce(torque_W, self._force_port.Eval(context))
         output.set_value([self._applied])
+
+
+_ZERO3 = np.zeros(3)
 
 
 class FtSensorWrench(LeafSystem):
@@ -324,10 +309,9 @@ class HexarotorPlant:
     ft_joint: object
     propeller: Propeller
     actuators: object        # make_rotor_actuators: RotorActuators, or with a delay a Diagram
-    force_applier: ToolForceApplier
+    applier: ToolWrenchApplier
     ft_wrench: FtSensorWrench
     model: RobotModel
-    torque_applier: ToolTorqueApplier | None = None
 
 
 def set_tip_contact(plant, scene_graph, tool_tip, wall: WallConfig) -> None:
@@ -366,7 +350,7 @@ def add_hexarotor_plant(builder: DiagramBuilder, robot: RobotConfig,
     parameters, :func:`apply_mismatch`).  With ``rotor_time_constant > 0`` the
     propellers get the commanded thrust through :func:`make_rotor_lag` (the ``thrust``
     the actuators output stays the commanded one).  Unconnected inputs left for the caller:
-    ``actuators`` ``thrust_rate_command`` and ``force_applier`` ``force``.
+    ``actuators`` ``thrust_rate_command`` and ``applier`` ``force`` and ``torque``.
     """
     model = RobotModel.from_config(robot)
     model.check_hover()
@@ -398,9 +382,8 @@ def add_hexarotor_plant(builder: DiagramBuilder, robot: RobotConfig,
     period = plant.time_step() if plant.time_step() > 0 else 1e-3
     actuators = builder.AddNamedSystem("rotor_actuators", make_rotor_actuators(
         model, period, initial_thrust, delay_steps=int(round(control_delay / period))))
-    applier = builder.AddNamedSystem("tool_force_applier", ToolForceApplier(tool_tip.index()))
-    torque = builder.AddNamedSystem("tool_torque_applier", ToolTorqueApplier(tool_tip.index()))
-    mux = builder.AddNamedSystem("applied_force_mux", ExternallyAppliedSpatialForceMultiplexer(3))
+    applier = builder.AddNamedSystem("tool_wrench_applier", ToolWrenchApplier(tool_tip.index()))
+    mux = builder.AddNamedSystem("applied_force_mux", ExternallyAppliedSpatialForceMultiplexer(2))
     ft = builder.AddNamedSystem("ft_wrench", FtSensorWrench(ft_joint.index()))
 
     if rotor_time_constant > 0.0:
@@ -415,12 +398,11 @@ def add_hexarotor_plant(builder: DiagramBuilder, robot: RobotConfig,
     builder.Connect(plant.get_body_poses_output_port(), propeller.get_body_poses_input_port())
     builder.Connect(propeller.get_spatial_forces_output_port(), mux.get_input_port(0))
     builder.Connect(applier.get_output_port(), mux.get_input_port(1))
-    builder.Connect(torque.get_output_port(), mux.get_input_port(2))
-    builder.Connect(plant.get_body_poses_output_port(), torque.GetInputPort("body_poses"))
+    builder.Connect(plant.get_body_poses_output_port(), applier.GetInputPort("body_poses"))
     builder.Connect(mux.get_output_port(), plant.get_applied_spatial_force_input_port())
     builder.Connect(plant.get_reaction_forces_output_port(), ft.get_input_port())
     return HexarotorPlant(plant, scene_graph, body, tool_tip, ft_joint, propeller, actuators,
-                          applier, ft, model, torque)
+                          applier, ft, model)
 
 
 def apply_mismatch(plant, plant_context, mismatch) -> None:

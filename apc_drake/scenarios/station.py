@@ -180,8 +180,8 @@ def add_station_plant(builder: DiagramBuilder, scenario: Scenario):
                              rotor_time_constant=sim.rotor_time_constant)
     plant = hx.plant
     builder.ExportInput(hx.actuators.get_input_port(), "thrust_rate_command")
-    force_in = builder.ExportInput(hx.force_applier.get_input_port(), "external_force")
-    torque_in = builder.ExportInput(hx.torque_applier.GetInputPort("torque"), "external_torque")
+    force_in = builder.ExportInput(hx.applier.GetInputPort("force"), "external_force")
+    torque_in = builder.ExportInput(hx.applier.GetInputPort("torque"), "external_torque")
     # the truth uses the plant's tool (a mismatched one included; see apply_mismatch)
     true_state = builder.AddNamedSystem("true_state", TrueState(
         np.asarray(robot.tool_offset, float) + np.asarray(scenario.mismatch.tool_offset)))
