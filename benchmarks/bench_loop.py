@@ -131,16 +131,21 @@ def measure(controller, estimation, seconds):
     sensors_py = dict(TIMERS)
     TIMERS.clear()
     total = _simulate(build_closed_loop(scenario).diagram, seconds)
+    TIMERS.clear()
+    # the blocks' shares from the run without loggers, so that the callbacks only a
+    # logger asks for (the controller's status and impedance-state ports) are the
+    # loggers' cost, not counted twice
+    unlogged = _simulate(build_closed_loop(scenario, log_signals=False).diagram, seconds)
     blocks = dict(TIMERS)
     TIMERS.clear()
-    unlogged = _simulate(build_closed_loop(scenario, log_signals=False).diagram, seconds)
     rows = {k: v / seconds for k, v in blocks.items()}
     py_plant = sum(plant_py["perfect"].values())
     rows["plant: MultibodyPlant + SAP + propellers (C++)"] = (plant_only - py_plant) / seconds
     if with_sensors is not None:
         cpp_sensors = (with_sensors - sum(sensors_py.values())) - (plant_only - py_plant)
         rows["IMU, FT sensor, Butterworth, mocap delay (C++)"] = cpp_sensors / seconds
-    rows["loggers"] = max(total - unlogged, 0.0) / seconds
+    rows["loggers (signals, and the callbacks only they ask for)"] = max(
+        total - unlogged, 0.0) / seconds
     rows["total"] = total / seconds
     # what no block accounts for: Drake's event dispatch and the crossings into Python
     rows["other (event dispatch, Python callbacks' framework cost)"] = max(
