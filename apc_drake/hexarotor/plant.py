@@ -11,8 +11,8 @@
   integrates the commanded thrust rates into thrusts with both the thrust and the
   thrust-rate limits enforced, behind a Drake ``DiscreteTimeDelay`` for the control-path
   latency;
-* :class:`ToolForceApplier`, which turns a 3-vector force at the tool tip E (in W) into
-  an ``ExternallyAppliedSpatialForce``;
+* :class:`ToolWrenchApplier`, which turns a 3-vector force at the tool tip E (in W) and
+  a 3-vector torque about E (in E) into one ``ExternallyAppliedSpatialForce``;
 * :class:`FtSensorWrench`, which reads the ``ft_sensor`` joint reaction.
 
 The plant's mass properties and tool geometry are those of the SDFormat file, as
@@ -339,7 +339,7 @@ def add_hexarotor_plant(builder: DiagramBuilder, robot: RobotConfig,
                         check_model: bool = True, control_delay: float = 0.0,
                         thrust_scale: float = 1.0,
                         rotor_time_constant: float = 0.0) -> HexarotorPlant:
-    """Add the plant, rotors, actuators, the tool-force applier and the FT readout.
+    """Add the plant, rotors, actuators, the tool-wrench applier and the FT readout.
 
     ``robot`` gives the rotors and their limits; the mass properties come from the
     model at ``robot_model_url`` and, with ``check_model``, must agree with ``robot``
