@@ -302,3 +302,31 @@ def test_rotor_lag_in_closed_loop_costs_tracking():
         assert not m["crashed"]
         errors[tau] = m["e_p_rms_window"]
     assert errors[0.04] > 1.5 * errors[0.0], errors
+
+
+def test_wrench_applier_applies_the_force_in_w_and_the_torque_rotated_from_e():
+    """One ExternallyAppliedSpatialForce on the tool tip at E: the force as given (W), the
+    torque rotated from E to W with the tip's pose; an unconnected torque applies none."""
+    from pydrake.common.value import AbstractValue
+    from pydrake.math import RigidTransform, RollPitchYaw
+    from pydrake.multibody.tree import BodyIndex
+
+    from apc_drake.hexarotor.plant import ToolWrenchApplier
+
+    applier = ToolWrenchApplier(BodyIndex(1))
+    ctx = applier.CreateDefaultContext()
+    R_WE = RollPitchYaw(0.3, -0.5, 1.2).ToRotationMatrix()
+    applier.GetInputPort("body_poses").FixValue(ctx, AbstractValue.Make(
+        [RigidTransform(), RigidTransform(R_WE, [1.0, 2.0, 3.0])]))
+    f_W, tau_E = np.array([-4.0, 0.5, 2.0]), np.array([0.1, -0.2, 0.3])
+    applier.GetInputPort("force").FixValue(ctx, f_W)
+    (out,) = applier.get_output_port().Eval(ctx)
+    assert int(out.body_index) == 1
+    np.testing.assert_array_equal(out.p_BoBq_B, np.zeros(3))
+    np.testing.assert_array_equal(out.F_Bq_W.translational(), f_W)
+    np.testing.assert_array_equal(out.F_Bq_W.rotational(), np.zeros(3))
+    applier.GetInputPort("torque").FixValue(ctx, tau_E)
+    (out,) = applier.get_output_port().Eval(ctx)
+    np.testing.assert_allclose(out.F_Bq_W.rotational(), R_WE.matrix() @ tau_E, atol=1e-15)
+    assert not np.allclose(R_WE.matrix() @ tau_E, tau_E)       # the rotation matters here
+    np.testing.assert_array_equal(out.F_Bq_W.translational(), f_W)
