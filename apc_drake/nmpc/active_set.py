@@ -429,38 +429,56 @@ def eqp(A, B, gap, e0, Q, q, U, rho, h, g0, cg, kind, val, K, kff, dx, du, gu, P
             if not _cholesky(Ruu, nf, L):
                 return False, np.inf
             condk[k] = _cond1(Ruu, L, nf, tmp)
-            # the feedback of the free components: K = -Ruu^-1 Rux, kff = -Ruu^-1 ru
-            for b in range(nx):
-                for s in range(nf):
-                    tmp[s] = Rux[s, b]
-                _chol_solve(L, nf, tmp)
-                for s in range(nf):
-                    Kf[s, b] = -tmp[s]
+            # the feedback of the free components, K = -Ruu^-1 Rux and kff = -Ruu^-1 ru,
+            # through [W, w] = L^-1 [Rux, ru] (forward substitution, all columns at once,
+            # in place): [Kf, kf] = L^-T [W, w] = Ruu^-1 [Rux, ru], K = -Kf, and the
+            # cost-to-go gains Rux' K = -W' W, Rux' kff = -W' w
             for s in range(nf):
-                tmp[s] = ru[s]
-            _chol_solve(L, nf, tmp)
-            for s in range(nf):
-                kf[s] = -tmp[s]
-                kff[k, free[s]] = kf[s]
+                for t in range(s):
+                    c = L[s, t]
+                    for b in range(nx):
+                        Rux[s, b] -= c * Rux[t, b]
+                    ru[s] -= c * ru[t]
+                c = 1.0 / L[s, s]
                 for b in range(nx):
-                    K[k, free[s], b] = Kf[s, b]
-            # Pn += Rux' Kf, pn += Rux' kf
+                    Rux[s, b] *= c
+                ru[s] *= c
+            for s in range(nf - 1, -1, -1):
+                for b in range(nx):
+                    Kf[s, b] = Rux[s, b]
+                kf[s] = ru[s]
+                for t in range(s + 1, nf):
+                    c = L[t, s]
+                    for b in range(nx):
+                        Kf[s, b] -= c * Kf[t, b]
+                    kf[s] -= c * kf[t]
+                c = 1.0 / L[s, s]
+                for b in range(nx):
+                    Kf[s, b] *= c
+                kf[s] *= c
+            for s in range(nf):
+                kff[k, free[s]] = -kf[s]
+                for b in range(nx):
+                    K[k, free[s], b] = -Kf[s, b]
+            # the upper triangle of P = Q + Z - W' W (Z's two triangles averaged), pn
             for a in range(nx):
                 acc = 0.0
                 for s in range(nf):
-                    acc += Rux[s, a] * kf[s]
-                pn[a] += acc
-                for b in range(nx):
-                    acc = 0.0
+                    acc += Rux[s, a] * ru[s]
+                pn[a] -= acc
+                for b in range(a, nx):
+                    acc = 0.5 * (Pn[a, b] + Pn[b, a])
                     for s in range(nf):
-                        acc += Rux[s, a] * Kf[s, b]
-                    Pn[a, b] += acc
-        for a in range(nx):
-            for b in range(a + 1, nx):
-                v = 0.5 * (Pn[a, b] + Pn[b, a])
-                P[a, b] = v
-                P[b, a] = v
-            P[a, a] = Pn[a, a]
+                        acc -= Rux[s, a] * Rux[s, b]
+                    P[a, b] = acc
+                    P[b, a] = acc
+        else:
+            for a in range(nx):
+                for b in range(a + 1, nx):
+                    v = 0.5 * (Pn[a, b] + Pn[b, a])
+                    P[a, b] = v
+                    P[b, a] = v
+                P[a, a] = Pn[a, a]
         _copy1(p, pn)
         _copy2(Pall[k], P)
         _copy1(pall[k], p)
