@@ -489,18 +489,14 @@ def eqp(A, B, gap, e0, Q, q, U, rho, h, g0, cg, kind, val, K, kff, dx, du, gu, P
         for i in range(nu):
             acc = kff[k, i]
             for a in range(nx):
-                v = K[k, i, a]
-                if v != 0.0:
-                    acc += v * dx[k, a]
+                acc += K[k, i, a] * dx[k, a]
             if kind[k, i] == RATE:
                 acc = val[k, i]
             du[k, i] = acc
         for a in range(nx):
             acc = gap[k, a]
             for b in range(nx):
-                v = A[k, a, b]
-                if v != 0.0:
-                    acc += v * dx[k, b]
+                acc += A[k, a, b] * dx[k, b]
             for i in range(nu):
                 acc += B[k, a, i] * du[k, i]
             dx[k + 1, a] = acc
@@ -528,11 +524,8 @@ def eqp(A, B, gap, e0, Q, q, U, rho, h, g0, cg, kind, val, K, kff, dx, du, gu, P
             lam_n[a] = acc
         for b in range(nx):
             lb = lam[b]
-            if lb != 0.0:
-                for a in range(nx):
-                    v = A[k, b, a]
-                    if v != 0.0:
-                        lam_n[a] += v * lb
+            for a in range(nx):
+                lam_n[a] += A[k, b, a] * lb
         _copy1(lam, lam_n)
     cond = 1.0
     for k in range(N):
