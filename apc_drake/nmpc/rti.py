@@ -388,7 +388,8 @@ class NmpcController:
             delay = min(t_step, self.period)
         if self.solve_time_as_delay:
             new = dc.replace(new, previous_command=m.command, delay=delay)
-        return u, new, dc.replace(info, t_step=t_step, over_budget=over)
+        return u, new, ControlInfo(info.t_linearize, info.t_condense, info.t_solve,
+                                   info.t_total, t_step, over)
 
     def _deadline_fallback(self, m: NmpcMemory, late: NmpcMemory, x_robot):
         """The fallback of a step over its deadline (see :meth:`control`): ``late`` is
@@ -481,7 +482,7 @@ class NmpcController:
             lo, hi = solver._rate_lo[:self.ocp.nu], solver._rate_hi[:self.ocp.nu]
         else:
             lo, hi = self.ocp.rate_bounds(Xs[0, X.gamma])
-        return np.clip(Us[0], lo, hi)
+        return np.minimum(np.maximum(Us[0], lo), hi)     # np.clip's values, in a third of its time
 
     def _fallback(self, m, status, res, X_, U_, chi, chi_force, steps):
         """A failed step: the shifted previous solution's first input (zero without a
