@@ -49,7 +49,8 @@ import numpy as np
 from numba import njit
 
 from apc_drake.nmpc import interior
-from apc_drake.nmpc.qp_kernels import _chol_solve, _cholesky, a_times, monotonic  # noqa: F401
+from apc_drake.nmpc.qp_kernels import (_chol_solve, _cholesky, _solve_rows,  # noqa: F401
+                                        a_times, monotonic)
 
 STATUS_CONVERGED = 0
 STATUS_ITERATION_LIMIT = 1
@@ -361,10 +362,8 @@ def eqp(A, B, gap, e0, Q, q, U, rho, h, g0, cg, kind, val, K, kff, dx, du, gu, P
     Pn = np.empty((nx, nx))
     pn = np.empty(nx)
     Ruu = np.empty((nu, nu))
-    Rux = np.empty((nu, nx))
-    ru = np.empty(nu)
-    Kf = np.empty((nu, nx))
-    kf = np.empty(nu)
+    Rx = np.empty((nu, nx + 1))     # [Rux, ru]: the free inputs' coupling and gradient
+    KX = np.empty((nu, nx + 1))     # Ruu^-1 [Rux, ru] = -[K, kff] of the free inputs
     for k in range(kstart, -1, -1):
         Bk = B[k]
         # the stage with its fixed components substituted
@@ -424,52 +423,29 @@ def eqp(A, B, gap, e0, Q, q, U, rho, h, g0, cg, kind, val, K, kff, dx, du, gu, P
                     Ruu[s, t] = Z[nx + s, nx + t]
                 Ruu[s, s] += rho
                 for b in range(nx):
-                    Rux[s, b] = Z[nx + s, b]
-                ru[s] = Z[nx + s, m - 1] + rho * U[k, free[s]]
+                    Rx[s, b] = Z[nx + s, b]
+                Rx[s, nx] = Z[nx + s, m - 1] + rho * U[k, free[s]]
             if not _cholesky(Ruu, nf, L):
                 return False, np.inf
             condk[k] = _cond1(Ruu, L, nf, tmp)
             # the feedback of the free components, K = -Ruu^-1 Rux and kff = -Ruu^-1 ru,
-            # through [W, w] = L^-1 [Rux, ru] (forward substitution, all columns at once,
-            # in place): [Kf, kf] = L^-T [W, w] = Ruu^-1 [Rux, ru], K = -Kf, and the
-            # cost-to-go gains Rux' K = -W' W, Rux' kff = -W' w
+            # through [W, w] = L^-1 [Rux, ru] (in place in Rx); the cost-to-go gains
+            # Rux' K = -W' W and Rux' kff = -W' w
+            _solve_rows(L, nf, Rx, KX)
             for s in range(nf):
-                for t in range(s):
-                    c = L[s, t]
-                    for b in range(nx):
-                        Rux[s, b] -= c * Rux[t, b]
-                    ru[s] -= c * ru[t]
-                c = 1.0 / L[s, s]
+                kff[k, free[s]] = -KX[s, nx]
                 for b in range(nx):
-                    Rux[s, b] *= c
-                ru[s] *= c
-            for s in range(nf - 1, -1, -1):
-                for b in range(nx):
-                    Kf[s, b] = Rux[s, b]
-                kf[s] = ru[s]
-                for t in range(s + 1, nf):
-                    c = L[t, s]
-                    for b in range(nx):
-                        Kf[s, b] -= c * Kf[t, b]
-                    kf[s] -= c * kf[t]
-                c = 1.0 / L[s, s]
-                for b in range(nx):
-                    Kf[s, b] *= c
-                kf[s] *= c
-            for s in range(nf):
-                kff[k, free[s]] = -kf[s]
-                for b in range(nx):
-                    K[k, free[s], b] = -Kf[s, b]
+                    K[k, free[s], b] = -KX[s, b]
             # the upper triangle of P = Q + Z - W' W (Z's two triangles averaged), pn
             for a in range(nx):
                 acc = 0.0
                 for s in range(nf):
-                    acc += Rux[s, a] * ru[s]
+                    acc += Rx[s, a] * Rx[s, nx]
                 pn[a] -= acc
                 for b in range(a, nx):
                     acc = 0.5 * (Pn[a, b] + Pn[b, a])
                     for s in range(nf):
-                        acc -= Rux[s, a] * Rux[s, b]
+                        acc -= Rx[s, a] * Rx[s, b]
                     P[a, b] = acc
                     P[b, a] = acc
         else:

@@ -28,7 +28,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from apc_drake.nmpc.qp_kernels import _chol_solve, _cholesky, a_times, monotonic
+from apc_drake.nmpc.qp_kernels import (_chol_solve, _cholesky, _solve_rows, a_times,
+                                        monotonic)
 
 IPM_CONVERGED = 0
 IPM_ITERATION_LIMIT = 1
@@ -100,30 +101,15 @@ def _factorize(MT, Q, rho, g0, D, P, L, K, S):
         Lk = L[k]
         if not _cholesky(R, nu, Lk):
             return False
-        # W = L^-1 S (forward substitution, all columns at once), K = -L^-T W
+        # W = L^-1 S, K = -L^-T W
         for s in range(nu):
             for b in range(nx):
                 W[s, b] = S[k, s, b]
-            for t in range(s):
-                c = Lk[s, t]
-                for b in range(nx):
-                    W[s, b] -= c * W[t, b]
-            c = 1.0 / Lk[s, s]
-            for b in range(nx):
-                W[s, b] *= c
-        for s in range(nu - 1, -1, -1):
-            for b in range(nx):
-                K[k, s, b] = W[s, b]
-            for t in range(s + 1, nu):
-                c = Lk[t, s]
-                for b in range(nx):
-                    K[k, s, b] -= c * K[k, t, b]
-            c = 1.0 / Lk[s, s]
-            for b in range(nx):
-                K[k, s, b] *= c
+        Kk = K[k]
+        _solve_rows(Lk, nu, W, Kk)
         for s in range(nu):
             for b in range(nx):
-                K[k, s, b] = -K[k, s, b]
+                Kk[s, b] = -Kk[s, b]
         # P_k = Q_k + D_x + A' P A - W' W  (= ... + S' K), the upper triangle mirrored
         for a in range(nx):
             for b in range(a, nx):

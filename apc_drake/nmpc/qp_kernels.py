@@ -1,7 +1,7 @@
 """Small compiled kernels shared by the QP's two methods (:mod:`apc_drake.nmpc.active_set`
 and :mod:`apc_drake.nmpc.interior`): the clock of their deadlines, the product with the
 stacked bound rows, and a Cholesky factorization with its solve for the 6 x 6 stage
-Hessians."""
+Hessians, and the triangular solves of the Riccati feedback with it."""
 
 from __future__ import annotations
 
@@ -82,3 +82,30 @@ def _chol_solve(L, n, b):
         for p in range(i + 1, n):
             s -= L[p, i] * b[p]
         b[i] = s / L[i, i]
+
+
+@njit(cache=True, error_model="numpy")
+def _solve_rows(L, n, W, X):
+    """The two triangular solves of a Riccati feedback, all columns at once: with ``L``
+    the lower Cholesky factor of the leading n x n block of ``R``, ``W <- L^-1 W`` in
+    place (its first n rows) and ``X = L^-T W``, so that ``X = R^-1 W`` of the ``W``
+    given and ``W' W`` is the cost-to-go's reduction ``W0' R^-1 W0``."""
+    m = W.shape[1]
+    for s in range(n):
+        for t in range(s):
+            c = L[s, t]
+            for b in range(m):
+                W[s, b] -= c * W[t, b]
+        c = 1.0 / L[s, s]
+        for b in range(m):
+            W[s, b] *= c
+    for s in range(n - 1, -1, -1):
+        for b in range(m):
+            X[s, b] = W[s, b]
+        for t in range(s + 1, n):
+            c = L[t, s]
+            for b in range(m):
+                X[s, b] -= c * X[t, b]
+        c = 1.0 / L[s, s]
+        for b in range(m):
+            X[s, b] *= c
