@@ -18,7 +18,7 @@ override that returns ``[]``, and with the name bound to pydrake's C++
 ``GetWitnessFunctions`` (pybind11 then caches the block as not overriding; with Drake 1.58
 this crashes, which the table reports).
 
-    python benchmarks/bench_framework.py [--added 20] [--rounds 6] [--witness]
+    python benchmarks/bench_framework.py [--added 20] [--rounds 6] [--witness] [--only-witness]
 """
 
 from apc_drake import threads
@@ -59,9 +59,15 @@ class _PythonBlock(LeafSystem):
 
 
 def _build(extra: str, count: int, override: str = "{}"):
+    """The closed loop with ``count`` systems of kind ``extra`` added; returns the
+    simulator (advanced past its start) and the number of systems added (the
+    pass-throughs and loggers read one added constant source, counted with them)."""
     builder = DiagramBuilder()
     add_closed_loop(builder, load_scenario(SCENARIO, overrides=[BASE, override]))
-    source = builder.AddSystem(ConstantVectorSource(np.zeros(3))) if count else None
+    added = count
+    if count and extra in ("pass-through", "logger"):
+        source = builder.AddSystem(ConstantVectorSource(np.zeros(3)))
+        added += 1
     for _ in range(count):
         if extra == "pass-through":         # a C++ system on a constant input
             block = builder.AddSystem(PassThrough(3))
@@ -75,7 +81,7 @@ def _build(extra: str, count: int, override: str = "{}"):
     diagram.SetRandomContext(simulator.get_mutable_context(), RandomGenerator(1))
     simulator.Initialize()
     simulator.AdvanceTo(0.5)
-    return simulator
+    return simulator, added
 
 
 def _leaves(system) -> collections.Counter:
@@ -86,6 +92,8 @@ def _leaves(system) -> collections.Counter:
         for child in system.GetSystems():
             counts += _leaves(child)
     else:
+        # a pydrake class is a bound C++ system (pydrake's own Python systems are not
+        # in this loop)
         counts["python" if type(system).__module__.split(".")[0] != "pydrake" else "C++"] += 1
         if type(system).__name__ == "VectorLogSink":
             counts["of which loggers"] += 1
@@ -132,15 +140,30 @@ WITNESS_VARIANTS = {"as they are": "none", "override returning []": "override",
                     "bound to the C++ GetWitnessFunctions": "cached"}
 
 
+def _witness_child(mode: str) -> str:
+    """One child run: its time per step (us), or what went wrong."""
+    try:
+        child = subprocess.run([sys.executable, "-c", WITNESS_CHILD, mode],
+                               capture_output=True, text=True, timeout=300)
+    except subprocess.TimeoutExpired:
+        return "timed out (300 s)"
+    if child.returncode < 0:
+        return f"crashed (signal {-child.returncode})"
+    if child.returncode > 0:
+        last = (child.stderr.strip().splitlines() or ["no message"])[-1]
+        return f"failed (exit {child.returncode}: {last[:80]})"
+    try:
+        return f"{1e6 * float(child.stdout.strip().splitlines()[-1]):.1f}"
+    except (ValueError, IndexError):
+        return f"unreadable output {child.stdout.strip()[:40]!r}"
+
+
 def witness_table(repeats: int = 2) -> None:
     """Print the ten-block plant's time per step for each variant (see the docstring)."""
     results = {name: [] for name in WITNESS_VARIANTS}
     for _ in range(repeats):
         for name, mode in WITNESS_VARIANTS.items():
-            child = subprocess.run([sys.executable, "-c", WITNESS_CHILD, mode],
-                                   capture_output=True, text=True)
-            results[name].append(f"{1e6 * float(child.stdout):.1f}" if child.returncode == 0
-                                 else f"crashed ({child.returncode})")
+            results[name].append(_witness_child(mode))
     import importlib.metadata
 
     print(f"\nA discrete plant with 10 Python blocks, us per step, {repeats} runs each "
@@ -158,9 +181,14 @@ def main():
     parser.add_argument("--rounds", type=int, default=6)
     parser.add_argument("--witness", action="store_true",
                         help="also time the witness-function query (child processes)")
+    parser.add_argument("--only-witness", action="store_true",
+                        help="time only the witness-function query")
     args = parser.parse_args()
     if args.added < 1 or args.rounds < 1:
         parser.error("--added and --rounds must be at least 1")
+    if args.only_witness:
+        witness_table()
+        return
     warm_up()
     variants = {
         "the loop as built": _build("", 0),
@@ -174,6 +202,8 @@ def main():
         "the plant's output ports not sampled": _build(
             "", 0, "{simulation: {plant: {use_sampled_output_ports: false}}}"),
     }
+    added = {name: n for name, (_, n) in variants.items()}
+    variants = {name: simulator for name, (simulator, _) in variants.items()}
     base = variants["the loop as built"]
     steps0 = base.get_num_steps_taken()
     t0 = base.get_context().get_time()
@@ -190,7 +220,10 @@ def main():
     steps = (base.get_num_steps_taken() - steps0) / (base.get_context().get_time() - t0)
     leaves = _leaves(base.get_system())
     print(f"free-flight pulse, PAC, sensors; {threads.thread_count()} thread(s); "
-          f"median of {args.rounds} chunks of 1 s per variant")
+          f"{args.rounds} chunks of 1 s per variant")
+    if args.rounds < 3 or args.added < 10:
+        print("(fewer than 3 rounds or 10 added systems: the machine's noise dominates "
+              "the per-system figures)")
     print(f"simulator steps per simulated second: {steps:.0f}; leaf systems: "
           f"{leaves['C++'] + leaves['python']} ({leaves['C++']} C++, of them "
           f"{leaves['of which loggers']} loggers; {leaves['python']} Python)")
@@ -200,9 +233,9 @@ def main():
     print("|---|---|---|---|")
     for name in names:
         ts = times[name]
-        per = (f"{1e3 * (np.median(ts) - np.median(ref)) / args.added:+.2f} / "
-               f"{1e3 * (min(ts) - min(ref)) / args.added:+.2f}" if name.startswith("+")
-               else "")
+        n = added[name]
+        per = (f"{1e3 * (np.median(ts) - np.median(ref)) / n:+.2f} / "
+               f"{1e3 * (min(ts) - min(ref)) / n:+.2f}" if n else "")
         print(f"| {name} | {np.median(ts):.4f} | {min(ts):.4f} | {per} |")
     if args.witness:
         witness_table()
