@@ -6,8 +6,9 @@ plant's output ports computed from its state instead of sampled at its step.
 Runs as ``apc`` runs (one thread per process, the same warm-up) on the free-flight pulse
 with PAC and the sensors.  Every variant is built in this one process and simulated in
 turn, in 1 s chunks (the order reversed every round), so that machine noise hits all of
-them alike; prints each variant's median and fastest chunk (s of wall time per simulated
-second) and, for the added systems, the cost of one system from each.
+them alike; prints each variant's simulator steps per simulated second, its median and
+fastest chunk (s of wall time per simulated second) and, for the added systems, the cost
+of one system from each.
 
 With ``--witness``, then: what the Simulator's witness-function query costs a Python
 block.  After every step with an unrestricted update (a discrete MultibodyPlant's step is
@@ -205,8 +206,8 @@ def main():
     added = {name: n for name, (_, n) in variants.items()}
     variants = {name: simulator for name, (simulator, _) in variants.items()}
     base = variants["the loop as built"]
-    steps0 = base.get_num_steps_taken()
-    t0 = base.get_context().get_time()
+    start_steps = {name: (sim.get_num_steps_taken(), sim.get_context().get_time())
+                   for name, sim in variants.items()}
     times = {name: [] for name in variants}
     names = list(variants)
     with threads.limited():
@@ -217,26 +218,30 @@ def main():
                 start = time.perf_counter()
                 simulator.AdvanceTo(t + 1.0)
                 times[name].append(time.perf_counter() - start)
-    steps = (base.get_num_steps_taken() - steps0) / (base.get_context().get_time() - t0)
+    steps = {name: (sim.get_num_steps_taken() - start_steps[name][0])
+             / (sim.get_context().get_time() - start_steps[name][1])
+             for name, sim in variants.items()}
     leaves = _leaves(base.get_system())
     print(f"free-flight pulse, PAC, sensors; {threads.thread_count()} thread(s); "
           f"{args.rounds} chunks of 1 s per variant")
     if args.rounds < 3 or args.added < 10:
         print("(fewer than 3 rounds or 10 added systems: the machine's noise dominates "
               "the per-system figures)")
-    print(f"simulator steps per simulated second: {steps:.0f}; leaf systems: "
+    print(f"simulator steps per simulated second: {steps['the loop as built']:.0f}; "
+          f"leaf systems: "
           f"{leaves['C++'] + leaves['python']} ({leaves['C++']} C++, of them "
           f"{leaves['of which loggers']} loggers; {leaves['python']} Python)")
     ref = times["the loop as built"]
-    print("| variant | median | fastest | per added system, from the median / fastest "
-          "(ms per simulated s) |")
-    print("|---|---|---|---|")
+    print("| variant | steps per simulated s | median | fastest | per added system, from "
+          "the median / fastest (ms per simulated s) |")
+    print("|---|---|---|---|---|")
     for name in names:
         ts = times[name]
         n = added[name]
         per = (f"{1e3 * (np.median(ts) - np.median(ref)) / n:+.2f} / "
                f"{1e3 * (min(ts) - min(ref)) / n:+.2f}" if n else "")
-        print(f"| {name} | {np.median(ts):.4f} | {min(ts):.4f} | {per} |")
+        print(f"| {name} | {steps[name]:.0f} | {np.median(ts):.4f} | {min(ts):.4f} | "
+              f"{per} |")
     if args.witness:
         witness_table()
 
