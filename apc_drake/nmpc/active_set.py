@@ -436,25 +436,19 @@ def eqp(A, B, gap, e0, Q, q, U, rho, h, g0, cg, kind, val, K, kff, dx, du, gu, P
                 kff[k, free[s]] = -KX[s, nx]
                 for b in range(nx):
                     K[k, free[s], b] = -KX[s, b]
-            # the upper triangle of P = Q + Z - W' W (Z's two triangles averaged), pn
-            for a in range(nx):
-                acc = 0.0
+        # the upper triangle of P = Q + Z - W' W (Z's two triangles averaged; no W
+        # without free inputs), mirrored, and pn -= W' w
+        for a in range(nx):
+            acc = 0.0
+            for s in range(nf):
+                acc += Rx[s, a] * Rx[s, nx]
+            pn[a] -= acc
+            for b in range(a, nx):
+                acc = 0.5 * (Pn[a, b] + Pn[b, a])
                 for s in range(nf):
-                    acc += Rx[s, a] * Rx[s, nx]
-                pn[a] -= acc
-                for b in range(a, nx):
-                    acc = 0.5 * (Pn[a, b] + Pn[b, a])
-                    for s in range(nf):
-                        acc -= Rx[s, a] * Rx[s, b]
-                    P[a, b] = acc
-                    P[b, a] = acc
-        else:
-            for a in range(nx):
-                for b in range(a + 1, nx):
-                    v = 0.5 * (Pn[a, b] + Pn[b, a])
-                    P[a, b] = v
-                    P[b, a] = v
-                P[a, a] = Pn[a, a]
+                    acc -= Rx[s, a] * Rx[s, b]
+                P[a, b] = acc
+                P[b, a] = acc
         _copy1(p, pn)
         _copy2(Pall[k], P)
         _copy1(pall[k], p)
