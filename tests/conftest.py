@@ -16,12 +16,14 @@ def rng():
     return np.random.default_rng(12345)
 
 
-SERIAL_MODULES = {"test_data_safety", "test_live", "test_montecarlo", "test_results_folder",
-                  "test_robot_interface"}
-"""Modules whose long tests run processes against the wall clock (real-time pacing,
-kills at random instants, timeouts, Dask workers): their ``slow`` tests are also marked
-``serial``, and CI runs them one at a time after the other long tests, which it spreads
-over the cores (``.ci/run``)."""
+SERIAL_MODULES = {"test_live", "test_robot_interface"}
+"""Modules whose long tests pace processes by the wall clock (the live run and the LCM
+station and controller, real time with timeouts of a few periods): their ``slow`` tests
+are also marked ``serial``, and CI runs them one at a time after the other long tests,
+which it spreads over the cores (``.ci/run``).  The kill-and-resume, results-folder and
+Dask tests kill processes at instants they observe (a line printed, a child process
+seen) and wait with timeouts of 30 s or more, so they run with the spread ones: a loaded
+machine makes them slower, not wrong."""
 
 
 def pytest_collection_modifyitems(config, items):
