@@ -330,14 +330,23 @@ class NmpcConfig:
     (shift, RTI step, bookkeeping) exceeds it is over its deadline and counted in the
     run metric ``steps_over_period``.  Unset: the control period ``1 / rate``."""
     deadline_fallback: bool = False
-    """``true``: every step ends by its deadline, as a real-time controller must: the
-    QP's active-set method stops at 90 % of the budget and the step applies its last
-    point (within every bound; the next step's QP goes on from its working set), and a
-    step over its deadline for another reason discards its late result and applies the
-    shifted previous solution made feasible (:mod:`apc_drake.nmpc.rti`); either way the
-    step's status is ``deadline_fallback``, counted in ``deadline_fallbacks``.
-    ``false`` (default): over-deadline steps are counted only and their result applied,
-    so runs stay deterministic (the decision depends on the machine)."""
+    """``true``: each step is made to end by its deadline, as a real-time controller
+    must: the QP stops ``deadline_reserve`` before the end of the budget and the step
+    applies its last point (within every bound; the next step's QP goes on from its
+    working set), and a step over its deadline for another reason (work before the QP,
+    or after it beyond the reserve) discards its late result and applies the shifted
+    previous solution made feasible (:mod:`apc_drake.nmpc.rti`); either way the step's
+    status is ``deadline_fallback``, counted in ``deadline_fallbacks``, and a step still
+    over its budget is counted in ``steps_over_period``.  ``false`` (default):
+    over-deadline steps are counted only and their result applied, so runs stay
+    deterministic (the decision depends on the machine)."""
+    deadline_reserve: float = 0.0006
+    """With ``deadline_fallback``: the end of the budget kept for the work after the QP
+    (s, >= 0): the trajectory update, the command and the memory, 0.1 ms median and up
+    to 0.45 ms measured on the saturated cell (docs/nmpc.md, Deadlines).  The QP stops
+    when one more iteration, as long as its longest so far, would end later than
+    ``budget - deadline_reserve`` after the step's start (at its first iteration when
+    the reserve is the whole budget or more)."""
     solve_time_as_delay: bool = False
     """``true``: each step's measured wall-clock time (at most the control period) is
     fed back as its control delay: the plant keeps the previous command until then.
@@ -413,6 +422,9 @@ class NmpcConfig:
         _at_least("nmpc.max_consecutive_failures", self.max_consecutive_failures, 1)
         if self.step_budget is not None:
             _positive("nmpc.step_budget", self.step_budget)
+        if not (np.isfinite(self.deadline_reserve) and self.deadline_reserve >= 0):
+            raise ConfigError(f"nmpc.deadline_reserve: must be finite and >= 0, got "
+                              f"{self.deadline_reserve}", "nmpc.deadline_reserve")
         _one_of("nmpc.force_model", self.force_model, FORCE_MODELS)
         if self.force_model == "decaying" and self.interval / self.force_time_constant > 2.5:
             raise ConfigError(f"nmpc.force_time_constant: must be at least nmpc.interval / "

@@ -277,9 +277,14 @@ def seeds(tmp_path_factory):
 
 
 TRIED = {"accepted": {}, "refused": {}}
+RAN = set()
+"""The commands whose property-test cases ran in this process."""
 
 
+# (the xdist group keeps the cases and their check on one worker with ``--dist
+# loadgroup``, as .ci/run spreads the long tests)
 @pytest.mark.slow
+@pytest.mark.xdist_group("write_targets")
 @pytest.mark.parametrize("command", COMMANDS)
 @settings(max_examples=int(os.environ.get("APC_SAFETY_EXAMPLES", "4")), deadline=None,
           derandomize=True, database=None,
@@ -288,6 +293,7 @@ TRIED = {"accepted": {}, "refused": {}}
 def test_no_command_removes_or_changes_a_file_apc_did_not_write(seeds, tmp_path, tree,
                                                                   command, pick, fresh):
     files, apc_folder, intruder = tree
+    RAN.add(command)
     sandbox = Path(tmp_path) / f"sandbox-{random.getrandbits(32):08x}"
     sandbox.mkdir()
     try:
@@ -327,11 +333,14 @@ def test_no_command_removes_or_changes_a_file_apc_did_not_write(seeds, tmp_path,
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("write_targets")
 def test_the_property_test_tried_both_outcomes():
-    """Runs after the property test (same module, file order): it reached both outcomes
-    for the folder-writing commands; the counts are printed for the closing note."""
-    if not TRIED["refused"]:
-        pytest.skip("the property test did not run in this session")
+    """Runs after the property test (same module, file order, the same process): it
+    reached both outcomes for the folder-writing commands; the counts are printed for
+    the closing note."""
+    if RAN != set(COMMANDS):
+        pytest.skip("the property test's cases did not all run in this process (not "
+                    "selected, or spread over pytest-xdist workers without --dist loadgroup)")
     print(f"\nwrite targets tried: {json.dumps(TRIED, sort_keys=True)}")
     assert sum(TRIED["refused"].values()) >= 8 and sum(TRIED["accepted"].values()) >= 8
     assert set(TRIED["refused"]) | set(TRIED["accepted"]) == set(COMMANDS)

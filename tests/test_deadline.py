@@ -326,3 +326,41 @@ def test_with_the_fallback_a_step_whose_qp_is_stopped_applies_its_point():
     assert m.working and m.qp_status == int(QpStatus.DEADLINE)
     lo, hi = ctl.ocp.rate_bounds(m.X[0:1, X.gamma])
     assert np.all(m.command >= lo[0] - 1e-9) and np.all(m.command <= hi[0] + 1e-9)
+
+
+@pytest.mark.parametrize("reserve", [-1e-4, float("nan"), float("inf")])
+def test_a_bad_deadline_reserve_is_a_clear_error(reserve):
+    s = Scenario(controller="pac", nmpc=NmpcConfig(deadline_reserve=reserve))
+    with pytest.raises(ConfigError, match=r"nmpc\.deadline_reserve: must be finite") as e:
+        validate(s)
+    assert e.value.path == "nmpc.deadline_reserve"
+
+
+@pytest.mark.parametrize("budget, reserve", [(None, 0.0006), (0.002, 0.0005), (0.003, 0.0)])
+def test_the_qp_deadline_keeps_the_reserve_for_the_work_after_it(budget, reserve):
+    """With the fallback, the QP is given the step's start plus the budget less the
+    reserve (on the monotonic clock the QP kernels read); without it, no deadline."""
+    import time
+
+    for fallback in (True, False):
+        ctl = controller(deadline_fallback=fallback, step_budget=budget,
+                         deadline_reserve=reserve)
+        seen = []
+        step = ctl.solver.step
+
+        def spy(*args, **kw):
+            seen.append((args[-1] if len(args) == 6 else kw.get("deadline", np.inf),
+                         time.monotonic()))
+            return step(*args, **kw)
+
+        ctl.solver.step = spy
+        refs = hover_reference(P_HOVER, ctl.ocp.N + 1)
+        t_before = time.monotonic()
+        ctl.control(ctl.initial_memory(), hover_state((0.02, 0.0, 0.0)), refs)
+        (deadline, t_call), = seen
+        if not fallback:
+            assert deadline == np.inf
+            continue
+        allowed = (budget or 1.0 / 250.0) - reserve
+        # set at the step's start: after t_before, before the QP is called
+        assert t_before + allowed <= deadline <= t_call + allowed

@@ -43,11 +43,6 @@ from apc_drake.hexarotor.model import X
 from apc_drake.nmpc.ocp import OcpModel
 from apc_drake.nmpc.qp import MultipleShootingQpSolver, QpStatus
 
-DEADLINE_RESERVE = 0.1
-"""With ``nmpc.deadline_fallback``, the QP's active-set method must stop by the step's
-start plus ``(1 - DEADLINE_RESERVE)`` times the budget, leaving the rest of the budget
-(0.4 ms at 250 Hz) to the work after the QP (the trajectory update, the command)."""
-
 DIVERGED = 1e6
 """A warm start with any entry beyond this magnitude is discarded (cold start)."""
 
@@ -324,6 +319,9 @@ class NmpcController:
         self.budget = self.period if cfg.step_budget is None else float(cfg.step_budget)
         """The deadline of every step (s): ``nmpc.step_budget``, or the control period."""
         self.deadline_fallback = bool(cfg.deadline_fallback)
+        self.reserve = float(cfg.deadline_reserve)
+        """The end of the budget kept for the work after the QP (s,
+        ``nmpc.deadline_reserve``)."""
         self.solve_time_as_delay = bool(cfg.solve_time_as_delay)
         self.clock = time.perf_counter
         """The wall clock the deadline is measured with (tests may replace it)."""
@@ -358,7 +356,7 @@ class NmpcController:
 
         Deadline: the step's wall-clock time is measured against :attr:`budget`.  With
         ``nmpc.deadline_fallback`` the QP's active-set method is stopped when the clock
-        passes ``(1 - DEADLINE_RESERVE) * budget`` after the step's start, so that the
+        passes ``budget - nmpc.deadline_reserve`` after the step's start, so that the
         step ends in time: the step applies the method's last point (it satisfies every
         bound and costs no more than the point the method started from) and its working
         set starts the next step's QP, so the work goes on where it stopped; status
@@ -373,7 +371,7 @@ class NmpcController:
         fallback: the instant the deadline passes), the previous one until then."""
         t_start = self.clock()
         # the QP reads the machine's monotonic clock; a clock a test injects decides alone
-        deadline = (time.monotonic() + (1.0 - DEADLINE_RESERVE) * self.budget
+        deadline = (time.monotonic() + self.budget - self.reserve
                     if self.deadline_fallback and self.clock is time.perf_counter else np.inf)
         u, new, info = self._control(m, x_robot, refs, deadline)
         t_step = self.clock() - t_start
