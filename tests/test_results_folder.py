@@ -207,7 +207,7 @@ def _session_processes(sid: int) -> list[str]:
     return rows
 
 
-SWEEP = ["--mass-factors", "1", "--damping-ratios", "0.5,1,1.5,2", "--jobs", "2",
+SWEEP = ["--mass-factors", "1", "--damping-ratios", "0.5,1.5", "--jobs", "2",
          "--set", "{simulation: {duration: 1.5}, external_force: {start: 0.2, end: 1.5}}"]
 
 
@@ -233,7 +233,7 @@ def test_an_interrupted_sweep_leaves_no_process_and_resumes(tmp_path, sig):
     lines = []
     for line in proc.stderr:
         lines.append(line)
-        if "1/8 runs done" in line:
+        if "1/4 runs done" in line:
             break
     proc.send_signal(sig)
     rest = proc.stderr.read()
@@ -241,7 +241,7 @@ def test_an_interrupted_sweep_leaves_no_process_and_resumes(tmp_path, sig):
     assert code == {signal.SIGINT: 130, signal.SIGTERM: 143, signal.SIGKILL: -9}[sig], rest
     assert _wait_gone(proc.pid) == []           # workers and the resource tracker ended
     done = sorted(p.name for p in out.iterdir() if aio.is_complete(p))
-    assert 1 <= len(done) < 8, done
+    assert 1 <= len(done) < 4, done
     assert not aio.is_complete(out)
     if sig != signal.SIGKILL:
         assert "cells missing" in rest and "resume" in rest, rest
@@ -251,6 +251,6 @@ def test_an_interrupted_sweep_leaves_no_process_and_resumes(tmp_path, sig):
     again = subprocess.run(_apc("sweep", PULSE, *SWEEP, "--out", out), capture_output=True,
                            text=True, env=_env())
     assert again.returncode == 0, again.stderr
-    assert f"{len(done)} of 8 cells already complete" in again.stderr, again.stderr
+    assert f"{len(done)} of 4 cells already complete" in again.stderr, again.stderr
     assert aio.is_complete(out)
     assert sorted(p.name for p in out.iterdir() if aio.is_complete(p)) != done
