@@ -330,9 +330,9 @@ class NmpcConfig:
     (shift, RTI step, bookkeeping) exceeds it is over its deadline and counted in the
     run metric ``steps_over_period``.  Unset: the control period ``1 / rate``."""
     deadline_fallback: bool = False
-    """``true``: each step is made to end by its deadline, as a real-time controller
-    must: the QP stops ``deadline_reserve`` before the end of the budget and the step
-    applies its last point (within every bound; the next step's QP goes on from its
+    """``true``: the QP is stopped so that the step ends by its deadline, as a real-time
+    controller's must: it stops ``deadline_reserve`` before the end of the budget and
+    the step applies its last point (within every bound; the next step's QP goes on from its
     working set), and a step over its deadline for another reason (work before the QP,
     or after it beyond the reserve) discards its late result and applies the shifted
     previous solution made feasible (:mod:`apc_drake.nmpc.rti`); either way the step's
@@ -342,11 +342,12 @@ class NmpcConfig:
     deterministic (the decision depends on the machine)."""
     deadline_reserve: float = 0.0006
     """With ``deadline_fallback``: the end of the budget kept for the work after the QP
-    (s, >= 0): the trajectory update, the command and the memory, 0.1 ms median and up
-    to 0.45 ms measured on the saturated cell (docs/nmpc.md, Deadlines).  The QP stops
-    when one more iteration, as long as its longest so far, would end later than
-    ``budget - deadline_reserve`` after the step's start (at its first iteration when
-    the reserve is the whole budget or more)."""
+    (s, >= 0): the trajectory update, the command and the memory, 0.1-0.14 ms median and
+    0.45-0.5 ms at most in most saturated-cell runs, more in a stall (docs/nmpc.md,
+    Deadlines).  The QP stops when one more iteration, as long as its longest so far
+    (before the first, the step's unconstrained solve), would end later than ``budget -
+    deadline_reserve`` after the step's start (at once when the reserve is the whole
+    budget or more)."""
     solve_time_as_delay: bool = False
     """``true``: each step's measured wall-clock time (at most the control period) is
     fed back as its control delay: the plant keeps the previous command until then.

@@ -339,6 +339,9 @@ def test_the_property_test_tried_both_outcomes():
     reached both outcomes for the folder-writing commands; the counts are printed for
     the closing note."""
     if RAN != set(COMMANDS):
+        if os.environ.get("APC_CI"):
+            pytest.fail("in CI the property test's cases must all run in this process (its "
+                        f"xdist group with --dist loadgroup); ran here: {sorted(RAN)}")
         pytest.skip("the property test's cases did not all run in this process (not "
                     "selected, or spread over pytest-xdist workers without --dist loadgroup)")
     print(f"\nwrite targets tried: {json.dumps(TRIED, sort_keys=True)}")

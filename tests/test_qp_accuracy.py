@@ -533,6 +533,46 @@ def test_the_interior_point_method_converges_to_the_exact_solution():
             np.testing.assert_array_equal(side, expected)
 
 
+def test_a_deadline_foresees_the_first_iteration_of_either_method():
+    """Both methods stop when one more iteration, as long as the longest so far, would
+    end past the deadline; before their first iteration that is the estimate
+    ``longest0`` (the timed unconstrained solve, in the QP).  A deadline 10 s away with
+    an estimate of 20 s stops each at once, with no iteration; with no estimate each
+    iterates.  (Decided by the estimate, not by timing the machine.)"""
+    import time
+    from apc_drake.nmpc import interior
+    rng = np.random.default_rng(3)
+    lq = _random_lq(rng)
+    M, c = _condensed(lq)
+    lo_t, hi_t, lo_u, hi_u = _bounds(rng, M, c, 20)
+    lo, hi = np.r_[lo_t, lo_u], np.r_[hi_t, hi_u]
+    nx = lq["A"].shape[1]
+    Q, q = np.zeros((N + 1, nx, nx)), np.zeros((N + 1, nx))
+    active_set.stage_costs(lq["Cw"], lq["rw"], Q, q)
+    args = (lq["A"], lq["B"], lq["gap"], lq["e0"], Q, q, lq["U"], lq["rho"], H_INT, NZ)
+    n = N * NU
+    cg = np.zeros((N + 1, NU))
+    active_set.free_thrust(lq["A"], lq["gap"], lq["e0"], NZ, NU, cg)
+    x0, ok = active_set.feasible_point(np.zeros(n), lo, hi, N, NU, H_INT)
+    assert ok
+    for estimate, stops in ((20.0, True), (0.0, False)):
+        deadline = time.monotonic() + 10.0
+        du, side = np.zeros(n), np.zeros(2 * n, np.int64)
+        status, its = interior.solve(*args, lo, hi, np.zeros(n), 40, 1e-10, du, side,
+                                     interior.workspace(N, nx, NU), deadline, estimate)
+        assert (status == interior.IPM_DEADLINE and its == 0) is stops, (status, its)
+        assert its > 0 or stops
+        status, its, _, _ = active_set.solve(*args, cg, lo, hi, x0, np.zeros(2 * n, np.int64),
+                                             500, 1e-8, 1e-9, 1e-6, du,
+                                             active_set._workspace(N, nx, NU), deadline,
+                                             estimate)
+        assert (status == active_set.STATUS_DEADLINE and its == 0) is stops, (status, its)
+        if stops:
+            np.testing.assert_array_equal(du, x0)     # the start it was given, unchanged
+        else:
+            assert its > 0
+
+
 def test_without_a_hot_start_the_interior_point_stage_leaves_the_active_set_one_step():
     """A constrained QP with no hot start goes through the interior-point stage; the
     working set it suggests leaves the active-set method one iteration (its subproblem

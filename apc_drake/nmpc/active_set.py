@@ -594,15 +594,15 @@ def _subproblem(A, B, gap, e0, Q, q, U, rho, h, g0, cg, wk):
 
 @njit(cache=True, error_model="numpy")
 def solve(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, x0, wside, max_iter, tol_p,
-          tol_d, tol_s, du_out, wk, deadline):
+          tol_d, tol_s, du_out, wk, deadline, longest0=0.0):
     """Primal active-set method (see the module docstring) from the feasible point
     ``x0`` (n) and the working set ``wside`` (2n, tight at x0, changed in place);
     ``wk`` from :func:`_workspace`.  Writes the solution to ``du_out`` (n).  Returns
     (status, iterations, largest condition number of a stage Hessian of the final
     subproblem, stationarity residual relative).  When one more iteration (as long as
-    the longest so far) would end past ``deadline`` (the clock of :func:`monotonic`;
-    ``inf``: none), it stops with its current iterate, which satisfies every bound
-    (:data:`STATUS_DEADLINE`)."""
+    the longest so far, at least ``longest0`` s: the estimate before the first) would end
+    past ``deadline`` (the clock of :func:`monotonic`; ``inf``: none), it stops with its
+    current iterate, which satisfies every bound (:data:`STATUS_DEADLINE`)."""
     N, nu = B.shape[0], B.shape[2]
     n = N * nu
     kind, val, origin, final = wk[0], wk[1], wk[2], wk[3]
@@ -618,7 +618,7 @@ def solve(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, x0, wside, max_iter, t
     cond = np.nan
     timed = deadline < np.inf
     t_last = monotonic() if timed else 0.0
-    longest = 0.0                       # the longest iteration so far (s)
+    longest = longest0                  # the longest iteration so far (s)
     for it in range(1, max_iter + 1):
         if timed:
             now = monotonic()
@@ -776,7 +776,15 @@ def solve_step(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, hot, max_iter, to
     for k in range(N):
         for i in range(nu):
             kind[k, i] = FREE
+    # with a deadline, the unconstrained solve is timed: one Riccati factorization and its
+    # passes, the estimate of one iteration of either method of stage (3) before its
+    # first is timed (an interior-point iteration took 0.97-1.00 times as long on the
+    # recorded QPs; without the estimate the first iteration was not foreseen: QPs
+    # stopped at a 1.8 ms deadline ended at 1.81 ms median, up to 1.91, docs/nmpc.md)
+    timed = deadline < np.inf
+    t_sub = monotonic() if timed else 0.0
     ok, cond = _subproblem(A, B, gap, e0, Q, q, U, rho, h, g0, cg, wk)
+    t_sub = monotonic() - t_sub if timed else 0.0
     if not ok:
         return STATUS_NOT_CONVEX, PATH_UNCONSTRAINED, 0, np.inf, np.nan
     start = du.reshape(n).copy()
@@ -814,24 +822,25 @@ def solve_step(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, hot, max_iter, to
         # active-set method from the hot start first, for a few iterations, then this
         # stage cost more on every measure: docs/nmpc.md)
         count = _interior_guess(A, B, gap, e0, Q, q, U, rho, h, g0, lo, hi, start,
-                                ipm_iter, deadline, iwk, hot_ipm, start_ipm)
+                                ipm_iter, deadline, iwk, hot_ipm, start_ipm, t_sub)
         if count >= 0:
             path = PATH_INTERIOR
             hot, start, nhot = hot_ipm, start_ipm, count
     status, its, cond, res = _from_start(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi,
                                          start, hot, nhot, max_iter, tol_p, tol_d, tol_s,
-                                         du_out, wside, deadline, wk)
+                                         du_out, wside, deadline, wk, t_sub)
     return status, path, its, cond, res
 
 
 @njit(cache=True, error_model="numpy")
 def _interior_guess(A, B, gap, e0, Q, q, U, rho, h, g0, lo, hi, start, ipm_iter, deadline,
-                    iwk, guess, du_ipm):
-    """The interior-point stage (:func:`apc_drake.nmpc.interior.solve`) from ``start``:
-    writes the working set it suggests to ``guess`` and its last point to ``du_ipm``;
-    returns the number of bounds in the guess (-1: its point is not finite)."""
+                    iwk, guess, du_ipm, longest0=0.0):
+    """The interior-point stage (:func:`apc_drake.nmpc.interior.solve`, ``longest0`` its
+    estimate of one iteration) from ``start``: writes the working set it suggests to
+    ``guess`` and its last point to ``du_ipm``; returns the number of bounds in the
+    guess (-1: its point is not finite)."""
     interior.solve(A, B, gap, e0, Q, q, U, rho, h, g0, lo, hi, start, ipm_iter, IPM_TOL,
-                   du_ipm, guess, iwk, deadline)
+                   du_ipm, guess, iwk, deadline, longest0)
     if not _all_finite1(du_ipm):
         return -1
     count = 0
@@ -843,7 +852,7 @@ def _interior_guess(A, B, gap, e0, Q, q, U, rho, h, g0, lo, hi, start, ipm_iter,
 
 @njit(cache=True, error_model="numpy")
 def _from_start(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, start, hot, nhot, max_iter,
-                tol_p, tol_d, tol_s, du_out, wside, deadline, wk):
+                tol_p, tol_d, tol_s, du_out, wside, deadline, wk, longest0=0.0):
     """The active-set method of :func:`solve` from ``start`` made feasible (the nearest
     point with the bounds of ``hot`` pinned, rotor by rotor, where the bounds allow it),
     with the bounds of ``hot`` tight there (``nhot`` of them; none: every bound tight
@@ -911,7 +920,7 @@ def _from_start(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, start, hot, nhot
             if not stage_equations(wside, lo, hi, N, nu, h, kind, val, origin, final):
                 wside[r] = 0
     return solve(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, x0, wside, max_iter, tol_p,
-                 tol_d, tol_s, du_out, wk, deadline)
+                 tol_d, tol_s, du_out, wk, deadline, longest0)
 
 
 def warm_up() -> None:

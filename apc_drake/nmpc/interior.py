@@ -256,14 +256,15 @@ def _row_terms(s_l, s_u, lam_l, lam_u, cl, cu, r_l, r_u, v):
 
 @njit(cache=True, error_model="numpy")
 def solve(A, B, gap, e0, Q, q, U, rho, h, g0, lo, hi, du0, max_iter, tol, du_out,
-          side_out, wk, deadline):
+          side_out, wk, deadline, longest0=0.0):
     """Mehrotra's predictor-corrector method for the QP (module docstring) from the
     inputs ``du0`` (n; need not satisfy the bounds); ``wk`` from :func:`workspace`.
     Writes the last iterate to ``du_out`` and the working set it suggests to
     ``side_out`` (2n: +1 upper, -1 lower, 0 neither: a bound whose multiplier exceeds
     its slack).  Converged (:data:`IPM_CONVERGED`): complementarity, the slack
     residuals and the reduced stationarity each below ``tol`` relative to their scale.
-    When one more iteration, as long as the longest so far, would end past ``deadline``
+    When one more iteration, as long as the longest so far (at least ``longest0`` s, the
+    estimate before the first), would end past ``deadline``
     (the clock of :func:`apc_drake.nmpc.qp_kernels.monotonic`; ``inf``: none), it stops
     (:data:`IPM_DEADLINE`).  A stage Hessian that is not numerically positive definite
     (the barrier terms of bounds met exactly grow without limit) stops it with the last
@@ -325,7 +326,7 @@ def solve(A, B, gap, e0, Q, q, U, rho, h, g0, lo, hi, du0, max_iter, tol, du_out
     it = 0
     timed = deadline < np.inf
     t_last = monotonic() if timed else 0.0
-    longest = 0.0
+    longest = longest0
     for it in range(1, max_iter + 1):
         if timed:
             now = monotonic()
