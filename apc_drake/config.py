@@ -332,23 +332,23 @@ class NmpcConfig:
     deadline_fallback: bool = False
     """``true``: the QP is stopped so that the step ends by its deadline, as a real-time
     controller's must: it stops ``deadline_reserve`` before the end of the budget and
-    the step applies its last point (within every bound; the next step's QP goes on from its
-    working set), and a step over its deadline whose QP was not stopped (late for work
-    before the QP, or a stall) discards its late result and applies the shifted previous
-    solution made feasible (:mod:`apc_drake.nmpc.rti`); either way the step's status is
-    ``deadline_fallback``, counted in ``deadline_fallbacks``.  A step over its budget
-    (a stopped QP's included, when the work after it outlasts the reserve) is counted
-    in ``steps_over_period``.  ``false`` (default):
-    over-deadline steps are counted only and their result applied, so runs stay
-    deterministic (the decision depends on the machine)."""
+    the step applies its last point (within every bound; the next step's QP goes on
+    from its working set), and a step over its deadline whose QP was not stopped (late
+    for work before the QP, or a stall) discards its late result and applies the
+    shifted previous solution made feasible (:mod:`apc_drake.nmpc.rti`); either way the
+    step's status is ``deadline_fallback``, counted in ``deadline_fallbacks``.  A step
+    over its budget (a stopped QP's included, when the work after it outlasts the
+    reserve) is counted in ``steps_over_period``.  ``false`` (default): over-deadline
+    steps are counted only and their result applied, so runs stay deterministic (the
+    decision depends on the machine)."""
     deadline_reserve: float = 0.0006
     """With ``deadline_fallback``: the end of the budget kept for the work after the QP
     (s, >= 0): the trajectory update, the command and the memory: 0.1-0.14 ms median
     (0.18-0.23 ms with the machine in its slow state) and up to 0.5 ms in most
-    saturated-cell runs, 0.6-0.77 ms in a stall (docs/nmpc.md, Deadlines).  The QP stops when one more iteration, as long as its longest so far
-    (before the first, the step's unconstrained solve), would end later than ``budget -
-    deadline_reserve`` after the step's start (at once when the reserve is the whole
-    budget or more)."""
+    saturated-cell runs, 0.6-0.77 ms in a stall (docs/nmpc.md, Deadlines).  The QP
+    stops when one more iteration, as long as its longest so far (before the first, the
+    step's unconstrained solve), would end later than ``budget - deadline_reserve``
+    after the step's start (at once when the reserve is the whole budget or more)."""
     solve_time_as_delay: bool = False
     """``true``: each step's measured wall-clock time (at most the control period) is
     fed back as its control delay: the plant keeps the previous command until then.

@@ -561,16 +561,15 @@ def test_a_deadline_foresees_the_first_iteration_of_either_method():
         status, its = interior.solve(*args, lo, hi, np.zeros(n), 40, 1e-10, du, side,
                                      interior.workspace(N, nx, NU), deadline, estimate)
         assert (status == interior.IPM_DEADLINE and its == 0) is stops, (status, its)
-        assert its > 0 or stops
+        assert stops or its > 0
         status, its, _, _ = active_set.solve(*args, cg, lo, hi, x0, np.zeros(2 * n, np.int64),
                                              500, 1e-8, 1e-9, 1e-6, du,
                                              active_set._workspace(N, nx, NU), deadline,
                                              estimate)
         assert (status == active_set.STATUS_DEADLINE and its == 0) is stops, (status, its)
+        assert stops or its > 0
         if stops:
             np.testing.assert_array_equal(du, x0)     # the start it was given, unchanged
-        else:
-            assert its > 0
 
 
 def test_without_a_hot_start_the_interior_point_stage_leaves_the_active_set_one_step():

@@ -835,7 +835,7 @@ def solve_step(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, hot, max_iter, to
 
 @njit(cache=True, error_model="numpy")
 def _interior_guess(A, B, gap, e0, Q, q, U, rho, h, g0, lo, hi, start, ipm_iter, deadline,
-                    iwk, guess, du_ipm, longest0=0.0):
+                    iwk, guess, du_ipm, longest0):
     """The interior-point stage (:func:`apc_drake.nmpc.interior.solve`, ``longest0`` its
     estimate of one iteration) from ``start``: writes the working set it suggests to
     ``guess`` and its last point to ``du_ipm``; returns the number of bounds in the
@@ -853,7 +853,7 @@ def _interior_guess(A, B, gap, e0, Q, q, U, rho, h, g0, lo, hi, start, ipm_iter,
 
 @njit(cache=True, error_model="numpy")
 def _from_start(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, start, hot, nhot, max_iter,
-                tol_p, tol_d, tol_s, du_out, wside, deadline, wk, longest0=0.0):
+                tol_p, tol_d, tol_s, du_out, wside, deadline, wk, longest0):
     """The active-set method of :func:`solve` from ``start`` made feasible (the nearest
     point with the bounds of ``hot`` pinned, rotor by rotor, where the bounds allow it),
     with the bounds of ``hot`` tight there (``nhot`` of them; none: every bound tight

@@ -355,10 +355,11 @@ class NmpcController:
         entries; ``refs`` is (N+1, 19).  Returns (u (6), new memory, ControlInfo).
 
         Deadline: the step's wall-clock time is measured against :attr:`budget`.  With
-        ``nmpc.deadline_fallback`` the QP's active-set method is stopped when the clock
-        passes ``budget - nmpc.deadline_reserve`` after the step's start, so that the
-        step ends in time: the step applies the method's last point (it satisfies every
-        bound and costs no more than the point the method started from) and its working
+        ``nmpc.deadline_fallback`` the QP (its interior-point stage or its active-set
+        method) is stopped when one more iteration would end later than ``budget -
+        nmpc.deadline_reserve`` after the step's start, so that the step ends in time:
+        the step applies the QP's last point (it satisfies every bound; the active-set
+        method's costs no more than the point it started from) and its working
         set starts the next step's QP, so the work goes on where it stopped; status
         ``deadline_fallback``, counted in ``deadline_fallbacks``.  A step over its
         budget for another reason has its late result discarded and the *deadline
