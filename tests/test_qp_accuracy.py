@@ -572,6 +572,68 @@ def test_a_deadline_foresees_the_first_iteration_of_either_method():
             np.testing.assert_array_equal(du, x0)     # the start it was given, unchanged
 
 
+@pytest.mark.parametrize("with_deadline", [True, False])
+def test_the_qp_hands_its_timed_unconstrained_solve_to_both_methods(monkeypatch,
+                                                                    with_deadline):
+    """``solve_step`` times its unconstrained solve when it has a deadline and gives that
+    time to the interior-point stage and to the active-set method as their estimate of
+    one iteration (``longest0``); without a deadline it reads no clock and gives 0.  Run
+    as Python (``py_func``) with a clock that advances 0.25 s per reading and spies on
+    the two stages, which still run compiled; the QP (no hot start, bounds active) goes
+    through both, to the compiled function's solution, which is exact."""
+    import time
+    from apc_drake.nmpc import interior
+    rng = np.random.default_rng(5)
+    lq = _random_lq(rng)
+    M, c = _condensed(lq)
+    lo_t, hi_t, lo_u, hi_u = _bounds(rng, M, c, 20)
+    lo, hi = np.r_[lo_t, lo_u], np.r_[hi_t, hi_u]
+    nx = lq["A"].shape[1]
+    Q, q = np.zeros((N + 1, nx, nx)), np.zeros((N + 1, nx))
+    active_set.stage_costs(lq["Cw"], lq["rw"], Q, q)
+    n = N * NU
+    cg = np.zeros((N + 1, NU))
+    active_set.free_thrust(lq["A"], lq["gap"], lq["e0"], NZ, NU, cg)
+    deadline = time.monotonic() + 1e3 if with_deadline else np.inf   # far: nothing stops
+
+    def solve_step(function):
+        du, side = np.zeros(n), np.zeros(2 * n, np.int64)
+        status, path, _, _, _ = function(
+            lq["A"], lq["B"], lq["gap"], lq["e0"], Q, q, lq["U"], lq["rho"], H_INT, NZ, cg,
+            lo, hi, np.zeros(2 * n, np.int64), 500, 1e-8, 1e-9, 1e-6, du, side, deadline,
+            active_set._workspace(N, nx, NU), 14, interior.workspace(N, nx, NU))
+        assert status == active_set.STATUS_CONVERGED and path == active_set.PATH_INTERIOR, \
+            (status, path)
+        return du
+
+    # compiled first, so that no kernel is compiled while the module's names are patched
+    du_compiled = solve_step(active_set.solve_step)
+    readings = []
+
+    def clock():
+        readings.append(100.0 + 0.25 * len(readings))
+        return readings[-1]
+
+    estimates = {}
+
+    def spy(name, real):
+        def wrapper(*args):
+            estimates[name] = args[-1]            # longest0, the last argument of both
+            return real(*args)
+        return wrapper
+
+    monkeypatch.setattr(active_set, "monotonic", clock)
+    monkeypatch.setattr(active_set, "_interior_guess",
+                        spy("interior", active_set._interior_guess))
+    monkeypatch.setattr(active_set, "_from_start", spy("active set", active_set._from_start))
+    du = solve_step(active_set.solve_step.py_func)
+    expected = 0.25 if with_deadline else 0.0
+    assert estimates == {"interior": expected, "active set": expected}, estimates
+    assert len(readings) == (2 if with_deadline else 0)
+    np.testing.assert_array_equal(du, du_compiled)
+    _check(dict(M=M, c=c, lo_t=lo_t, hi_t=hi_t, lo_u=lo_u, hi_u=hi_u, du=du))
+
+
 def test_without_a_hot_start_the_interior_point_stage_leaves_the_active_set_one_step():
     """A constrained QP with no hot start goes through the interior-point stage; the
     working set it suggests leaves the active-set method one iteration (its subproblem
