@@ -576,11 +576,14 @@ def test_a_deadline_foresees_the_first_iteration_of_either_method():
 def test_the_qp_hands_its_timed_unconstrained_solve_to_both_methods(monkeypatch,
                                                                     with_deadline):
     """``solve_step`` times its unconstrained solve when it has a deadline and gives that
-    time to the interior-point stage and to the active-set method as their estimate of
-    one iteration (``longest0``); without a deadline it reads no clock and gives 0.  Run
-    as Python (``py_func``) with a clock that advances 0.25 s per reading and spies on
-    the two stages, which still run compiled; the QP (no hot start, bounds active) goes
-    through both, to the compiled function's solution, which is exact."""
+    time, through ``_interior_guess`` and ``_from_start``, to the interior-point method
+    and to the active-set method as their estimate of one iteration (``longest0``);
+    without a deadline its own body reads no clock and gives 0.  Run as Python
+    (``py_func``, down to those two) with a clock that advances 0.25 s per reading and
+    spies on every hop; the two methods still run compiled.  The clock's two readings
+    must enclose the unconstrained solve (``_subproblem``), and the QP (no hot start,
+    bounds active) goes through both methods to the compiled function's solution, which
+    is exact."""
     import time
     from apc_drake.nmpc import interior
     rng = np.random.default_rng(5)
@@ -608,28 +611,37 @@ def test_the_qp_hands_its_timed_unconstrained_solve_to_both_methods(monkeypatch,
 
     # compiled first, so that no kernel is compiled while the module's names are patched
     du_compiled = solve_step(active_set.solve_step)
-    readings = []
+    events = []
 
     def clock():
-        readings.append(100.0 + 0.25 * len(readings))
-        return readings[-1]
+        events.append(("clock", None))
+        return 100.0 + 0.25 * sum(name == "clock" for name, _ in events)
 
-    estimates = {}
-
-    def spy(name, real):
+    def spy(name, real, estimate=True):
         def wrapper(*args):
-            estimates[name] = args[-1]            # longest0, the last argument of both
+            events.append((name, args[-1] if estimate else None))   # longest0: last
             return real(*args)
         return wrapper
 
     monkeypatch.setattr(active_set, "monotonic", clock)
+    monkeypatch.setattr(active_set, "_subproblem",
+                        spy("unconstrained", active_set._subproblem, estimate=False))
     monkeypatch.setattr(active_set, "_interior_guess",
-                        spy("interior", active_set._interior_guess))
-    monkeypatch.setattr(active_set, "_from_start", spy("active set", active_set._from_start))
+                        spy("interior stage", active_set._interior_guess.py_func))
+    monkeypatch.setattr(interior, "solve", spy("interior method", interior.solve))
+    monkeypatch.setattr(active_set, "_from_start",
+                        spy("active-set stage", active_set._from_start.py_func))
+    monkeypatch.setattr(active_set, "solve", spy("active-set method", active_set.solve))
     du = solve_step(active_set.solve_step.py_func)
+    names = [name for name, _ in events]
+    if with_deadline:
+        assert names[:3] == ["clock", "unconstrained", "clock"], names
+    assert names.count("clock") == (2 if with_deadline else 0), names
     expected = 0.25 if with_deadline else 0.0
-    assert estimates == {"interior": expected, "active set": expected}, estimates
-    assert len(readings) == (2 if with_deadline else 0)
+    hops = [(name, value) for name, value in events if value is not None]
+    assert {name for name, _ in hops} == {"interior stage", "interior method",
+                                          "active-set stage", "active-set method"}, events
+    assert all(value == expected for _, value in hops), hops
     np.testing.assert_array_equal(du, du_compiled)
     _check(dict(M=M, c=c, lo_t=lo_t, hi_t=hi_t, lo_u=lo_u, hi_u=hi_u, du=du))
 
