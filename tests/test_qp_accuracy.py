@@ -230,6 +230,29 @@ def _condensed(lq):
     return M, c
 
 
+def _stage_form(lq):
+    """The stage costs (Q, q) and the thrusts' free response ``cg`` of ``lq``, as the
+    QP solver forms them for the compiled kernels."""
+    nx = lq["A"].shape[1]
+    Q, q = np.zeros((N + 1, nx, nx)), np.zeros((N + 1, nx))
+    active_set.stage_costs(lq["Cw"], lq["rw"], Q, q)
+    cg = np.zeros((N + 1, NU))
+    active_set.free_thrust(lq["A"], lq["gap"], lq["e0"], NZ, NU, cg)
+    return Q, q, cg
+
+
+def _bounded_random_qp(seed, n_active=20):
+    """A random unstable QP with about ``n_active`` bounds active at its optimum: its
+    LQ data, condensed (M, c), bounds (lo_t, hi_t, lo_u, hi_u), stacked (lo, hi) and
+    stage form (Q, q, cg)."""
+    rng = np.random.default_rng(seed)
+    lq = _random_lq(rng)
+    M, c = _condensed(lq)
+    bounds = _bounds(rng, M, c, n_active)
+    lo, hi = np.r_[bounds[0], bounds[2]], np.r_[bounds[1], bounds[3]]
+    return lq, M, c, bounds, lo, hi, _stage_form(lq)
+
+
 def _bounds(rng, M, c, n_active_target):
     """Bounds that cut off the unconstrained minimizer in about ``n_active_target``
     places: (lo_t, hi_t, lo_u, hi_u)."""
@@ -336,10 +359,7 @@ def test_a_rate_and_a_thrust_bound_of_one_stage_are_one_equation_each():
     wside[n + 3 * NU + 4] = -1                # and a lone rate, a lone thrust
     wside[10 * NU + 1] = 1
     nx = lq["A"].shape[1]
-    Q, q = np.zeros((N + 1, nx, nx)), np.zeros((N + 1, nx))
-    active_set.stage_costs(lq["Cw"], lq["rw"], Q, q)
-    cg = np.zeros((N + 1, NU))
-    active_set.free_thrust(lq["A"], lq["gap"], lq["e0"], NZ, NU, cg)
+    Q, q, cg = _stage_form(lq)
     wk = active_set._workspace(N, nx, NU)
     kind, val, origin, final = wk[:4]
     assert active_set.stage_equations(wside, lo, hi, N, NU, H_INT, kind, val, origin, final)
@@ -512,8 +532,7 @@ def test_the_interior_point_method_converges_to_the_exact_solution():
         M, c = _condensed(lq)
         exact_solver = _solver(lq, ipm_iterations=0)
         nx = lq["A"].shape[1]
-        Q, q = np.zeros((N + 1, nx, nx)), np.zeros((N + 1, nx))
-        active_set.stage_costs(lq["Cw"], lq["rw"], Q, q)
+        Q, q, _ = _stage_form(lq)
         for n_active in (5, 45):
             bounds = _bounds(rng, M, c, n_active)
             exact = _solve(exact_solver, lq, bounds)
@@ -541,18 +560,10 @@ def test_a_deadline_foresees_the_first_iteration_of_either_method():
     iterates.  (Decided by the estimate, not by timing the machine.)"""
     import time
     from apc_drake.nmpc import interior
-    rng = np.random.default_rng(3)
-    lq = _random_lq(rng)
-    M, c = _condensed(lq)
-    lo_t, hi_t, lo_u, hi_u = _bounds(rng, M, c, 20)
-    lo, hi = np.r_[lo_t, lo_u], np.r_[hi_t, hi_u]
+    lq, _, _, _, lo, hi, (Q, q, cg) = _bounded_random_qp(3)
     nx = lq["A"].shape[1]
-    Q, q = np.zeros((N + 1, nx, nx)), np.zeros((N + 1, nx))
-    active_set.stage_costs(lq["Cw"], lq["rw"], Q, q)
     args = (lq["A"], lq["B"], lq["gap"], lq["e0"], Q, q, lq["U"], lq["rho"], H_INT, NZ)
     n = N * NU
-    cg = np.zeros((N + 1, NU))
-    active_set.free_thrust(lq["A"], lq["gap"], lq["e0"], NZ, NU, cg)
     x0, ok = active_set.feasible_point(np.zeros(n), lo, hi, N, NU, H_INT)
     assert ok
     for estimate, stops in ((20.0, True), (0.0, False)):
@@ -586,17 +597,9 @@ def test_the_qp_hands_its_timed_unconstrained_solve_to_both_methods(monkeypatch,
     is exact."""
     import time
     from apc_drake.nmpc import interior
-    rng = np.random.default_rng(5)
-    lq = _random_lq(rng)
-    M, c = _condensed(lq)
-    lo_t, hi_t, lo_u, hi_u = _bounds(rng, M, c, 20)
-    lo, hi = np.r_[lo_t, lo_u], np.r_[hi_t, hi_u]
+    lq, M, c, (lo_t, hi_t, lo_u, hi_u), lo, hi, (Q, q, cg) = _bounded_random_qp(5)
     nx = lq["A"].shape[1]
-    Q, q = np.zeros((N + 1, nx, nx)), np.zeros((N + 1, nx))
-    active_set.stage_costs(lq["Cw"], lq["rw"], Q, q)
     n = N * NU
-    cg = np.zeros((N + 1, NU))
-    active_set.free_thrust(lq["A"], lq["gap"], lq["e0"], NZ, NU, cg)
     deadline = time.monotonic() + 1e3 if with_deadline else np.inf   # far: nothing stops
 
     def solve_step(function):

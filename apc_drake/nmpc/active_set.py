@@ -776,12 +776,12 @@ def solve_step(A, B, gap, e0, Q, q, U, rho, h, g0, cg, lo, hi, hot, max_iter, to
     for k in range(N):
         for i in range(nu):
             kind[k, i] = FREE
-    # with a deadline, the unconstrained solve is timed: one Riccati factorization and its
-    # passes, the estimate of one iteration of either method of stage (3) before its
-    # first is timed (an interior-point iteration took 0.91-1.00 times as long on 23
-    # recorded QPs; without the estimate the first iteration was not foreseen: QPs
-    # stopped at a 1.8 ms deadline had ended 1.78 ms after the RTI step's start, median,
-    # up to 2.03, docs/nmpc.md)
+    # with a deadline the unconstrained solve (one Riccati factorization and its passes)
+    # is timed: it is both stage-(3) methods' estimate of one iteration before their first
+    # (an interior-point iteration took 0.91-1.00 times as long on 23 recorded QPs;
+    # without an estimate the first iteration was not foreseen, and QPs stopped at a
+    # 1.8 ms deadline had ended 1.78 ms after the RTI step's start, median, up to 2.03;
+    # docs/nmpc.md)
     timed = deadline < np.inf
     t_sub = monotonic() if timed else 0.0
     ok, cond = _subproblem(A, B, gap, e0, Q, q, U, rho, h, g0, cg, wk)

@@ -264,8 +264,8 @@ def solve(A, B, gap, e0, Q, q, U, rho, h, g0, lo, hi, du0, max_iter, tol, du_out
     its slack).  Converged (:data:`IPM_CONVERGED`): complementarity, the slack
     residuals and the reduced stationarity each below ``tol`` relative to their scale.
     When one more iteration, as long as the longest so far (at least ``longest0`` s, the
-    estimate before the first), would end past ``deadline``
-    (the clock of :func:`apc_drake.nmpc.qp_kernels.monotonic`; ``inf``: none), it stops
+    estimate before the first), would end past ``deadline`` (the clock of
+    :func:`apc_drake.nmpc.qp_kernels.monotonic`; ``inf``: none), it stops
     (:data:`IPM_DEADLINE`).  A stage Hessian that is not numerically positive definite
     (the barrier terms of bounds met exactly grow without limit) stops it with the last
     iterate (:data:`IPM_NOT_CONVEX`).  Returns (status, iterations)."""
